@@ -1,0 +1,262 @@
+"""Distributed EKF, Algorithm 1 of the paper, batched over leading axes.
+
+Conventions
+-----------
+Per target the filter carries the *predicted* state ``x̂_{k|k-1}`` and covariance
+``P_{k|k-1}``. Information quantities ``z = Ω x̂``, ``Ω = P⁻¹`` are formed where Algorithm 1 needs
+them (correction, fusion) — the messages exchanged between trackers are exactly the paper's
+``M_e(k) = {z̃, Ω̃}``.
+
+The prediction (lines 19–21) is done in the algebraically equal covariance form
+``Ω_{k+1|k} = (F Ω_{k|k}⁻¹ Fᵀ + Q)⁻¹``: line 20 as written, ``W − W F (Ω + Fᵀ W F)⁻¹ Fᵀ W`` with
+``W = Q⁻¹ ≈ 5·10⁶`` at Δt = 0.1 s, subtracts two nearly equal huge matrices and loses most of
+its digits (DESIGN.md §3). :func:`predict_information_literal` keeps the literal form for tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from estimator.core.models import TargetModel
+from estimator.core.types import BoolArray, FloatArray, as_finite
+
+
+def symmetrize(matrix: FloatArray) -> FloatArray:
+    """(A + Aᵀ)/2 over the last two axes."""
+    return np.asarray(0.5 * (matrix + np.swapaxes(matrix, -1, -2)))
+
+
+_UNROLLED_MIN_BATCH = 64
+
+
+def inverse_spd(matrix: FloatArray) -> FloatArray:
+    """Inverse of symmetric positive definite matrices (..., n, n), via Cholesky.
+
+    Written out entry by entry over the batch axis: for the filter's 4×4 and 6×6 matrices this
+    is about 3× faster than ``np.linalg.inv`` on a batch of a thousand, and it is exactly
+    symmetric. A matrix that is not positive definite gives NaN entries (the callers reject
+    non-finite results), never a silently wrong inverse.
+    """
+    n = matrix.shape[-1]
+    flat = np.asarray(matrix, dtype=np.float64).reshape(-1, n, n)
+    if flat.shape[0] < _UNROLLED_MIN_BATCH:  # LAPACK per matrix wins for a few matrices
+        with np.errstate(invalid="ignore"):
+            try:
+                return symmetrize(
+                    np.asarray(np.linalg.inv(flat), dtype=np.float64).reshape(matrix.shape)
+                )
+            except np.linalg.LinAlgError:
+                return np.full(matrix.shape, np.nan)
+    # Entries as contiguous rows of the batch (n, n, B): far fewer cache misses than views.
+    a = np.ascontiguousarray(flat.transpose(1, 2, 0))
+    L: list[list[FloatArray]] = [[a[0, 0]] * n for _ in range(n)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for j in range(n):  # Cholesky P = L Lᵀ
+            d = a[j, j].copy()
+            for k in range(j):
+                d -= L[j][k] * L[j][k]
+            np.sqrt(d, out=d)
+            L[j][j] = d
+            inv_d = 1.0 / d
+            for i in range(j + 1, n):
+                t = a[i, j].copy()
+                for k in range(j):
+                    t -= L[i][k] * L[j][k]
+                t *= inv_d
+                L[i][j] = t
+        Li: list[list[FloatArray]] = [[a[0, 0]] * n for _ in range(n)]
+        for i in range(n):  # L⁻¹, lower triangular
+            Li[i][i] = 1.0 / L[i][i]
+        for j in range(n):
+            for i in range(j + 1, n):
+                t = L[i][j] * Li[j][j]
+                for k in range(j + 1, i):
+                    t += L[i][k] * Li[k][j]
+                t *= Li[i][i]
+                np.negative(t, out=t)
+                Li[i][j] = t
+        out = np.empty_like(a)
+        for i in range(n):  # P⁻¹ = L⁻ᵀ L⁻¹
+            for j in range(i, n):
+                t = out[i, j]
+                np.multiply(Li[j][i], Li[j][j], out=t)
+                for k in range(j + 1, n):
+                    t += Li[k][i] * Li[k][j]
+                if i != j:
+                    out[j, i] = t
+    return np.asarray(out.transpose(2, 0, 1).reshape(matrix.shape))
+
+
+def _matvec(matrix: FloatArray, vector: FloatArray) -> FloatArray:
+    return np.asarray((matrix @ vector[..., None])[..., 0])
+
+
+def information_form(mean: FloatArray, covariance: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Algorithm 1 line 3: Ω = P⁻¹, z = Ω x̂ (shapes (..., n) and (..., n, n))."""
+    omega = inverse_spd(covariance)
+    return _matvec(omega, mean), omega
+
+
+def state_form(
+    information_vector: FloatArray, information_matrix: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Algorithm 1 line 17: P = Ω⁻¹, x̂ = Ω⁻¹ z."""
+    cov = inverse_spd(information_matrix)
+    return _matvec(cov, information_vector), cov
+
+
+def correct(
+    model: TargetModel,
+    mean: FloatArray,
+    covariance: FloatArray,
+    ranges_m: FloatArray,
+    tracker_position_ned_m: FloatArray,
+    range_sigma_m: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Correction, Algorithm 1 lines 6–11 (V read as R⁻¹ = 1/σ², DESIGN.md §3).
+
+    Parameters
+    ----------
+    model:
+        Target model.
+    mean, covariance:
+        Predicted ``x̂_{k|k-1}`` (..., M, n) and ``P_{k|k-1}`` (..., M, n, n).
+    ranges_m:
+        Measured ranges y_k (eq. 4), shape (..., M); ``NaN`` means *no new range* for that
+        target (line 11). Inf is rejected.
+    tracker_position_ned_m:
+        The measuring tracker's position at the sensing time (..., 3).
+    range_sigma_m:
+        Range noise standard deviation σ.
+
+    Returns
+    -------
+    z̃ (..., M, n), Ω̃ (..., M, n, n) — the tracker's message ``M_e(k)`` (line 13).
+    """
+    mean = as_finite("mean", mean)
+    covariance = as_finite("covariance", covariance)
+    tracker_position_ned_m = as_finite("tracker_position_ned_m", tracker_position_ned_m)
+    ranges_m = np.asarray(ranges_m, dtype=np.float64)
+    if np.any(np.isinf(ranges_m)):
+        raise ValueError("ranges_m contains Inf (use NaN for a missing range)")
+    if not (np.isfinite(range_sigma_m) and range_sigma_m > 0):
+        raise ValueError("range_sigma_m must be finite and > 0")
+    z, omega = information_form(mean, covariance)
+    present = np.isfinite(ranges_m)
+    if not np.any(present):
+        return z, omega
+    predicted, C = model.range_and_jacobian(mean, tracker_position_ned_m[..., None, :])
+    # line 8: ỹ = y − d(x̂) + C x̂ ; missing ranges contribute nothing (line 11)
+    y_tilde = np.where(present, ranges_m, 0.0) - predicted + np.sum(C * mean, axis=-1)
+    weight = np.where(present, 1.0 / range_sigma_m**2, 0.0)
+    z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
+    omega_tilde = omega + weight[..., None, None] * (C[..., :, None] * C[..., None, :])  # line 10
+    return z_tilde, omega_tilde
+
+
+def metropolis_weights(adjacency: BoolArray) -> FloatArray:
+    """Metropolis weights π[i, n] = 1/(1 + max(dᵢ, dₙ)) on edges, π[i, i] = 1 − Σₙ π[i, n].
+
+    ``adjacency`` (..., N, N) is symmetric with a False diagonal (self loops are ignored).
+    The result is symmetric and doubly stochastic (DESIGN.md §3).
+    """
+    adj = np.asarray(adjacency, dtype=bool).copy()
+    n = adj.shape[-1]
+    idx = np.arange(n)
+    adj[..., idx, idx] = False
+    degree = adj.sum(axis=-1)
+    pair_max = np.maximum(degree[..., :, None], degree[..., None, :])
+    weights = np.where(adj, 1.0 / (1.0 + pair_max), 0.0)
+    weights[..., idx, idx] = 1.0 - weights.sum(axis=-1)
+    return np.asarray(weights, dtype=np.float64)
+
+
+def metropolis_row(own_degree: int, peer_degrees: FloatArray, missing_peers: int = 0) -> FloatArray:
+    """One tracker's fusion weights [self, peers present…], renormalised over what is present.
+
+    The full Metropolis row over the live neighbours is ``1/(1 + max(dᵢ, dₙ))`` per neighbour
+    and the rest on self. A neighbour whose message for step k is missing has an unknown degree;
+    it is assumed equal to ``own_degree``, its weight dropped, and the row renormalised over
+    the messages present (DESIGN.md §3).
+    """
+    peers = np.asarray(peer_degrees, dtype=np.float64)
+    w_peers = 1.0 / (1.0 + np.maximum(float(own_degree), peers))
+    w_missing = missing_peers / (1.0 + own_degree)
+    w_self = 1.0 - w_peers.sum() - w_missing
+    row = np.concatenate([[w_self], w_peers])
+    return np.asarray(row / row.sum(), dtype=np.float64)
+
+
+def fuse(
+    weights: FloatArray, information_vectors: FloatArray, information_matrices: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Fusion, Algorithm 1 lines 15–16: z = Σₙ π[i,n] z̃ₙ, Ω = Σₙ π[i,n] Ω̃ₙ.
+
+    Parameters
+    ----------
+    weights:
+        (..., K) weights of the K messages (self included) for each receiver; rows sum to 1.
+    information_vectors, information_matrices:
+        The K messages (..., K, M, n) and (..., K, M, n, n); leading axes broadcast with
+        ``weights[..., :]`` (the batch runner passes weights (N, N) and messages
+        (S, 1, N, M, n), a companion weights (K,) and messages (K, M, n)).
+    """
+    w_full = as_finite("weights", weights)
+    zs, oms = information_vectors, information_matrices
+    if w_full.ndim == 2 and zs.ndim == 3:
+        # Weights (R, K) over one shared set of K messages (K, M, n): a single GEMM.
+        zf = w_full @ zs.reshape(zs.shape[0], -1)
+        of = w_full @ oms.reshape(oms.shape[0], -1)
+        return (
+            zf.reshape(-1, *zs.shape[1:]),
+            symmetrize(of.reshape(-1, *oms.shape[1:])),
+        )
+    if w_full.ndim == 2 and zs.ndim >= 4 and zs.shape[-4] == 1:
+        # Batch layout: weights (R, K) shared, messages (..., 1, K, M, n): one GEMM per batch.
+        zf = w_full @ zs[..., 0, :, :, :].reshape(*zs.shape[:-4], zs.shape[-3], -1)
+        of = w_full @ oms[..., 0, :, :, :, :].reshape(*oms.shape[:-5], oms.shape[-4], -1)
+        return (
+            zf.reshape(*zf.shape[:-1], *zs.shape[-2:]),
+            symmetrize(of.reshape(*of.shape[:-1], *oms.shape[-3:])),
+        )
+    w = w_full[..., None, :]  # (..., 1, K)
+    # One matrix product over the flattened messages: no (…, K, M, n, n) temporaries.
+    z = (w @ zs.reshape(*zs.shape[:-2], -1))[..., 0, :].reshape(
+        *np.broadcast_shapes(w.shape[:-2], zs.shape[:-3]), *zs.shape[-2:]
+    )
+    omega = (w @ oms.reshape(*oms.shape[:-3], -1))[..., 0, :].reshape(
+        *np.broadcast_shapes(w.shape[:-2], oms.shape[:-4]), *oms.shape[-3:]
+    )
+    return z, symmetrize(omega)
+
+
+def predict(
+    mean: FloatArray, covariance: FloatArray, F: FloatArray, Q: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Prediction, Algorithm 1 lines 19–21, in the numerically stable covariance form.
+
+    x̂_{k+1|k} = F x̂_{k|k};  P_{k+1|k} = F P_{k|k} Fᵀ + Q, which equals line 20's
+    Ω_{k+1|k} = W − W F (Ω_{k|k} + Fᵀ W F)⁻¹ Fᵀ W (matrix inversion lemma, W = Q⁻¹).
+    """
+    mean_next = _matvec(F, mean)
+    cov_next = symmetrize(F @ covariance @ F.T + Q)
+    return mean_next, cov_next
+
+
+def predict_information_literal(
+    information_vector: FloatArray, information_matrix: FloatArray, F: FloatArray, Q: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Algorithm 1 lines 19–21 literally (for tests: loses digits at small Δt).
+
+    Ω_{k+1|k} = W − W F (Ω_{k|k} + Fᵀ W F)⁻¹ Fᵀ W ;  z_{k+1|k} = Ω_{k+1|k} F Ω_{k|k}⁻¹ z_{k|k}
+    """
+    W = np.asarray(np.linalg.inv(Q), dtype=np.float64)
+    FT = F.T
+    inner = np.asarray(np.linalg.inv(information_matrix + FT @ W @ F), dtype=np.float64)
+    omega_next = np.asarray(W - W @ F @ inner @ FT @ W, dtype=np.float64)
+    mean = np.asarray(
+        np.linalg.solve(information_matrix, information_vector[..., None])[..., 0], dtype=np.float64
+    )
+    mean_next = _matvec(F, mean)
+    z_next = _matvec(omega_next, mean_next)
+    return z_next, symmetrize(omega_next)

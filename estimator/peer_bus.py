@@ -1,0 +1,538 @@
+"""Zenoh session helpers: the only module of Hullwatch that imports zenoh (DESIGN.md §5).
+
+:class:`PeerBus` wraps one zenoh session with bytes-in/bytes-out calls; payloads are built and
+checked by :mod:`estimator.wire`. Endpoint defaults (one machine, no router):
+
+- simulator: listens on ``tcp/127.0.0.1:7448``;
+- companion s: listens on ``tcp/127.0.0.1:(7448 + s)``, connects to ``tcp/127.0.0.1:7448``;
+- gcs: listens on an ephemeral loopback port, connects to ``tcp/127.0.0.1:7448``.
+
+Peer mode, multicast scouting off, gossip scouting on (so explicit chains become a full mesh).
+
+Threading
+---------
+Every callback given to :meth:`PeerBus.subscribe`, :meth:`PeerBus.watch_liveliness` and
+:meth:`PeerBus.declare_queryable` runs on a zenoh thread, concurrently with the caller's loop.
+Callbacks must only put data into a thread-safe mailbox (a ``queue.SimpleQueue``, or a dict under
+a lock) and return quickly; the runtime reads the mailbox at the start of its tick. An exception
+raised by a callback is caught, logged once per key and counted in
+:attr:`PeerBus.callback_errors`; it never reaches zenoh.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Final, Literal, Protocol
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_BASE_PORT",
+    "DEFAULT_HOST",
+    "BusError",
+    "Declaration",
+    "PeerBus",
+    "Publisher",
+    "ZenohOptions",
+    "default_endpoints",
+    "to_zenoh_config",
+    "validate_endpoint",
+]
+
+_LOG = logging.getLogger(__name__)
+
+DEFAULT_HOST: Final = "127.0.0.1"
+DEFAULT_BASE_PORT: Final = 7448
+_IP_PROTOCOLS: Final = ("tcp", "udp", "tls", "quic", "ws")
+_PATH_PROTOCOLS: Final = ("unixsock-stream",)
+_HOST_RE: Final = re.compile(
+    r"(?:\[[0-9A-Fa-f:.]+(?:%[A-Za-z0-9_.-]+)?\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,251}[A-Za-z0-9])?)"
+)
+_RUST_LOCATION_RE: Final = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+class BusError(RuntimeError):
+    """The zenoh session could not be opened or used; the message is one line for a user."""
+
+
+def validate_endpoint(endpoint: str) -> str:
+    """Return ``endpoint`` if it is ``<proto>/<host>:<port>[?metadata][#config]``.
+
+    ``proto`` is one of tcp, udp, tls, quic, ws (host: a name, an IPv4 address or ``[IPv6]``;
+    port 0–65535, 0 = ephemeral for listening) or unixsock-stream (a path).
+
+    Raises
+    ------
+    ValueError
+        One line naming the endpoint and what is wrong with it.
+    """
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ValueError(f"zenoh endpoint {endpoint!r} must look like tcp/127.0.0.1:7448")
+    protocol, _, rest = endpoint.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if protocol in _PATH_PROTOCOLS:
+        if not address:
+            raise ValueError(f"zenoh endpoint {endpoint!r} needs a socket path")
+        return endpoint
+    if protocol not in _IP_PROTOCOLS:
+        known = ", ".join((*_IP_PROTOCOLS, *_PATH_PROTOCOLS))
+        raise ValueError(f"zenoh endpoint {endpoint!r}: protocol {protocol!r} not one of {known}")
+    host, colon, port = address.rpartition(":")
+    if not colon or _HOST_RE.fullmatch(host) is None:
+        raise ValueError(f"zenoh endpoint {endpoint!r} must be {protocol}/<host>:<port>")
+    if not port.isascii() or not port.isdigit() or int(port) > 65535:
+        raise ValueError(f"zenoh endpoint {endpoint!r}: port {port!r} must be 0-65535")
+    return endpoint
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ZenohOptions:
+    """How a process joins the fleet's Zenoh network.
+
+    Attributes
+    ----------
+    mode : {"peer", "client", "router"}
+        Zenoh mode; "router" makes this session a router (``hullwatch-gcs router``).
+    listen, connect : tuple of str
+        Endpoints (see :func:`validate_endpoint`). Empty: leave the config file's / zenoh's.
+    config_file : str, optional
+        A zenoh JSON5 config loaded first (TLS, authentication, access control); the other
+        options are then inserted over it.
+    multicast_scouting : bool
+        UDP multicast discovery; off by default (explicit endpoints, loopback).
+    lease_ms : int, optional
+        Transport lease: a frozen peer is seen gone after about this long. None keeps zenoh's
+        default (10 s).
+    connect_retry_ms : int
+        Fixed retry period for connect endpoints that are not up yet (reconnect ~0.5 s).
+    """
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast_scouting: bool = False
+    lease_ms: int | None = 1000
+    connect_retry_ms: int = 500
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"mode {self.mode!r} must be peer, client or router")
+        for name in ("listen", "connect"):
+            endpoints = getattr(self, name)
+            if isinstance(endpoints, str) or not isinstance(endpoints, tuple | list):
+                raise ValueError(f"{name} must be a tuple of endpoints, got {endpoints!r}")
+            for endpoint in endpoints:
+                validate_endpoint(endpoint)
+            object.__setattr__(self, name, tuple(endpoints))
+        if self.config_file is not None and not isinstance(self.config_file, str):
+            raise ValueError(f"config_file must be a path string, got {self.config_file!r}")
+        if not isinstance(self.multicast_scouting, bool):
+            raise ValueError("multicast_scouting must be a bool")
+        if self.lease_ms is not None and (
+            isinstance(self.lease_ms, bool)
+            or not isinstance(self.lease_ms, int)
+            or self.lease_ms < 100
+        ):
+            raise ValueError(f"lease_ms={self.lease_ms!r} must be an integer >= 100 or None")
+        if (
+            isinstance(self.connect_retry_ms, bool)
+            or not isinstance(self.connect_retry_ms, int)
+            or self.connect_retry_ms < 10
+        ):
+            raise ValueError(f"connect_retry_ms={self.connect_retry_ms!r} must be an integer >= 10")
+
+
+def default_endpoints(
+    role: Literal["sim", "companion", "gcs"],
+    sysid: int | None = None,
+    *,
+    host: str = DEFAULT_HOST,
+    base_port: int = DEFAULT_BASE_PORT,
+) -> ZenohOptions:
+    """The design's default endpoints for one process on one machine (DESIGN.md §5).
+
+    Raises
+    ------
+    ValueError
+        For an unknown role, a companion without a sysid in [1, 65535 − base_port], or a bad
+        host/port.
+    """
+    if not 1 <= base_port <= 65535:
+        raise ValueError(f"base_port={base_port} must be in [1, 65535]")
+    hub = f"tcp/{host}:{base_port}"
+    if role == "sim":
+        return ZenohOptions(listen=(hub,))
+    if role == "gcs":
+        return ZenohOptions(listen=(f"tcp/{host}:0",), connect=(hub,))
+    if role == "companion":
+        if sysid is None or isinstance(sysid, bool) or not 1 <= sysid <= 65535 - base_port:
+            raise ValueError(f"companion sysid={sysid!r} must be in [1, {65535 - base_port}]")
+        return ZenohOptions(listen=(f"tcp/{host}:{base_port + sysid}",), connect=(hub,))
+    raise ValueError(f"role {role!r} must be sim, companion or gcs")
+
+
+def _one_line(exc: BaseException) -> str:
+    """zenoh's error text without Rust source locations, on one line."""
+    text = _RUST_LOCATION_RE.sub("", str(exc))
+    return " ".join(text.split()).strip(" .[]") or type(exc).__name__
+
+
+def to_zenoh_config(options: ZenohOptions) -> zenoh.Config:
+    """Build a :class:`zenoh.Config`: ``config_file`` first, then the options inserted.
+
+    Raises
+    ------
+    BusError
+        If the config file cannot be read or zenoh rejects a value (one line).
+    """
+    try:
+        if options.config_file is not None:
+            config = zenoh.Config.from_file(options.config_file)
+        else:
+            config = zenoh.Config()
+    except (zenoh.ZError, OSError, ValueError) as exc:
+        raise BusError(f"zenoh config file {options.config_file}: {_one_line(exc)}") from None
+    settings: list[tuple[str, str]] = [
+        ("mode", json.dumps(options.mode)),
+        ("scouting/multicast/enabled", json.dumps(options.multicast_scouting)),
+        (
+            "connect/retry",
+            json.dumps(
+                {
+                    "period_init_ms": options.connect_retry_ms,
+                    "period_max_ms": options.connect_retry_ms,
+                    "period_increase_factor": 1.0,
+                }
+            ),
+        ),
+    ]
+    if options.listen:
+        settings.append(("listen/endpoints", json.dumps(list(options.listen))))
+    if options.connect:
+        settings.append(("connect/endpoints", json.dumps(list(options.connect))))
+    if options.lease_ms is not None:
+        settings.append(("transport/link/tx/lease", str(options.lease_ms)))
+    for key, value in settings:
+        try:
+            config.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh config {key}={value}: {_one_line(exc)}") from None
+    return config
+
+
+class _Undeclarable(Protocol):
+    def undeclare(self) -> None: ...
+
+
+class Declaration:
+    """Handle of something declared on a :class:`PeerBus`; :meth:`undeclare` is idempotent."""
+
+    __slots__ = ("_bus", "_handle", "key")
+
+    def __init__(self, bus: PeerBus, handle: _Undeclarable, key: str) -> None:
+        self._bus = bus
+        self._handle: _Undeclarable | None = handle
+        self.key = key
+
+    def undeclare(self) -> None:
+        """Undeclare (subscriber, token, queryable …) now; later calls do nothing."""
+        handle, self._handle = self._handle, None
+        if handle is not None:
+            self._bus._forget(self)
+            _undeclare_quietly(handle, self.key)
+
+
+class Publisher(Declaration):
+    """A declared publisher for one key; :meth:`put` sends bytes (never raises on no subscriber)."""
+
+    __slots__ = ("_publisher",)
+
+    def __init__(self, bus: PeerBus, publisher: zenoh.Publisher, key: str) -> None:
+        super().__init__(bus, publisher, key)
+        self._publisher = publisher
+
+    def put(self, payload: bytes) -> None:
+        """Publish ``payload``; raise :class:`BusError` if the session is closed."""
+        try:
+            self._publisher.put(payload)
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh put on {self.key}: {_one_line(exc)}") from None
+
+
+def _undeclare_quietly(handle: _Undeclarable, key: str) -> None:
+    try:
+        handle.undeclare()
+    except Exception as exc:  # teardown must go on
+        _LOG.debug("undeclare %s failed: %s", key, _one_line(exc))
+
+
+def _congestion(drop_if_congested: bool) -> zenoh.CongestionControl:
+    return zenoh.CongestionControl.DROP if drop_if_congested else zenoh.CongestionControl.BLOCK
+
+
+class PeerBus:
+    """One zenoh session, bytes in and out (see the module docstring for threading rules).
+
+    Parameters
+    ----------
+    options : ZenohOptions, optional
+        Endpoints and mode; default ``ZenohOptions()`` (peer, zenoh's default listen).
+
+    Raises
+    ------
+    BusError
+        If the session cannot be opened, e.g. a listen endpoint already in use (named).
+    """
+
+    def __init__(self, options: ZenohOptions | None = None) -> None:
+        self.options = options if options is not None else ZenohOptions()
+        config = to_zenoh_config(self.options)
+        try:
+            self._session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            raise BusError(_open_error(self.options, exc)) from None
+        self._lock = threading.Lock()
+        self._declarations: list[Declaration] = []
+        self._callback_errors = 0
+        self._failed_keys: set[str] = set()
+        self._closed = False
+
+    # -- context manager ---------------------------------------------------------------------
+
+    def __enter__(self) -> PeerBus:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # -- counters -----------------------------------------------------------------------------
+
+    @property
+    def callback_errors(self) -> int:
+        """Number of exceptions raised by user callbacks and handlers (caught here)."""
+        with self._lock:
+            return self._callback_errors
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` has run."""
+        return self._closed
+
+    @property
+    def zid(self) -> str:
+        """This session's zenoh id."""
+        return str(self._session.zid())
+
+    def peer_count(self) -> int:
+        """Number of zenoh peers this session is connected to right now."""
+        return len(self._session.info.peers_zid())
+
+    def _callback_failed(self, key: str, exc: BaseException) -> None:
+        with self._lock:
+            self._callback_errors += 1
+            first = key not in self._failed_keys
+            self._failed_keys.add(key)
+        if first:  # log once per key: a broken callback at 10 Hz must not flood the log
+            _LOG.warning("callback for %s raised %s: %s", key, type(exc).__name__, exc)
+
+    # -- declarations -------------------------------------------------------------------------
+
+    def _remember(self, declaration: Declaration) -> None:
+        with self._lock:
+            self._declarations.append(declaration)
+
+    def _forget(self, declaration: Declaration) -> None:
+        with self._lock:
+            if declaration in self._declarations:
+                self._declarations.remove(declaration)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError("zenoh session is closed")
+
+    def publisher(
+        self, key: str, *, drop_if_congested: bool = True, express: bool = True
+    ) -> Publisher:
+        """Declare a publisher on ``key``.
+
+        Telemetry defaults: express (no batching delay) and dropped under congestion rather
+        than blocking the caller's loop. Use ``drop_if_congested=False`` for handshakes that
+        must arrive (lockstep clock).
+        """
+        self._check_open()
+        try:
+            handle = self._session.declare_publisher(
+                key, congestion_control=_congestion(drop_if_congested), express=express
+            )
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh publisher on {key}: {_one_line(exc)}") from None
+        publisher = Publisher(self, handle, key)
+        self._remember(publisher)
+        return publisher
+
+    def put(
+        self, key: str, payload: bytes, *, drop_if_congested: bool = True, express: bool = True
+    ) -> None:
+        """Publish ``payload`` once on ``key`` without declaring a publisher."""
+        self._check_open()
+        try:
+            self._session.put(
+                key,
+                payload,
+                congestion_control=_congestion(drop_if_congested),
+                express=express,
+            )
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh put on {key}: {_one_line(exc)}") from None
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Declaration:
+        """Call ``callback(key, payload)`` on a zenoh thread for every PUT matching ``key_expr``.
+
+        DELETE samples are ignored. Exceptions in ``callback`` are caught and counted.
+        """
+        self._check_open()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    callback(key, sample.payload.to_bytes())
+            except Exception as exc:  # must not reach zenoh's thread
+                self._callback_failed(key, exc)
+
+        try:
+            handle = self._session.declare_subscriber(key_expr, on_sample)
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh subscriber on {key_expr}: {_one_line(exc)}") from None
+        declaration = Declaration(self, handle, key_expr)
+        self._remember(declaration)
+        return declaration
+
+    def declare_token(self, key: str) -> Declaration:
+        """Declare a liveliness token; it disappears for others when undeclared or on close."""
+        self._check_open()
+        try:
+            handle = self._session.liveliness().declare_token(key)
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh liveliness token {key}: {_one_line(exc)}") from None
+        declaration = Declaration(self, handle, key)
+        self._remember(declaration)
+        return declaration
+
+    def watch_liveliness(self, key_expr: str, callback: Callable[[str, bool], None]) -> Declaration:
+        """Call ``callback(key, alive)`` for tokens matching ``key_expr`` (zenoh thread).
+
+        ``alive`` is True when a token appears (existing ones are reported at once: history)
+        and False when it disappears (undeclared, holder closed, or its lease expired).
+        """
+        self._check_open()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                callback(key, sample.kind == zenoh.SampleKind.PUT)
+            except Exception as exc:  # must not reach zenoh's thread
+                self._callback_failed(key, exc)
+
+        try:
+            handle = self._session.liveliness().declare_subscriber(
+                key_expr, on_sample, history=True
+            )
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh liveliness subscriber {key_expr}: {_one_line(exc)}") from None
+        declaration = Declaration(self, handle, key_expr)
+        self._remember(declaration)
+        return declaration
+
+    def declare_queryable(self, key: str, handler: Callable[[bytes], bytes]) -> Declaration:
+        """Answer queries on ``key`` with ``handler(query_payload) -> reply_payload``.
+
+        Runs on a zenoh thread. If ``handler`` raises, the query gets an error reply (which
+        :meth:`query` skips) and the failure is counted.
+        """
+        self._check_open()
+
+        def on_query(query: zenoh.Query) -> None:
+            query_key = str(query.key_expr)
+            try:
+                payload = query.payload
+                reply = handler(b"" if payload is None else payload.to_bytes())
+                query.reply(query.key_expr, reply)
+            except Exception as exc:  # must not reach zenoh's thread
+                self._callback_failed(query_key, exc)
+                try:
+                    query.reply_err(b"handler failed")
+                except Exception:
+                    _LOG.debug("reply_err on %s failed", query_key)
+
+        try:
+            handle = self._session.declare_queryable(key, on_query)
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh queryable on {key}: {_one_line(exc)}") from None
+        declaration = Declaration(self, handle, key)
+        self._remember(declaration)
+        return declaration
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """Send a query with ``payload``; return the successful replies within ``timeout_s``.
+
+        Blocks for at most about ``timeout_s`` (less once every matching queryable answered).
+        An empty list means nobody answered in time.
+        """
+        self._check_open()
+        if not timeout_s > 0.0:
+            raise ValueError(f"timeout_s={timeout_s} must be > 0")
+        try:
+            replies = self._session.get(key, payload=payload, timeout=timeout_s)
+            results: list[bytes] = []
+            for reply in replies:
+                sample = reply.ok
+                if sample is not None:
+                    results.append(sample.payload.to_bytes())
+        except zenoh.ZError as exc:
+            raise BusError(f"zenoh query on {key}: {_one_line(exc)}") from None
+        return results
+
+    def close(self) -> None:
+        """Undeclare everything (newest first), then close the session; idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            declarations = list(reversed(self._declarations))
+        for declaration in declarations:
+            declaration.undeclare()
+        try:
+            self._session.close()  # type: ignore[no-untyped-call]
+        except Exception as exc:  # closing must not raise on teardown
+            _LOG.debug("zenoh session close failed: %s", _one_line(exc))
+
+
+def _open_error(options: ZenohOptions, exc: BaseException) -> str:
+    text = _one_line(exc)
+    if "address already in use" in text.lower():
+        busy = [ep for ep in options.listen if _port_of(ep) and _port_of(ep) in text]
+        where = ", ".join(busy or options.listen)
+        return f"cannot listen on {where}: address already in use (another process holds it)"
+    endpoints = ", ".join(
+        [f"listen {ep}" for ep in options.listen] + [f"connect {ep}" for ep in options.connect]
+    )
+    return f"cannot open zenoh session ({endpoints or 'default endpoints'}): {text}"
+
+
+def _port_of(endpoint: str) -> str:
+    address = re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
+    port = address.rpartition(":")[2]
+    return f":{port}" if port.isdigit() else ""

@@ -1,0 +1,243 @@
+"""``hullwatch-gcs``: the ground-station command line.
+
+Subcommands arrive with their issues; today: ``batch`` (the in-process reproduction of the
+paper's Section IV). Only this module configures logging and prints; errors are one line and
+exit with code 2 (bad input) or 1 (failure), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+from datetime import datetime
+from pathlib import Path
+from typing import Any, NoReturn
+
+from estimator.core.scenario import (
+    GraphConfig,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    paper_scenario,
+)
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a usage error as one line (and exit code 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def parse_graph(text: str) -> GraphConfig:
+    """``complete`` | ``ring`` | ``path`` | explicit edges ``1-2,2-3``."""
+    if text in ("complete", "ring", "path"):
+        return GraphConfig(kind=text)  # type: ignore[arg-type]
+    edges = []
+    for part in text.split(","):
+        a, sep, b = part.strip().partition("-")
+        if not sep or not a.isdigit() or not b.isdigit():
+            raise argparse.ArgumentTypeError(
+                f"graph must be complete, ring, path or edges like 1-2,2-3; got {text!r}"
+            )
+        edges.append((int(a), int(b)))
+    return GraphConfig(kind="edges", edges=tuple(edges))
+
+
+def build_parser() -> OneLineParser:
+    parser = OneLineParser(
+        prog="hullwatch-gcs",
+        description="Hullwatch ground station: batch experiments (more subcommands to come).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    b = sub.add_parser(
+        "batch",
+        help="run the closed loop in-process for many seeds (reproduces Section IV)",
+        description=(
+            "Fly N trackers with the DEKF and the pursuit law in one process, for S Monte-Carlo "
+            "seeds (seed k = the noise of hullwatch-sim --seed k); write metrics.json, figures "
+            "and CSV. --paper runs the whole of Section IV; other options override its preset."
+        ),
+    )
+    b.add_argument("--paper", action="store_true", help="both cases × N = 1, 2, 3, 50 seeds")
+    src = b.add_mutually_exclusive_group()
+    src.add_argument("--case", nargs="+", choices=["sync", "spread"], help="paper case(s)")
+    src.add_argument("--scenario", type=Path, metavar="FILE", help="scenario TOML file")
+    b.add_argument("--trackers", nargs="+", type=_positive_int, metavar="N", help="N (several ok)")
+    b.add_argument("--seeds", type=_positive_int, metavar="S", help="Monte-Carlo seeds 0…S−1")
+    b.add_argument("--target-model", choices=["paper", "surface"])
+    b.add_argument("--vehicle-model", choices=["unicycle", "multirotor"])
+    b.add_argument("--initial-state", choices=["paper", "paper_safe"])
+    b.add_argument("--graph", type=parse_graph, help="complete | ring | path | 1-2,2-3,…")
+    b.add_argument("--gamma-dynamics", choices=["normalised", "literal"])
+    b.add_argument("--centre", choices=["mean", "hull_centroid", "min_circle"])
+    b.add_argument("--duration", type=_positive_float, metavar="S", help="seconds of fleet time")
+    b.add_argument("--out", type=Path, metavar="DIR", help="output folder (default runs/batch-…)")
+    b.add_argument(
+        "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="processes"
+    )
+    b.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
+    from gcs.batch import BatchConfig
+
+    paper = bool(args.paper)
+    trackers = args.trackers or ([1, 2, 3] if paper else [3])
+    seeds = args.seeds or (50 if paper else 10)
+    vehicle_model = args.vehicle_model or "unicycle"
+    if args.scenario is not None:
+        base_list = [load_scenario(args.scenario)]
+    else:
+        cases = args.case or (["sync", "spread"] if paper else ["spread"])
+        base_list = [paper_scenario(c) for c in cases]
+    configs = []
+    for base in base_list:
+        for n in trackers:
+            sc = replace(base, trackers=n)
+            if args.target_model:
+                sc = replace(sc, filter=replace(sc.filter, target_model=args.target_model))
+            if args.initial_state:
+                sc = replace(sc, initial_state=args.initial_state)
+            if args.graph is not None:
+                sc = replace(sc, graph=args.graph)
+            if args.gamma_dynamics:
+                sc = replace(sc, control=replace(sc.control, gamma_dynamics=args.gamma_dynamics))
+            if args.centre:
+                sc = replace(sc, control=replace(sc.control, centre_method=args.centre))
+            if args.duration:
+                sc = replace(sc, duration_s=args.duration)
+            configs.append(BatchConfig(scenario=sc, seeds=seeds, vehicle_model=vehicle_model))
+    return configs, configs[0].scenario
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+    from rich.table import Table
+
+    from gcs.batch import run_batch, total_progress_units
+    from gcs.outputs import scenario_parameters, write_outputs
+
+    console = Console(stderr=True)
+    try:
+        configs, first = _configs(args)
+    except (ScenarioError, ValueError) as exc:
+        print(f"hullwatch-gcs batch: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    out_dir: Path = args.out or Path("runs") / datetime.now().strftime("batch-%Y%m%d-%H%M%S")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(
+            f"hullwatch-gcs batch: error: cannot create {out_dir}: {exc.strerror}", file=sys.stderr
+        )
+        return EXIT_FAILURE
+    n_runs = len(configs)
+    console.print(
+        f"[bold]hullwatch batch[/]: {n_runs} configuration(s) × {configs[0].seeds} seeds, "
+        f"{first.steps} steps of {first.dt_s} s → {out_dir}"
+    )
+    total = total_progress_units(configs)
+    with Progress(
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=bool(args.no_progress),
+        transient=False,
+    ) as progress:
+        task = progress.add_task("simulating", total=total)
+        runs, wall_s = run_batch(
+            configs, progress=lambda units: progress.advance(task, units), workers=args.workers
+        )
+        progress.update(task, completed=total)
+    params = scenario_parameters(first, configs[0].vehicle_model)
+    params["seeds"] = configs[0].seeds
+    document, written = write_outputs(
+        out_dir, runs, wall_s, params, make_figures=not args.no_figures
+    )
+
+    table = Table(title=f"Hullwatch batch — simulation {wall_s:.1f} s wall")
+    for col in _TABLE_COLUMNS:
+        table.add_column(col, justify="right")
+    for r in document["runs"]:
+        rm = r["position_rmse_m"]
+        table.add_row(
+            str(r["case"]),
+            str(r["trackers"]),
+            str(r["target_model"]),
+            _fmt(rm["t50_200"], ".2f"),
+            f"{_fmt(rm['t50_200_p05'], '.1f')}–{_fmt(rm['t50_200_p95'], '.1f')}",
+            _fmt(r["final_position_rmse_m"], ".2f"),
+            f"{r['diverged_runs']}/{r['seeds']}",
+            _fmt(r["path_error_m"]["t50_200"], ".2f"),
+            _fmt(r["targets_inside_fraction"], ".3f"),
+            _fmt(r["phase_error_deg"]["t50_200"], ".2f"),
+            _fmt(r["max_surge_mps"], ".1f"),
+            _fmt(r["min_separation_m"], ".1f"),
+        )
+    Console(width=max(140, Console().width)).print(table)
+    console.print(f"wrote {len(written)} files to {out_dir} (metrics.json, figures, CSV)")
+    return EXIT_OK
+
+
+_TABLE_COLUMNS = ("case", "N", "target model", "RMSE t50–200 m", "p05–p95", "final m",
+                  "diverged", "path err m", "inside", "phase err °", "max v", "min sep m")  # fmt: skip
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "—" if value is None else format(value, spec)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "batch":
+            return cmd_batch(args)
+    except KeyboardInterrupt:
+        print("hullwatch-gcs: interrupted", file=sys.stderr)
+        return 130
+    parser.error(f"unknown command {args.command!r}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,287 @@
+"""The pure autopilot: modes, arming rules, navigation commands, setpoints, failsafe, params."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vehicle_sim.core import autopilot as ap
+
+GROUND = np.zeros(3)
+AIR = np.array([0.0, 0.0, -20.0])
+
+
+def table(**overrides: float) -> ap.ParameterTable:
+    t = ap.make_parameter_table(sysid=1)
+    for name, value in overrides.items():
+        t = t.with_value(name, value)
+    return t
+
+
+def armed_guided_flying() -> ap.AutopilotState:
+    return ap.initial_state(airborne=True)
+
+
+def test_initial_states() -> None:
+    ground = ap.initial_state(airborne=False)
+    assert (ground.mode, ground.armed, ground.landed) == (ap.Mode.STABILIZE, False, True)
+    air = ap.initial_state(airborne=True)
+    assert (air.mode, air.armed, air.landed) == (ap.Mode.GUIDED, True, False)
+
+
+def test_mode_numbers_are_arducopter() -> None:
+    assert [int(m) for m in ap.Mode] == [0, 4, 5, 6, 9]
+
+
+def test_set_mode_known_and_unknown() -> None:
+    s = ap.initial_state(airborne=False)
+    out = ap.set_mode(s, 4, t_s=0.0)
+    assert out.result is ap.Result.ACCEPTED and out.state.mode is ap.Mode.GUIDED
+    assert any("GUIDED" in t.text for t in out.texts)
+    bad = ap.set_mode(s, 3, t_s=0.0)  # AUTO: not simulated
+    assert bad.result is ap.Result.UNSUPPORTED and bad.state == s
+
+
+def test_arming_waits_for_readiness_delay() -> None:
+    t = table(HW_READY_DELAY=40.0)
+    s = ap.initial_state(airborne=False)
+    early = ap.arm_disarm(s, t, arm=True, force=False, t_s=39.9)
+    assert early.result is ap.Result.TEMPORARILY_REJECTED and not early.state.armed
+    assert early.texts and early.texts[0].text.startswith("PreArm")
+    late = ap.arm_disarm(s, t, arm=True, force=False, t_s=40.0)
+    assert late.result is ap.Result.ACCEPTED and late.state.armed
+    forced = ap.arm_disarm(s, t, arm=True, force=True, t_s=1.0)
+    assert forced.state.armed
+    unchecked = ap.arm_disarm(s, t.with_value("ARMING_CHECK", 0), arm=True, force=False, t_s=1.0)
+    assert unchecked.state.armed
+
+
+def test_arming_refused_in_rtl_and_land() -> None:
+    for mode in (ap.Mode.RTL, ap.Mode.LAND):
+        s = ap.set_mode(ap.initial_state(airborne=False), mode, t_s=0.0).state
+        out = ap.arm_disarm(s, table(), arm=True, force=False, t_s=0.0)
+        assert out.result is ap.Result.FAILED and not out.state.armed
+
+
+def test_disarm_in_flight_needs_force() -> None:
+    s = armed_guided_flying()
+    out = ap.arm_disarm(s, table(), arm=False, force=False, t_s=5.0)
+    assert out.result is ap.Result.FAILED and out.state.armed
+    forced = ap.arm_disarm(s, table(), arm=False, force=True, t_s=5.0)
+    assert forced.result is ap.Result.ACCEPTED and not forced.state.armed
+
+
+def test_disarm_delay_on_the_ground() -> None:
+    t = table(DISARM_DELAY=10)
+    s = ap.arm_disarm(ap.initial_state(airborne=False), t, arm=True, force=False, t_s=2.0).state
+    s9, texts9 = ap.update(s, t, t_s=11.9, position_local_ned_m=GROUND)
+    assert s9.armed and texts9 == ()
+    s10, texts10 = ap.update(s9, t, t_s=12.0, position_local_ned_m=GROUND)
+    assert not s10.armed and "DISARM_DELAY" in texts10[0].text
+    never = table(DISARM_DELAY=0)
+    s_never = ap.arm_disarm(ap.initial_state(airborne=False), never, arm=True, force=False, t_s=0)
+    assert ap.update(s_never.state, never, t_s=1e4, position_local_ned_m=GROUND)[0].armed
+
+
+def test_takeoff_rules() -> None:
+    t = table()
+    ground = ap.initial_state(airborne=False)
+    assert ap.takeoff(ground, t, height_m=10, t_s=0).result is ap.Result.FAILED  # STABILIZE
+    guided = ap.set_mode(ground, ap.Mode.GUIDED, t_s=0).state
+    assert ap.takeoff(guided, t, height_m=10, t_s=0).result is ap.Result.FAILED  # disarmed
+    armed = ap.arm_disarm(guided, t, arm=True, force=False, t_s=0).state
+    assert ap.takeoff(armed, t, height_m=math.nan, t_s=0).result is ap.Result.DENIED
+    assert ap.takeoff(armed, t, height_m=-1, t_s=0).result is ap.Result.DENIED
+    ok = ap.takeoff(armed, t, height_m=10, t_s=0)
+    assert ok.result is ap.Result.ACCEPTED and ok.state.takeoff_down_m == -10.0
+    assert not ok.state.landed
+    again = ap.takeoff(armed_guided_flying(), t, height_m=10, t_s=0)
+    assert again.result is ap.Result.FAILED  # already flying
+
+
+def test_takeoff_climbs_at_wpnav_speed_up_and_completes() -> None:
+    t = table(WPNAV_SPEED_UP=250.0)
+    s = ap.set_mode(ap.initial_state(airborne=False), ap.Mode.GUIDED, t_s=0).state
+    s = ap.arm_disarm(s, t, arm=True, force=False, t_s=0).state
+    s = ap.takeoff(s, t, height_m=10, t_s=0).state
+    d = ap.demand(s, t, position_local_ned_m=GROUND, yaw_rad=0.0)
+    assert d.kind is ap.DemandKind.VELOCITY and d.velocity_ned_mps == (0.0, 0.0, -2.5)
+    # Near the target the climb slows (proportional), never overshooting the command.
+    d_near = ap.demand(s, t, position_local_ned_m=np.array([0, 0, -9.5]), yaw_rad=0.0)
+    assert d_near.velocity_ned_mps[2] == pytest.approx(-0.5)
+    done, texts = ap.update(s, t, t_s=5.0, position_local_ned_m=np.array([0, 0, -9.95]))
+    assert done.takeoff_down_m is None and "Takeoff complete" in texts[0].text
+    # The disarm delay does not apply in the air.
+    assert ap.update(done, t, t_s=100.0, position_local_ned_m=np.array([0, 0, -10.0]))[0].armed
+
+
+def test_land_descends_and_disarms_on_touchdown() -> None:
+    t = table(LAND_SPEED=50)
+    s = ap.land(armed_guided_flying(), t_s=0).state
+    assert s.mode is ap.Mode.LAND
+    d = ap.demand(s, t, position_local_ned_m=AIR, yaw_rad=0.0)
+    assert d.velocity_ned_mps == (0.0, 0.0, 0.5)
+    s_air, _ = ap.update(s, t, t_s=1.0, position_local_ned_m=AIR)
+    assert s_air.armed
+    s_down, texts = ap.update(s, t, t_s=40.0, position_local_ned_m=np.array([0, 0, -0.01]))
+    assert not s_down.armed and s_down.landed
+    assert next(x.text for x in texts) == "Land complete"
+
+
+def test_rtl_phases_climb_return_land() -> None:
+    t = table(RTL_ALT=1500, WPNAV_SPEED=500)
+    s = ap.return_to_launch(armed_guided_flying(), t_s=0).state
+    low = np.array([30.0, 40.0, -5.0])
+    d = ap.demand(s, t, position_local_ned_m=low, yaw_rad=0.0)
+    assert d.velocity_ned_mps[2] < 0  # climbs to RTL_ALT first
+    s, _ = ap.update(s, t, t_s=1.0, position_local_ned_m=np.array([30.0, 40.0, -15.0]))
+    assert s.rtl_phase == 1
+    d = ap.demand(s, t, position_local_ned_m=np.array([30.0, 40.0, -15.0]), yaw_rad=0.0)
+    # Toward home (−30, −40)/50 at WPNAV_SPEED 5 m/s.
+    assert d.velocity_ned_mps == pytest.approx((-3.0, -4.0, 0.0))
+    s, texts = ap.update(s, t, t_s=2.0, position_local_ned_m=np.array([0.1, 0.1, -15.0]))
+    assert s.rtl_phase == 2 and texts
+    s, texts = ap.update(s, t, t_s=50.0, position_local_ned_m=np.array([0.1, 0.1, 0.0]))
+    assert not s.armed
+
+
+def rates(s: ap.AutopilotState, t_s: float, **kw: object) -> ap.SetpointOutcome:
+    args: dict[str, object] = {
+        "vehicle_model": "unicycle",
+        "type_mask": 128,
+        "body_rates_rad_s": (0.1, 0.2, 0.3),
+        "thrust": 0.5,
+        "t_s": t_s,
+    }
+    args.update(kw)
+    return ap.accept_attitude_target(s, table(), **args)  # type: ignore[arg-type]
+
+
+def velocity(s: ap.AutopilotState, t_s: float, **kw: object) -> ap.SetpointOutcome:
+    args: dict[str, object] = {
+        "vehicle_model": "multirotor",
+        "frame": 1,
+        "type_mask": 1479,
+        "velocity_mps": (1.0, 2.0, -0.5),
+        "yaw_rad": 0.0,
+        "yaw_rate_rad_s": 0.2,
+        "current_yaw_rad": 0.0,
+        "t_s": t_s,
+    }
+    args.update(kw)
+    return ap.accept_position_target(s, **args)  # type: ignore[arg-type]
+
+
+def test_attitude_target_thrust_is_surge_between_limits() -> None:
+    out = rates(armed_guided_flying(), 1.0, thrust=0.25)
+    assert out.accepted
+    d = ap.demand(out.state, table(), position_local_ned_m=AIR, yaw_rad=0.0)
+    # v = v_min + 0.25 (v_max − v_min) = 0 + 0.25·10.
+    assert d.kind is ap.DemandKind.RATES and d.u == (2.5, 0.1, 0.2, 0.3)
+
+
+def test_attitude_target_rejections_say_so_once() -> None:
+    s = armed_guided_flying()
+    bad = rates(s, 1.0, type_mask=0)
+    assert not bad.accepted and len(bad.texts) == 1
+    again = rates(bad.state, 1.1, type_mask=0)
+    assert not again.accepted and again.texts == ()  # same reason: silent
+    assert not rates(s, 1.0, thrust=1.5).accepted
+    assert not rates(s, 1.0, thrust=math.nan).accepted
+    assert not rates(s, 1.0, body_rates_rad_s=(math.inf, 0.0, 0.0)).accepted
+    assert not rates(s, 1.0, vehicle_model="multirotor").accepted
+
+
+def test_setpoints_outside_guided_are_ignored() -> None:
+    loiter = ap.set_mode(armed_guided_flying(), ap.Mode.LOITER, t_s=0).state
+    out = rates(loiter, 1.0)
+    assert not out.accepted and "GUIDED" in out.texts[0].text
+    assert ap.demand(out.state, table(), position_local_ned_m=AIR, yaw_rad=0).kind is (
+        ap.DemandKind.VELOCITY
+    )
+    landed = ap.set_mode(ap.initial_state(airborne=False), ap.Mode.GUIDED, t_s=0).state
+    assert not velocity(landed, 1.0).accepted  # disarmed
+
+
+@pytest.mark.parametrize("mask", [3527, 1479, 2503])
+def test_velocity_masks_accepted(mask: int) -> None:
+    out = velocity(armed_guided_flying(), 1.0, type_mask=mask, yaw_rad=1.0)
+    assert out.accepted
+    d = ap.demand(out.state, table(), position_local_ned_m=AIR, yaw_rad=0.5)
+    assert d.velocity_ned_mps == (1.0, 2.0, -0.5)
+    expected_rate = {3527: 0.0, 1479: 0.2, 2503: 2.0 * 0.5}[mask]
+    assert d.yaw_rate_rad_s == pytest.approx(expected_rate)
+
+
+def test_velocity_rejections() -> None:
+    s = armed_guided_flying()
+    assert not velocity(s, 1.0, type_mask=3576).accepted  # position target
+    assert not velocity(s, 1.0, frame=0).accepted  # MAV_FRAME_GLOBAL
+    assert not velocity(s, 1.0, velocity_mps=(math.nan, 0.0, 0.0)).accepted
+    assert not velocity(s, 1.0, vehicle_model="unicycle").accepted
+    # NaN in an ignored field does not matter.
+    assert velocity(s, 1.0, type_mask=3527, yaw_rad=math.nan, yaw_rate_rad_s=math.nan).accepted
+
+
+def test_body_frame_velocity_is_rotated_by_yaw() -> None:
+    out = velocity(
+        armed_guided_flying(), 1.0, frame=8, type_mask=3527, velocity_mps=(1.0, 0.0, 0.0),
+        current_yaw_rad=math.pi / 2,
+    )  # fmt: skip
+    d = ap.demand(out.state, table(), position_local_ned_m=AIR, yaw_rad=math.pi / 2)
+    assert d.velocity_ned_mps == pytest.approx((0.0, 1.0, 0.0))
+
+
+def test_guid_timeout_holds_and_resumes() -> None:
+    t = table(GUID_TIMEOUT=3.0)
+    s = rates(armed_guided_flying(), 10.0).state
+    s, texts = ap.update(s, t, t_s=13.0, position_local_ned_m=AIR)
+    assert not s.holding and texts == ()
+    s, texts = ap.update(s, t, t_s=13.1, position_local_ned_m=AIR)
+    assert s.holding and s.mode is ap.Mode.GUIDED and "holding" in texts[0].text
+    d = ap.demand(s, t, position_local_ned_m=AIR, yaw_rad=0.0)
+    assert d.kind is ap.DemandKind.VELOCITY and d.velocity_ned_mps == (0.0, 0.0, 0.0)
+    resumed = rates(s, 14.0)
+    assert resumed.accepted and not resumed.state.holding and resumed.texts
+    # The hold is said once.
+    assert ap.update(s, t, t_s=20.0, position_local_ned_m=AIR)[1] == ()
+
+
+def test_param_encoding_is_c_cast() -> None:
+    assert ap.encode_param_value(10, ap.ParamType.INT8) == 10.0
+    assert ap.encode_param_value(0.1, ap.ParamType.REAL32) == pytest.approx(0.1, abs=1e-8)
+    # float32 rounding, not float64.
+    assert ap.encode_param_value(0.1, ap.ParamType.REAL32) != 0.1
+    spec = ap.PARAMETER_SPECS[ap.ParameterTable.index("DISARM_DELAY")]
+    assert ap.decode_param_value(5.0, spec) == 5.0
+    assert ap.decode_param_value(4.9999997, spec) == 5.0  # float32 noise on an integer
+    assert isinstance(ap.decode_param_value(200.0, spec), str)  # INT8 range
+    assert isinstance(ap.decode_param_value(math.nan, spec), str)
+
+
+def test_set_parameter_changes_table_or_refuses() -> None:
+    t = table()
+    t2, text = ap.set_parameter(t, "GUID_TIMEOUT", 5.0)
+    assert text is None and t2["GUID_TIMEOUT"] == 5.0
+    t3, text = ap.set_parameter(t, "GUID_TIMEOUT", 0.0)  # below 0.1
+    assert text is not None and t3 is t
+    t4, text = ap.set_parameter(t, "NO_SUCH_PARAM", 1.0)
+    assert text is not None and t4 is t
+    t5, text = ap.set_parameter(t, "HW_V_MIN", 20.0)  # above HW_V_MAX 10
+    assert text is not None and t5 is t
+
+
+def test_parameter_table_names_are_unique_and_short() -> None:
+    names = [s.name for s in ap.PARAMETER_SPECS]
+    assert len(names) == len(set(names))
+    assert all(len(n) <= 16 for n in names)
+    for required in ("MAV_SYSID", "GUID_TIMEOUT", "DISARM_DELAY", "HW_READY_DELAY"):
+        assert required in names
+    t = ap.make_parameter_table(sysid=7)
+    assert t["MAV_SYSID"] == 7 and t["DISARM_DELAY"] == 10 and t["GUID_TIMEOUT"] == 3.0
+
+
+def test_status_text_is_cut_to_50_chars() -> None:
+    assert len(ap.StatusText(ap.Severity.INFO, "x" * 80).text) == 50

@@ -1,0 +1,5 @@
+"""``python -m vehicle_sim``: the ``hullwatch-sim`` command."""
+
+from vehicle_sim.cli import main
+
+raise SystemExit(main())

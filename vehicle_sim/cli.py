@@ -1,0 +1,322 @@
+"""``hullwatch-sim``: a multi-vehicle MAVLink 2 SITL (argparse; ``main(argv) -> int``).
+
+Bad flags or a bad scenario exit with code 2 and one line; Ctrl-C / SIGTERM stop cleanly with
+the records flushed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
+from estimator.peer_bus import BusError, ZenohOptions, validate_endpoint
+from vehicle_sim.core.world import home_line_ned_m
+from vehicle_sim.mavlink_endpoint import EndpointConfig
+from vehicle_sim.runtime import SimOptions, Simulator
+
+__all__ = ["build_parser", "main"]
+
+logger = logging.getLogger("vehicle_sim")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that fails with one line and exit code 2 (no usage dump)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"hullwatch-sim: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
+    return value
+
+
+def _vehicles(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= value <= 250:
+        raise argparse.ArgumentTypeError(f"{value} must be in [1, 250]")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
+    return value
+
+
+def _port(text: str) -> int:
+    value = _non_negative_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"{value} must be a port in [0, 65535]")
+    return value
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"{text!r} must be HOST:PORT")
+    return host, _port(port)
+
+
+def _home(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} must be LAT,LON,ALT (degrees, metres)"
+        ) from None
+    if not (all(math.isfinite(x) for x in (lat, lon, alt)) and abs(lat) < 90 and abs(lon) <= 180):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: latitude must be in (-90, 90), longitude in [-180, 180]"
+        )
+    return lat, lon, alt
+
+
+def _endpoint(text: str) -> str:
+    try:
+        return validate_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (every address and port is an option)."""
+    p = _Parser(
+        prog="hullwatch-sim",
+        description="Multi-vehicle MAVLink 2 SITL: N UAVs (ArduCopter-like), M vessels, range "
+        "sensors on Zenoh.",
+    )
+    p.add_argument("--vehicles", type=_vehicles, default=3, help="number of UAVs N (default 3)")
+    world = p.add_mutually_exclusive_group()
+    world.add_argument(
+        "--case", choices=("sync", "spread"), default=None, help="paper case (default spread)"
+    )
+    world.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
+    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default="unicycle")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speedup", type=_positive_float, default=1.0, help="sim time / wall time")
+    pace.add_argument("--lockstep", action="store_true", help="step with the companions (§2)")
+    p.add_argument(
+        "--lockstep-wait",
+        type=_non_negative_float,
+        default=30.0,
+        metavar="S",
+        help="wall s to wait for the companions before step 0 (default 30)",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="wall s to wait for one step's acknowledgements (default 10)",
+    )
+    p.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=None,
+        metavar="S",
+        help="stop after S sim seconds (default: run until stopped)",
+    )
+    p.add_argument("--start", choices=("ground", "airborne"), default="ground")
+    p.add_argument(
+        "--home",
+        type=_home,
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="home of vehicle 1 (others 5 m apart to the east); default: origin",
+    )
+    p.add_argument("--link", choices=("udp", "tcp"), default="udp")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="sensor noise seed")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR", help="write truth.jsonl")
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="32-byte MAVLink 2 signing key (raw 32 bytes or 64 hex characters)",
+    )
+    p.add_argument(
+        "--readiness-delay",
+        type=_non_negative_float,
+        default=0.0,
+        metavar="S",
+        help="sim s after boot before arming is allowed (HW_READY_DELAY)",
+    )
+    p.add_argument("--substeps", type=_vehicles, default=1, help="physics substeps per Δt")
+    p.add_argument("--fleet", default=None, help="fleet name (default: the scenario's)")
+    p.add_argument("--host", default="127.0.0.1", help="host of the companion links")
+    p.add_argument("--companion-port", type=_port, default=14540, help="companion base port")
+    p.add_argument(
+        "--companion-bind-port",
+        type=_port,
+        default=14580,
+        help="source base port of companion links (0: ephemeral)",
+    )
+    p.add_argument("--gcs-bind", type=_address, default=("127.0.0.1", 18570), metavar="HOST:PORT")
+    p.add_argument("--gcs-target", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT")
+    p.add_argument("--tcp-port", type=_port, default=5760, help="TCP base port (--link tcp)")
+    z = p.add_argument_group("zenoh")
+    z.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no ranges, no lockstep)")
+    z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    z.add_argument(
+        "--zenoh-listen",
+        type=_endpoint,
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="default tcp/127.0.0.1:7448",
+    )
+    z.add_argument(
+        "--zenoh-connect", type=_endpoint, action="append", default=None, metavar="ENDPOINT"
+    )
+    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _read_key(path: Path) -> bytes:
+    data = path.read_bytes()
+    if len(data) == 32:
+        return data
+    text = data.decode("ascii", errors="replace").strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    raise ValueError(f"{path}: a signing key must be 32 raw bytes or 64 hex characters")
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    if args.scenario is not None:
+        scenario = load_scenario(args.scenario)
+    else:
+        scenario = paper_scenario(args.case or "spread", trackers=args.vehicles)
+    changes: dict[str, object] = {"trackers": args.vehicles}
+    if args.fleet is not None:
+        changes["fleet"] = args.fleet
+    return dataclasses.replace(scenario, **changes)  # type: ignore[arg-type]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the simulator; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    if args.verbose is False:
+        logging.getLogger("vehicle_sim.runtime").setLevel(logging.WARNING)
+    if args.lockstep and args.no_zenoh:
+        print("hullwatch-sim: error: --lockstep needs Zenoh (drop --no-zenoh)", file=sys.stderr)
+        return 2
+    try:
+        scenario = _scenario(args)
+        key = _read_key(args.signing_key) if args.signing_key is not None else None
+        home = home_line_ned_m(args.home, scenario.origin, args.vehicles)
+        endpoint = EndpointConfig(
+            vehicles=args.vehicles,
+            link=args.link,
+            companion_host=args.host,
+            companion_base_port=args.companion_port,
+            companion_bind_base_port=args.companion_bind_port,
+            gcs_bind=args.gcs_bind,
+            gcs_target=args.gcs_target,
+            tcp_base_port=args.tcp_port,
+            signing_key=key,
+        )
+        zenoh = None
+        if not args.no_zenoh:
+            zenoh = ZenohOptions(
+                mode=args.zenoh_mode,
+                listen=tuple(args.zenoh_listen or ("tcp/127.0.0.1:7448",)),
+                connect=tuple(args.zenoh_connect or ()),
+                config_file=args.zenoh_config,
+            )
+        options = SimOptions(
+            scenario=scenario,
+            vehicles=args.vehicles,
+            vehicle_model=args.vehicle_model,
+            speedup=args.speedup,
+            lockstep=args.lockstep,
+            duration_s=args.duration,
+            start=args.start,
+            home_ned_m=home,
+            seed=args.seed,
+            record_dir=args.record,
+            endpoint=endpoint,
+            zenoh=zenoh,
+            lockstep_wait_s=args.lockstep_wait,
+            lockstep_step_timeout_s=args.lockstep_timeout,
+            substeps=args.substeps,
+            readiness_delay_s=args.readiness_delay,
+        )
+    except (ScenarioError, ValueError, OSError) as exc:
+        print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        sim = Simulator(options)
+    except (OSError, BusError, ValueError) as exc:
+        print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
+        return 1
+
+    def stop(signum: int, frame: FrameType | None) -> None:
+        sim.stop_event.set()
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        mode = "lockstep" if args.lockstep else f"speedup {args.speedup:g}"
+        print(
+            f"hullwatch-sim: {args.vehicles} {args.vehicle_model} vehicle(s), scenario "
+            f"{scenario.name!r}, fleet {scenario.fleet!r}, {mode}, start {args.start}",
+            flush=True,
+        )
+        for line in sim.endpoint.addresses():
+            print(line, flush=True)
+        if zenoh is not None:
+            print(f"zenoh: {zenoh.mode} listening on {', '.join(zenoh.listen)}", flush=True)
+        print("ready", flush=True)
+        sim.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        drops = {k: v for k, v in sim.endpoint.counters.items() if k.startswith("dropped")}
+        drops.update({k: v for k, v in sim.counters.items() if k.startswith("dropped")})
+        print(f"hullwatch-sim: stopped at t = {sim.world.t_s:.1f} s; dropped {drops}", flush=True)
+    return 0

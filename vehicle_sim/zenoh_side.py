@@ -1,0 +1,245 @@
+"""The simulator's Zenoh side: ranges and truth publishing, ``truth.jsonl``, lockstep handshake.
+
+Speaks only through :mod:`estimator.peer_bus` (the one zenoh import) and :mod:`estimator.wire`
+(the payload formats). Zenoh callbacks run on zenoh threads and only fill mailboxes under a lock;
+the runtime reads them from its loop.
+
+- ``…/uav/<sysid>/ranges``: a :class:`~estimator.wire.RangesMessage` per measurement epoch
+  (t = k·Δt, k), only the targets actually measured.
+- ``…/truth``: a :class:`~estimator.wire.TruthMessage` every step.
+- ``…/clock``: EPOCH at start (and every 10 s), STEP k in lockstep; ACKs from companions are
+  collected per (k, sysid) with the MAVLink sequence of their setpoint.
+- liveliness ``…/alive/uav/*``: the set of live companions.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from estimator.core.types import FloatArray
+from estimator.peer_bus import PeerBus, Publisher, ZenohOptions
+from estimator.wire import (
+    ClockKind,
+    ClockMessage,
+    PoseMessage,
+    RangesMessage,
+    TruthMessage,
+    WireError,
+    decode,
+    encode,
+    key_alive_all,
+    key_all,
+    key_clock,
+    key_ranges,
+    key_truth,
+)
+
+__all__ = ["TruthRecorder", "ZenohSide"]
+
+logger = logging.getLogger(__name__)
+
+_SIM_SENDER = 0
+
+
+class TruthRecorder:
+    """Writes ``truth.jsonl`` (DESIGN.md §6), one line per step, flushed every ``flush_every``."""
+
+    def __init__(self, directory: Path, *, flush_every: int = 10) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        self.path = directory / "truth.jsonl"
+        self._file: IO[str] | None = self.path.open("w", encoding="utf-8")
+        self._flush_every = flush_every
+        self._pending = 0
+
+    def write(self, record: dict[str, Any]) -> None:
+        """Append one record."""
+        if self._file is None:
+            return
+        self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
+        self._pending += 1
+        if self._pending >= self._flush_every:
+            self._file.flush()
+            self._pending = 0
+
+    def close(self) -> None:
+        """Flush and close (idempotent)."""
+        if self._file is not None:
+            self._file.flush()
+            self._file.close()
+            self._file = None
+
+
+class ZenohSide:
+    """One PeerBus session for the simulator.
+
+    Parameters
+    ----------
+    options : ZenohOptions
+    fleet : str
+    sysids : sequence of int
+        The simulated vehicles.
+    subscribe_poses : bool
+        Collect ``…/uav/*/pose`` (``--targets-only``).
+    """
+
+    def __init__(
+        self,
+        options: ZenohOptions,
+        *,
+        fleet: str,
+        sysids: tuple[int, ...],
+        subscribe_poses: bool = False,
+    ) -> None:
+        self.fleet = fleet
+        self.sysids = sysids
+        self.counters: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._live: set[int] = set()
+        self._acks: dict[int, dict[int, int]] = {}  # k -> sysid -> setpoint seq
+        self._poses: dict[int, list[PoseMessage]] = {}
+        self.bus = PeerBus(options)
+        try:
+            self._ranges: dict[int, Publisher] = {
+                s: self.bus.publisher(key_ranges(fleet, s), drop_if_congested=False) for s in sysids
+            }
+            self._truth = self.bus.publisher(key_truth(fleet))
+            self._clock = self.bus.publisher(key_clock(fleet), drop_if_congested=False)
+            self.bus.subscribe(key_clock(fleet), self._on_clock)
+            self.bus.watch_liveliness(key_alive_all(fleet), self._on_alive)
+            if subscribe_poses:
+                self.bus.subscribe(key_all(fleet, "pose"), self._on_pose)
+        except Exception:
+            self.bus.close()
+            raise
+
+    def _count(self, key: str) -> None:
+        self.counters[key] = self.counters.get(key, 0) + 1
+
+    # ------------------------------------------------------------------ callbacks (zenoh threads)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        try:
+            sysid = int(key.rsplit("/", 1)[1])
+        except ValueError:
+            return
+        with self._lock:
+            if alive:
+                self._live.add(sysid)
+            else:
+                self._live.discard(sysid)
+
+    def _on_clock(self, key: str, payload: bytes) -> None:
+        try:
+            message = decode(payload, fleet=self.fleet, expected_type=ClockMessage)
+        except WireError as exc:
+            with self._lock:
+                self._count(f"clock_{exc.reason}")
+            return
+        if message.kind is not ClockKind.ACK:
+            return
+        with self._lock:
+            self._acks.setdefault(message.k, {})[message.sender] = message.setpoint_sequence
+
+    def _on_pose(self, key: str, payload: bytes) -> None:
+        try:
+            sysid = int(key.split("/")[-2])
+            message = decode(
+                payload, fleet=self.fleet, expected_sender=sysid, expected_type=PoseMessage
+            )
+        except (WireError, ValueError, IndexError):
+            with self._lock:
+                self._count("pose_invalid")
+            return
+        with self._lock:
+            history = self._poses.setdefault(sysid, [])
+            history.append(message)
+            if len(history) > 64:
+                del history[:32]
+
+    # ------------------------------------------------------------------ runtime side
+
+    def live_sysids(self) -> set[int]:
+        """Sysids whose liveliness token is present."""
+        with self._lock:
+            return set(self._live)
+
+    def acks(self, k: int) -> dict[int, int]:
+        """ACKs received for step ``k``: sysid → setpoint MAVLink sequence."""
+        with self._lock:
+            return dict(self._acks.get(k, {}))
+
+    def forget_acks_before(self, k: int) -> None:
+        """Drop ACK bookkeeping of steps before ``k``."""
+        with self._lock:
+            for old in [key for key in self._acks if key < k]:
+                del self._acks[old]
+
+    def poses(self) -> dict[int, list[PoseMessage]]:
+        """Recent poses per sysid (``--targets-only``)."""
+        with self._lock:
+            return {s: list(h) for s, h in self._poses.items()}
+
+    def publish_ranges(
+        self, sysid: int, *, k: int, t_s: float, target_ids: tuple[int, ...], range_m: FloatArray
+    ) -> None:
+        """Publish one vehicle's measured ranges (NaN entries = not measured, left out).
+
+        Eq. (4) can give a slightly negative range very close to a target; the wire format
+        requires ≥ 0, so such a value is sent as 0 and counted (``ranges_clipped``).
+        """
+        measured = np.isfinite(range_m)
+        if not measured.any():
+            return
+        values = np.asarray(range_m, dtype=np.float64)[measured]
+        if np.any(values < 0.0):
+            self._count("ranges_clipped")
+            values = np.maximum(values, 0.0)
+        ids = np.asarray(target_ids, dtype=np.int64)[measured]
+        message = RangesMessage(sender=sysid, k=k, t_s=t_s, target_ids=ids, range_m=values)
+        self._ranges[sysid].put(encode(message, self.fleet))
+
+    def publish_truth(
+        self,
+        *,
+        k: int,
+        t_s: float,
+        target_ids: tuple[int, ...],
+        target_position_ned_m: FloatArray,
+        target_velocity_ned_mps: FloatArray,
+        vehicle_position_ned_m: FloatArray,
+        vehicle_attitude_rad: FloatArray,
+    ) -> None:
+        """Publish the step's ground truth."""
+        message = TruthMessage(
+            k=k,
+            t_s=t_s,
+            target_ids=np.asarray(target_ids, dtype=np.int64),
+            target_position_ned_m=target_position_ned_m,
+            target_velocity_ned_mps=target_velocity_ned_mps,
+            vehicle_sysids=np.asarray(self.sysids, dtype=np.int64),
+            vehicle_position_ned_m=vehicle_position_ned_m,
+            vehicle_attitude_rad=vehicle_attitude_rad,
+        )
+        self._truth.put(encode(message, self.fleet))
+
+    def publish_step(self, *, k: int, t_s: float) -> None:
+        """Lockstep: step k starts at fleet time t_s."""
+        message = ClockMessage(kind=ClockKind.STEP, sender=_SIM_SENDER, k=k, t_s=t_s)
+        self._clock.put(encode(message, self.fleet))
+
+    def publish_epoch(self, *, k: int, t_s: float, epoch_unix_s: float) -> None:
+        """The fleet epoch (fleet time = Unix time − epoch)."""
+        message = ClockMessage(
+            kind=ClockKind.EPOCH, sender=_SIM_SENDER, k=k, t_s=t_s, epoch_unix_s=epoch_unix_s
+        )
+        self._clock.put(encode(message, self.fleet))
+
+    def close(self) -> None:
+        """Close the session (declarations are undeclared by PeerBus.close)."""
+        self.bus.close()
