@@ -10,10 +10,11 @@ seed axis, so the Python loop runs once per step for all seeds and cases of that
 
 from __future__ import annotations
 
+import itertools
+import mmap
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +37,7 @@ from estimator.core.tracker import (
     fuse_predict_control,
     initial_tracker_state,
 )
+from estimator.core.types import FloatArray
 from gcs.metrics import RunData
 from vehicle_sim.core.kinematics import UnicycleLimits, unicycle_step
 from vehicle_sim.core.multirotor import MultirotorParams, multirotor_step
@@ -124,136 +126,190 @@ def multirotor_params(scenario: Scenario) -> MultirotorParams:
     )
 
 
+@dataclass(frozen=True, slots=True)
+class _Plan:
+    """A set of (configuration, seed) rows flattened onto one agent axis (row-major)."""
+
+    configs: tuple[BatchConfig, ...]
+    rows: tuple[tuple[int, int], ...]  # (config index, seed)
+
+
 def run_group(
     configs: Sequence[BatchConfig], progress: ProgressCallback | None = None
 ) -> list[RunData]:
-    """Fly several configurations sharing N, target model and vehicle model in one loop.
+    """Fly several configurations that share the step functions' parameters in one loop.
 
-    Row r of the stacked batch is (configuration c, seed s) with seed s ∈ 0 … S_c − 1; seed s
-    draws its sensor noise with :func:`sensor_rngs` exactly as ``hullwatch-sim --seed s``.
+    Every (configuration, seed) row contributes its N trackers to one flat *agent* axis; each
+    agent fuses its own message with those of its neighbours in its own row (a padded neighbour
+    table of width K = 1 + max degree), exactly as a companion receives them. Rows may differ in
+    case, N, graph, initial state and priors. Seed s draws its sensor noise with
+    :func:`sensor_rngs` exactly as ``hullwatch-sim --seed s``.
     """
+    key = _merge_key(configs[0])
+    if any(_merge_key(c) != key for c in configs):
+        raise ValueError("run_group needs configurations with equal models, dt, duration, M")
+    rows = tuple((ci, seed) for ci, c in enumerate(configs) for seed in range(c.seeds))
+    return _split_runs(_Plan(configs=tuple(configs), rows=rows), _fly(configs, rows, progress))
+
+
+def _history_shapes(n_agents: int, n_rows: int, T: int, m: int) -> dict[str, tuple[int, ...]]:
+    """Shapes of the histories: time-major (T, A, …), so each step writes contiguous memory."""
+    return {
+        "pos": (T, n_agents, 3),
+        "att": (T, n_agents, 3),
+        "u": (T, n_agents, 4),
+        "est_p": (T, n_agents, m, 3),
+        "est_v": (T, n_agents, m, 3),
+        "sig": (T, n_agents, m),
+        "ref": (T, n_agents, 3),
+        "cen": (T, n_agents, 3),
+        "rad": (T, n_agents),
+        "gam": (T, n_agents),
+        "truth_p": (n_rows, T, m, 3),
+        "truth_v": (n_rows, T, m, 3),
+    }
+
+
+def _fly(
+    configs: Sequence[BatchConfig],
+    rows: Sequence[tuple[int, int]],
+    progress: ProgressCallback | None,
+    out: dict[str, FloatArray] | None = None,
+    agent_offset: int = 0,
+    row_offset: int = 0,
+) -> dict[str, FloatArray]:
+    """The closed loop over the agents of ``rows``.
+
+    Writes the histories into ``out`` (time-major (T, A, …), agents from ``agent_offset``; the
+    rows' truth (R, T, M, 3) from ``row_offset``), allocating it when None, and returns it."""
     first = configs[0].scenario
-    n = first.trackers
-    for c in configs:
-        sc = c.scenario
-        if (
-            sc.trackers != n
-            or sc.filter.target_model != first.filter.target_model
-            or c.vehicle_model != configs[0].vehicle_model
-            or sc.dt_s != first.dt_s
-            or sc.steps != first.steps
-            or len(sc.vessels) != len(first.vessels)
-        ):
-            raise ValueError("run_group needs configurations with equal N, models, dt, duration, M")
     vehicle_model = configs[0].vehicle_model
     params = tracker_params(first)
-    dt = first.dt_s
-    steps = first.steps
-    every = first.measurement_every
+    dt, steps, every = first.dt_s, first.steps, first.measurement_every
     m = len(first.vessels)
     t_grid = np.arange(steps + 1, dtype=np.float64) * dt
-
-    # Per-row truth, noise, initial states (rows = configs × seeds)
-    truth_pos, truth_vel, noise, uniform, prior_mean, prior_cov = [], [], [], [], [], []
-    pos0, att0, gam0 = [], [], []
-    sensors: list[RangeSensorParams] = []
-    row_params = []
     n_epochs = steps // every + 1
+    sensor = sensor_params(first)
+
+    # Per-row world and per-agent initial state, neighbour table, weights and slots.
+    per_config = []
     for c in configs:
         sc = c.scenario
-        specs = vessels_from_config(sc.vessels)
-        p, a, g = initial_tracker_states(sc)
-        pm, pc = target_priors(sc)
-        for seed in range(c.seeds):
-            tp, tv = vessel_states(specs, t_grid, np.random.default_rng([seed, 2]))
-            truth_pos.append(tp)
-            truth_vel.append(tv)
-            z, u = draw_sensor_epochs(sensor_rngs(seed), n_epochs, n, m)
-            noise.append(z)
-            uniform.append(u)
-            pos0.append(p)
-            att0.append(a)
-            gam0.append(g)
-            prior_mean.append(pm)
-            prior_cov.append(pc)
-        sensors.append(sensor_params(sc))
-        row_params.append(tracker_params(sc))
-    rows = len(truth_pos)
-    sensor = sensors[0]
-    if any(s != sensor for s in sensors) or any(_params_differ(rp, params) for rp in row_params):
-        raise ValueError("run_group needs identical sensor and tracker parameters")
+        adj = adjacency(sc.graph, sc.trackers)
+        per_config.append(
+            (
+                vessels_from_config(sc.vessels),
+                initial_tracker_states(sc),
+                target_priors(sc),
+                adj,
+                dekf.metropolis_weights(adj),
+                phase_slots(np.arange(sc.trackers), sc.trackers),
+            )
+        )
+    k_width = 1 + max(int(pc[3].sum(axis=1).max(initial=0)) for pc in per_config)
+    truth_pos: list[FloatArray] = []
+    truth_vel: list[FloatArray] = []
+    agent_row: list[int] = []
+    noise: list[FloatArray] = []
+    uniform: list[FloatArray] = []
+    pos0: list[FloatArray] = []
+    att0: list[FloatArray] = []
+    gam0: list[float] = []
+    pmean: list[FloatArray] = []
+    pcov: list[FloatArray] = []
+    slots: list[float] = []
+    nbr_idx: list[list[int]] = []
+    nbr_w: list[list[float]] = []
+    nbr_mask: list[list[float]] = []
+    for r, (ci, seed) in enumerate(rows):
+        specs, (p, a, g), (pm, pc), adj, weights, slot = per_config[ci]
+        n = configs[ci].scenario.trackers
+        tp, tv = vessel_states(specs, t_grid, np.random.default_rng([seed, 2]))
+        truth_pos.append(tp)
+        truth_vel.append(tv)
+        z, u = draw_sensor_epochs(sensor_rngs(seed), n_epochs, n, m)  # (E, N, M)
+        base = len(agent_row)
+        for i in range(n):
+            agent_row.append(r)
+            noise.append(z[:, i])
+            uniform.append(u[:, i])
+            pos0.append(p[i])
+            att0.append(a[i])
+            gam0.append(g[i])
+            pmean.append(pm)
+            pcov.append(pc)
+            slots.append(slot[i])
+            peers = [int(j) for j in np.flatnonzero(adj[i])]
+            idx = [base + i] + [base + j for j in peers]
+            w = [weights[i, i]] + [weights[i, j] for j in peers]
+            mask = [0.0] + [1.0] * len(peers)
+            pad = k_width - len(idx)
+            nbr_idx.append(idx + [base + i] * pad)
+            nbr_w.append(w + [0.0] * pad)
+            nbr_mask.append(mask + [0.0] * pad)
     TP = np.stack(truth_pos)  # (R, T, M, 3)
-    TV = np.stack(truth_vel)
-    NOISE = np.stack(noise)  # (R, E, N, M)
-    UNIF = np.stack(uniform)
-    position = np.stack(pos0)  # (R, N, 3)
-    rotation = euler_to_rotation(np.stack(att0))  # (R, N, 3, 3)
+    row_of = np.asarray(agent_row)
+    NOISE = np.stack(noise)[:, :, None, :]  # (A, E, 1, M)
+    UNIF = np.stack(uniform)[:, :, None, :]
+    idx_a = np.asarray(nbr_idx)  # (A, K)
+    w_a = np.asarray(nbr_w)
+    mask_a = np.asarray(nbr_mask)
+    slot_a = np.asarray(slots)
+    position = np.stack(pos0)  # (A, 3)
+    att = np.stack(att0)
+    yaw = att[:, 2].copy()
+    level = euler_to_rotation(np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], -1))
+    rotation = euler_to_rotation(att) if vehicle_model == "unicycle" else level.copy()
+    virtual_rotation = level
     velocity = np.zeros_like(position)
-    yaw = np.stack(att0)[..., 2].copy()
-    if vehicle_model == "multirotor":  # a copter starts level
-        rotation = euler_to_rotation(np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], -1))
-    virtual_rotation = euler_to_rotation(
-        np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], axis=-1)
-    )
-    state = initial_tracker_state(
-        params, np.stack(prior_mean)[:, None], np.stack(prior_cov)[:, None], np.stack(gam0)
-    )
-
-    adj = adjacency(first.graph, n)
-    weights = dekf.metropolis_weights(adj)  # (N, N)
-    mask = adj.astype(np.float64)  # (N, N) neighbours for eq. 11
-    slot = np.broadcast_to(phase_slots(np.arange(n), n), (rows, n))
+    state = initial_tracker_state(params, np.stack(pmean), np.stack(pcov), np.asarray(gam0))
     limits = UnicycleLimits(u_min=first.unicycle.u_min, u_max=first.unicycle.u_max)
     mparams = multirotor_params(first)
 
-    T = steps + 1
-    h_pos = np.empty((rows, T, n, 3))
-    h_att = np.empty((rows, T, n, 3))
-    h_u = np.empty((rows, T, n, 4))
-    h_est_p = np.empty((rows, T, n, m, 3))
-    h_est_v = np.empty((rows, T, n, m, 3))
-    h_sig = np.empty((rows, T, n, m))
-    h_ref = np.empty((rows, T, n, 3))
-    h_cen = np.empty((rows, T, n, 3))
-    h_rad = np.empty((rows, T, n))
-    h_gam = np.empty((rows, T, n))
-    nan_ranges = np.full((rows, n, m), np.nan)
-
+    n_agents, T = len(agent_row), steps + 1
+    if out is None:
+        out = {k: np.empty(v) for k, v in _history_shapes(n_agents, len(rows), T, m).items()}
+    mine = slice(agent_offset, agent_offset + n_agents)
+    h = {name: arr[:, mine] for name, arr in out.items() if not name.startswith("truth")}
+    nan_ranges = np.full((n_agents, m), np.nan)
     for k in range(T):
         law_rotation = rotation if vehicle_model == "unicycle" else virtual_rotation
-        h_pos[:, k] = position
-        h_att[:, k] = rotation_to_euler(rotation)
-        h_gam[:, k] = state.gamma_rad
+        h["pos"][k] = position
+        h["att"][k] = rotation_to_euler(rotation)
+        h["gam"][k] = state.gamma_rad
         if k % every == 0:
             e = k // every
-            ranges = measure_ranges(position, TP[:, k], NOISE[:, e], UNIF[:, e], sensor)
+            ranges = measure_ranges(
+                position[:, None, :], TP[row_of, k], NOISE[:, e], UNIF[:, e], sensor
+            )[:, 0]
         else:
             ranges = nan_ranges
         state, msg = correct(params, state, ranges, position)
-        stacked = InformationMessage(
-            information_vector=msg.information_vector[:, None],
-            information_matrix=msg.information_matrix[:, None],
+        # The network hop: every agent receives its own and its neighbours' step-k messages.
+        received = InformationMessage(
+            information_vector=msg.information_vector[idx_a],
+            information_matrix=msg.information_matrix[idx_a],
         )
         state, u, _, diag = fuse_predict_control(
             params,
             state,
-            weights,
-            stacked,
-            state.gamma_rad[:, None, :],
-            state.gamma_rate_rad_s[:, None, :],
-            mask,
-            slot,
+            w_a,
+            received,
+            state.gamma_rad[idx_a],
+            state.gamma_rate_rad_s[idx_a],
+            mask_a,
+            slot_a,
             position,
             law_rotation,
             float(t_grid[k]),
         )
-        h_u[:, k] = u
-        h_est_p[:, k] = diag.estimate_position_ned_m
-        h_est_v[:, k] = diag.estimate_velocity_ned_mps
-        h_sig[:, k] = diag.sigma_position_m
-        h_ref[:, k] = diag.reference_point_ned_m
-        h_cen[:, k] = diag.centre_ned_m
-        h_rad[:, k] = diag.radius_m
+        h["u"][k] = u
+        h["est_p"][k] = diag.estimate_position_ned_m
+        h["est_v"][k] = diag.estimate_velocity_ned_mps
+        h["sig"][k] = diag.sigma_position_m
+        h["ref"][k] = diag.reference_point_ned_m
+        h["cen"][k] = diag.centre_ned_m
+        h["rad"][k] = diag.radius_m
         if k == T - 1:
             break
         if vehicle_model == "unicycle":
@@ -268,38 +324,54 @@ def run_group(
             position, velocity, yaw = step.position_ned_m, step.velocity_ned_mps, step.yaw_rad
             rotation = euler_to_rotation(np.stack([step.roll_rad, step.pitch_rad, yaw], axis=-1))
         if progress is not None and k % 50 == 0:
-            progress(50)
+            progress(50 * len(rows))
+    out["truth_p"][row_offset : row_offset + len(rows)] = TP
+    out["truth_v"][row_offset : row_offset + len(rows)] = np.stack(truth_vel)
+    return out
 
+
+def _split_runs(plan: _Plan, h: dict[str, FloatArray]) -> list[RunData]:
+    """Cut the time-major histories back into one RunData (S, T, N, …) per configuration."""
     out: list[RunData] = []
-    start = 0
-    for c in configs:
-        sl = slice(start, start + c.seeds)
-        start += c.seeds
+    row0 = agent0 = 0
+    first = plan.configs[0].scenario
+    T = first.steps + 1
+    t_grid = np.arange(T, dtype=np.float64) * first.dt_s
+    for c in plan.configs:
         sc = c.scenario
+        n, s = sc.trackers, c.seeds
+        a = slice(agent0, agent0 + s * n)
+        r = slice(row0, row0 + s)
+        agent0 += s * n
+        row0 += s
+
+        def cut(name: str, a: slice = a, n: int = n, s: int = s) -> FloatArray:
+            arr = h[name][:, a]  # (T, S·N, …) → (S, T, N, …)
+            return np.ascontiguousarray(np.swapaxes(arr.reshape(T, s, n, *arr.shape[2:]), 0, 1))
+
+        slot = phase_slots(np.arange(n), n)
         out.append(
             RunData(
                 case=sc.name,
                 trackers=n,
                 target_model=sc.filter.target_model,
-                vehicle_model=vehicle_model,
+                vehicle_model=c.vehicle_model,
                 initial_state=sc.initial_state,
-                seeds=c.seeds,
+                seeds=s,
                 t_s=t_grid,
-                target_position_ned_m=TP[sl],
-                target_velocity_ned_mps=TV[sl],
-                tracker_position_ned_m=h_pos[sl],
-                tracker_attitude_rad=h_att[sl],
-                control_u=h_u[sl],
-                estimate_position_ned_m=h_est_p[sl],
-                estimate_velocity_ned_mps=h_est_v[sl],
-                sigma_position_m=h_sig[sl],
-                reference_point_ned_m=h_ref[sl],
-                centre_ned_m=h_cen[sl],
-                radius_m=h_rad[sl],
-                gamma_rad=h_gam[sl],
-                slot_rad=np.broadcast_to(slot[:1], (c.seeds, n))[:, None, :]
-                .repeat(T, axis=1)
-                .copy(),
+                target_position_ned_m=h["truth_p"][r],
+                target_velocity_ned_mps=h["truth_v"][r],
+                tracker_position_ned_m=cut("pos"),
+                tracker_attitude_rad=cut("att"),
+                control_u=cut("u"),
+                estimate_position_ned_m=cut("est_p"),
+                estimate_velocity_ned_mps=cut("est_v"),
+                sigma_position_m=cut("sig"),
+                reference_point_ned_m=cut("ref"),
+                centre_ned_m=cut("cen"),
+                radius_m=cut("rad"),
+                gamma_rad=cut("gam"),
+                slot_rad=np.broadcast_to(slot, (s, T, n)).copy(),
                 u_min=np.asarray(sc.unicycle.u_min, dtype=np.float64),
                 u_max=np.asarray(sc.unicycle.u_max, dtype=np.float64),
             )
@@ -307,34 +379,21 @@ def run_group(
     return out
 
 
-_SCALAR_PARAMS = ("dt_s", "range_sigma_m", "q_tilde", "k_c", "k_gamma", "omega_bar_rad_s",
-                  "alpha_m", "r_z_m", "gamma_dynamics", "centre_method", "convergence_sigma_m")  # fmt: skip
-_ARRAY_PARAMS = ("epsilon_body_m", "k_p", "u_min", "u_max")
-
-
-def _params_differ(a: object, b: object) -> bool:
-    if any(getattr(a, name) != getattr(b, name) for name in _SCALAR_PARAMS):
-        return True
-    return any(not np.array_equal(getattr(a, n), getattr(b, n)) for n in _ARRAY_PARAMS)
-
-
-def group_key(config: BatchConfig) -> tuple[object, ...]:
-    """Configurations with equal keys share one stacked loop (cases, seeds, initial states and
-    priors may differ per row; everything the step functions see as parameters may not)."""
+def _merge_key(config: BatchConfig) -> tuple[object, ...]:
+    """Configurations with equal keys share one loop: cases, N, graphs, seeds, initial states
+    and priors may differ per row; what the step functions take as parameters may not."""
     sc = config.scenario
     f = sc.filter
     return (
-        sc.trackers,
         config.vehicle_model,
         sc.dt_s,
         sc.steps,
         len(sc.vessels),
-        (f.target_model, f.q_tilde, f.convergence_sigma_m, f.prior_variance_ned),
+        (f.target_model, f.q_tilde, f.convergence_sigma_m),
         sc.sensor,
         sc.control,
         sc.unicycle,
         sc.multirotor,
-        sc.graph,
     )
 
 
@@ -345,64 +404,112 @@ def run_batch(
 ) -> tuple[list[RunData], float]:
     """Run every configuration; returns the runs in input order and the simulation's wall time.
 
-    Configurations are grouped by :func:`group_key` and each group is one stacked loop; with
-    ``workers > 1`` the groups run in that many processes (largest first), reporting progress
-    through a queue. Results do not depend on ``workers``.
+    Configurations that share the step parameters (:func:`_merge_key`) fly in one loop; its rows
+    are cut into ``workers`` contiguous chunks of about equal agent counts, flown in that many
+    processes and joined again. Results do not depend on ``workers``.
     """
     t0 = time.perf_counter()
     groups: dict[tuple[object, ...], list[int]] = {}
     for i, c in enumerate(configs):
-        groups.setdefault(group_key(c), []).append(i)
-    order = sorted(groups.values(), key=lambda idx: -_group_cost([configs[i] for i in idx]))
+        groups.setdefault(_merge_key(c), []).append(i)
     results: list[RunData | None] = [None] * len(configs)
-    if workers <= 1 or len(order) == 1:
-        for indices in order:
-            runs = run_group([configs[i] for i in indices], progress)
-            for i, run in zip(indices, runs, strict=True):
-                results[i] = run
-    else:
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        with mp.Manager() as manager:
-            queue = manager.Queue()
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                futures = {
-                    pool.submit(_group_worker, [configs[i] for i in idx], queue): idx
-                    for idx in order
-                }
-                pending = set(futures)
-                while pending:
-                    done, pending = wait(pending, timeout=0.1)
-                    _drain(queue, progress)
-                    for fut in done:
-                        for i, run in zip(futures[fut], fut.result(), strict=True):
-                            results[i] = run
-                _drain(queue, progress)
+    for indices in groups.values():
+        group = tuple(configs[i] for i in indices)
+        rows = tuple((ci, seed) for ci, c in enumerate(group) for seed in range(c.seeds))
+        chunks = _chunks(group, rows, workers)
+        if len(chunks) == 1:
+            joined = _fly(group, rows, progress)
+        else:
+            joined = _fly_in_processes(group, chunks, progress)
+        runs = _split_runs(_Plan(configs=group, rows=rows), joined)
+        for i, run in zip(indices, runs, strict=True):
+            results[i] = run
     wall = time.perf_counter() - t0
     return [r for r in results if r is not None], wall
 
 
-def _group_cost(configs: Sequence[BatchConfig]) -> float:
-    """Rough relative cost of a group: the per-step overhead plus the filter pairs."""
-    rows = sum(c.seeds for c in configs)
-    sc = configs[0].scenario
-    return sc.steps * (1.0 + rows * sc.trackers * len(sc.vessels) / 300.0)
+def _chunks(
+    group: Sequence[BatchConfig], rows: Sequence[tuple[int, int]], workers: int
+) -> list[tuple[tuple[int, int], ...]]:
+    """Contiguous row chunks with about equal numbers of agents (trackers)."""
+    sizes = np.array([group[ci].scenario.trackers for ci, _ in rows], dtype=np.float64)
+    if workers <= 1 or len(rows) < 2:
+        return [tuple(rows)]
+    bounds = np.searchsorted(np.cumsum(sizes), sizes.sum() * np.arange(1, workers) / workers)
+    edges = [0, *sorted({int(b) + 1 for b in bounds if 0 < b + 1 < len(rows)}), len(rows)]
+    return [tuple(rows[a:b]) for a, b in itertools.pairwise(edges) if b > a]
 
 
-def _group_worker(configs: list[BatchConfig], queue: Any) -> list[RunData]:
-    return run_group(configs, queue.put)
+def _fly_in_processes(
+    group: Sequence[BatchConfig],
+    chunks: Sequence[tuple[tuple[int, int], ...]],
+    progress: ProgressCallback | None,
+) -> dict[str, FloatArray]:
+    """Fly the chunks in forked processes writing into shared memory (nothing is pickled)."""
+    if "fork" not in mp.get_all_start_methods():  # pragma: no cover - macOS/Windows spawn
+        return _fly(group, [r for c in chunks for r in c], progress)
+    ctx = mp.get_context("fork")
+    first = group[0].scenario
+    n_agents = sum(group[ci].scenario.trackers for c in chunks for ci, _ in c)
+    n_rows = sum(len(c) for c in chunks)
+    shapes = _history_shapes(n_agents, n_rows, first.steps + 1, len(first.vessels))
+    out = {name: _shared_array(shape) for name, shape in shapes.items()}
+    queue = ctx.Queue()
+    procs = []
+    agent0 = row0 = 0
+    for chunk in chunks:
+        proc = ctx.Process(
+            target=_fly_child, args=(group, chunk, queue, out, agent0, row0), daemon=True
+        )
+        proc.start()
+        procs.append(proc)
+        agent0 += sum(group[ci].scenario.trackers for ci, _ in chunk)
+        row0 += len(chunk)
+    errors: list[str] = []
+    try:
+        while any(p.is_alive() for p in procs) or not queue.empty():
+            try:
+                kind, value = queue.get(timeout=0.1)
+            except Exception:  # queue.Empty
+                continue
+            if kind == "progress" and progress is not None:
+                progress(int(value))
+            elif kind == "error":
+                errors.append(str(value))
+    finally:
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():  # pragma: no cover - only on a crash elsewhere
+                p.terminate()
+    if errors or any(p.exitcode != 0 for p in procs):
+        raise RuntimeError("batch worker failed: " + (errors[0] if errors else "killed"))
+    return out
 
 
-def _drain(queue: Any, progress: ProgressCallback | None) -> None:
-    while True:
-        try:
-            units = queue.get_nowait()
-        except Exception:  # queue.Empty from the manager proxy
-            return
-        if progress is not None:
-            progress(int(units))
+def _shared_array(shape: tuple[int, ...]) -> FloatArray:
+    """A float64 array in anonymous shared memory, written by forked children."""
+    size = int(np.prod(shape)) * 8
+    buffer = mmap.mmap(-1, max(size, 8))
+    return np.frombuffer(buffer, dtype=np.float64, count=int(np.prod(shape))).reshape(shape)
+
+
+def _fly_child(
+    group: Sequence[BatchConfig],
+    rows: Sequence[tuple[int, int]],
+    queue: Any,
+    out: dict[str, FloatArray],
+    agent_offset: int,
+    row_offset: int,
+) -> None:
+    try:
+        _fly(
+            group, rows, lambda units: queue.put(("progress", units)), out, agent_offset, row_offset
+        )
+    except BaseException as exc:  # reported to the parent, which raises it
+        queue.put(("error", f"{type(exc).__name__}: {exc}"))
+        raise SystemExit(1) from None
 
 
 def total_progress_units(configs: Sequence[BatchConfig]) -> int:
-    """Progress units reported by :func:`run_batch` (50 steps per unit call, per group)."""
-    groups = {group_key(c): c for c in configs}
-    return sum((c.scenario.steps // 50) * 50 for c in groups.values())
+    """Progress units reported by :func:`run_batch` (one per row and step)."""
+    return sum(-(-c.scenario.steps // 50) * 50 * c.seeds for c in configs)
