@@ -40,6 +40,7 @@ __all__ = [
     "PeerBus",
     "Publisher",
     "ZenohOptions",
+    "config_value",
     "default_endpoints",
     "to_zenoh_config",
     "validate_endpoint",
@@ -227,6 +228,27 @@ def to_zenoh_config(options: ZenohOptions) -> zenoh.Config:
     return config
 
 
+def config_value(options: ZenohOptions, key: str) -> object:
+    """The value zenoh would use for ``key`` (e.g. ``"transport/link/tls"``), as JSON data.
+
+    Built like :func:`to_zenoh_config` (the config file, then the options); opens nothing.
+    Unset leaves are None; some keys hold per-mode defaults (``listen/endpoints`` is
+    ``{"router": [...], "peer": [...]}`` until set).
+
+    Raises
+    ------
+    BusError
+        If the config cannot be built or zenoh has no such key (one line).
+    """
+    config = to_zenoh_config(options)
+    try:
+        text = config.get_json(key)
+    except zenoh.ZError as exc:
+        raise BusError(f"zenoh config key {key!r}: {_one_line(exc)}") from None
+    value: object = json.loads(text)
+    return value
+
+
 class _Undeclarable(Protocol):
     def undeclare(self) -> None: ...
 
@@ -338,6 +360,14 @@ class PeerBus:
     def peer_count(self) -> int:
         """Number of zenoh peers this session is connected to right now."""
         return len(self._session.info.peers_zid())
+
+    def connected_sessions(self) -> list[tuple[str, str]]:
+        """``(zid, whatami)`` of every session with a transport to this one right now.
+
+        ``whatami`` is ``"client"``, ``"peer"`` or ``"router"``; a router sees its clients here
+        (they are not in :meth:`peer_count`).
+        """
+        return [(str(t.zid), str(t.whatami)) for t in self._session.info.transports()]
 
     def _callback_failed(self, key: str, exc: BaseException) -> None:
         with self._lock:

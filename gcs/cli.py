@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
@@ -27,6 +27,16 @@ from estimator.core.scenario import (
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
+
+
+
+def _subcommands() -> tuple[Callable[[Any], None], ...]:
+    """Each subcommand module's ``register(subparsers)``: it adds its parser(s) with
+    ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code. Imported here, not at
+    module level, because those modules use this module's parser class and exit codes."""
+    from gcs import commands, monitor, router
+
+    return (monitor.register, commands.register, router.register)
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -74,7 +84,7 @@ def parse_graph(text: str) -> GraphConfig:
 def build_parser() -> OneLineParser:
     parser = OneLineParser(
         prog="hullwatch-gcs",
-        description="Hullwatch ground station: batch experiments (more subcommands to come).",
+        description="Hullwatch ground station: batch experiments, monitor, commands, router.",
     )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     b = sub.add_parser(
@@ -105,6 +115,9 @@ def build_parser() -> OneLineParser:
     )
     b.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.set_defaults(func=cmd_batch)
+    for register in _subcommands():
+        register(sub)
     return parser
 
 
@@ -219,8 +232,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-_TABLE_COLUMNS = ("case", "N", "target model", "RMSE t50–200 m", "p05–p95", "final m",
-                  "diverged", "path err m", "inside", "phase err °", "max v", "min sep m")  # fmt: skip
+_TABLE_COLUMNS = (
+    *("case", "N", "target model", "RMSE t50–200 m", "p05–p95", "final m"),
+    *("diverged", "path err m", "inside", "phase err °", "max v", "min sep m"),
+)
 
 
 def _fmt(value: float | None, spec: str) -> str:
@@ -231,12 +246,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        if args.command == "batch":
-            return cmd_batch(args)
+        code: int = args.func(args)
     except KeyboardInterrupt:
         print("hullwatch-gcs: interrupted", file=sys.stderr)
         return 130
-    parser.error(f"unknown command {args.command!r}")
+    return code
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -17,10 +17,10 @@ from pathlib import Path
 from types import FrameType
 
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
-from estimator.peer_bus import BusError, ZenohOptions, validate_endpoint
+from estimator.peer_bus import BusError, ZenohOptions, to_zenoh_config, validate_endpoint
 from vehicle_sim.core.world import home_line_ned_m
 from vehicle_sim.mavlink_endpoint import EndpointConfig
-from vehicle_sim.runtime import SimOptions, Simulator
+from vehicle_sim.runtime import SimOptions, Simulator, TargetsOnly
 
 __all__ = ["build_parser", "main"]
 
@@ -118,7 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Multi-vehicle MAVLink 2 SITL: N UAVs (ArduCopter-like), M vessels, range "
         "sensors on Zenoh.",
     )
-    p.add_argument("--vehicles", type=_vehicles, default=3, help="number of UAVs N (default 3)")
+    p.add_argument(
+        "--vehicles",
+        type=_vehicles,
+        default=None,
+        help="number of UAVs N (default: the scenario's, 3)",
+    )
     world = p.add_mutually_exclusive_group()
     world.add_argument(
         "--case", choices=("sync", "spread"), default=None, help="paper case (default spread)"
@@ -202,6 +207,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh-connect", type=_endpoint, action="append", default=None, metavar="ENDPOINT"
     )
     z.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
+    p.add_argument(
+        "--targets-only",
+        action="store_true",
+        help="vessels and range sensors only, from the fleet's …/pose (ArduPilot/PX4 SITL)",
+    )
+    p.add_argument(
+        "--check-config",
+        action="store_true",
+        help="check the arguments, scenario, key and zenoh config, print the resolved links, "
+        "then exit 0 without opening sockets or sessions",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -223,7 +239,9 @@ def _scenario(args: argparse.Namespace) -> Scenario:
     if args.scenario is not None:
         scenario = load_scenario(args.scenario)
     else:
-        scenario = paper_scenario(args.case or "spread", trackers=args.vehicles)
+        scenario = paper_scenario(args.case or "spread", trackers=args.vehicles or 3)
+    if args.vehicles is None:
+        args.vehicles = scenario.trackers
     changes: dict[str, object] = {"trackers": args.vehicles}
     if args.fleet is not None:
         changes["fleet"] = args.fleet
@@ -232,7 +250,10 @@ def _scenario(args: argparse.Namespace) -> Scenario:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the simulator; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad flag (2, one line already printed)
+        return int(exc.code) if isinstance(exc.code, int) else 2
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
@@ -240,8 +261,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if args.verbose is False:
         logging.getLogger("vehicle_sim.runtime").setLevel(logging.WARNING)
-    if args.lockstep and args.no_zenoh:
-        print("hullwatch-sim: error: --lockstep needs Zenoh (drop --no-zenoh)", file=sys.stderr)
+    if (args.lockstep or args.targets_only) and args.no_zenoh:
+        flag = "--lockstep" if args.lockstep else "--targets-only"
+        print(f"hullwatch-sim: error: {flag} needs Zenoh (drop --no-zenoh)", file=sys.stderr)
+        return 2
+    if args.lockstep and args.targets_only:
+        print(
+            "hullwatch-sim: error: --targets-only steps on the poses' fleet time; drop --lockstep",
+            file=sys.stderr,
+        )
         return 2
     try:
         scenario = _scenario(args)
@@ -287,6 +315,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
         return 2
+    if args.check_config:
+        return _check_config(options, args)
+    if args.targets_only:
+        return _run_targets_only(options, args)
     try:
         sim = Simulator(options)
     except (OSError, BusError, ValueError) as exc:
@@ -316,7 +348,87 @@ def main(argv: Sequence[str] | None = None) -> int:
         sim.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
-        drops = {k: v for k, v in sim.endpoint.counters.items() if k.startswith("dropped")}
-        drops.update({k: v for k, v in sim.counters.items() if k.startswith("dropped")})
+        drops = sim.dropped()
         print(f"hullwatch-sim: stopped at t = {sim.world.t_s:.1f} s; dropped {drops}", flush=True)
+    return 0
+
+
+def _check_config(options: SimOptions, args: argparse.Namespace) -> int:
+    """``--check-config``: build the zenoh config (reads the config file) and print the links.
+
+    Host names are not looked up: in a container they resolve only on the fleet's network.
+    """
+    if options.zenoh is not None:
+        try:
+            to_zenoh_config(options.zenoh)
+        except BusError as exc:
+            print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
+            return 2
+    c = options.endpoint
+    mode = "lockstep" if args.lockstep else f"speedup {args.speedup:g}"
+    what = (
+        "targets only" if args.targets_only else f"{args.vehicles} {args.vehicle_model} vehicle(s)"
+    )
+    print(
+        f"hullwatch-sim: config ok: {what}, scenario {options.scenario.name!r}, fleet "
+        f"{options.scenario.fleet!r}, {mode}"
+    )
+    if not args.targets_only and c is not None:
+        gcs_target = f"{c.gcs_target[0]}:{c.gcs_target[1]}" if c.gcs_target else "none"
+        for i in range(args.vehicles):
+            if c.link == "tcp":
+                port = c.tcp_base_port + c.tcp_port_step * i
+                print(f"vehicle sysid {i + 1}: would serve tcp:{c.tcp_host}:{port}")
+                continue
+            bind = c.companion_bind_base_port + i if c.companion_bind_base_port else 0
+            print(
+                f"vehicle sysid {i + 1}: would send to companion udpin:{c.companion_host}:"
+                f"{c.companion_base_port + i} (from {c.companion_bind_host}:{bind}), GCS "
+                f"udpin:{gcs_target} (from {c.gcs_bind[0]}:{c.gcs_bind[1]})"
+            )
+    if options.zenoh is None:
+        print("zenoh: off")
+    else:
+        z = options.zenoh
+        print(
+            f"zenoh: {z.mode}, listen {', '.join(z.listen) or '-'}, connect "
+            f"{', '.join(z.connect) or '-'}"
+            + (f", config {z.config_file}" if z.config_file else "")
+        )
+    return 0
+
+
+def _run_targets_only(options: SimOptions, args: argparse.Namespace) -> int:
+    try:
+        sim = TargetsOnly(options)
+    except (OSError, BusError, ValueError) as exc:
+        print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
+        return 1
+
+    def stop(signum: int, frame: FrameType | None) -> None:
+        sim.stop_event.set()
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        assert options.zenoh is not None
+        print(
+            f"hullwatch-sim: targets only: {len(options.scenario.vessels)} vessel(s), range "
+            f"sensors for sysids 1..{args.vehicles} from "
+            f"hullwatch/{options.scenario.fleet}/uav/*/pose; zenoh {options.zenoh.mode} on "
+            f"{', '.join(options.zenoh.listen)}",
+            flush=True,
+        )
+        print("ready", flush=True)
+        sim.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        k = sim.next_k if sim.next_k is not None else 0
+        print(
+            f"hullwatch-sim: stopped at t = {k * sim.dt_s:.1f} s; dropped {sim.dropped()}",
+            flush=True,
+        )
     return 0

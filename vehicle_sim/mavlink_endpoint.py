@@ -14,6 +14,9 @@ Links (DESIGN.md §4): vehicle i (0-based) has
 - or, with ``--link tcp``, one TCP server per vehicle on ``tcp_base + 10 i`` (ArduPilot SITL's
   layout) whose clients share one link.
 
+Streams are scheduled in sim time per link (:class:`StreamSchedule`) and sent at world steps, so
+a rate above 1/Δt (10 Hz) is capped at one message per step.
+
 Each (vehicle, link) has its own :class:`pymavlink` encoder: its own sequence numbers and, with
 a signing key, its own signing link id. With a key every link signs what it sends and rejects
 unsigned or wrongly signed input.

@@ -44,14 +44,18 @@ from vehicle_sim.core.range_sensor import (
     sensor_rngs,
 )
 from vehicle_sim.core.world import (
+    VesselTrack,
     WorldConfig,
     WorldState,
     body_rates_between,
     build_world,
     demands_to_arrays,
+    interpolate_position,
     measure,
     step_world,
     truth_record,
+    vessel_from_config,
+    vessel_track,
 )
 from vehicle_sim.mavlink_endpoint import (
     COMPANION_DEFAULT_RATES_HZ,
@@ -69,7 +73,7 @@ from vehicle_sim.mavlink_endpoint import (
 )
 from vehicle_sim.zenoh_side import TruthRecorder, ZenohSide
 
-__all__ = ["SimOptions", "Simulator"]
+__all__ = ["SimOptions", "Simulator", "TargetsOnly"]
 
 logger = logging.getLogger(__name__)
 
@@ -99,6 +103,8 @@ _MAV_STATE_ACTIVE = 4
 # AHRS; PREARM_CHECK is healthy once the readiness delay has passed.
 _SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000
 _SENSORS |= 0x200000
+# GEOFENCE healthy (no breach) though not present, as ArduPilot reports it.
+_GEOFENCE = 0x100000
 _PREARM_CHECK = 0x10000000
 # AUTOPILOT_VERSION capabilities: COMMAND_INT, SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED,
 # MAVLINK2, PARAM_ENCODE_C_CAST (no missions, no FTP, no terrain: not claimed).
@@ -111,6 +117,8 @@ _FTP_ERR_UNKNOWN_COMMAND = 7
 _FTP_OPEN_OPS = (4, 5, 6, 11, 13)  # OpenFileRO, ReadFile... , CreateFile, OpenFileWO, ...
 
 _EPOCH_REPEAT_S = 10.0
+# Sim seconds between reports of dropped input (STATUSTEXT + log) when there were new drops.
+_DROP_REPORT_S = 5.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -220,6 +228,7 @@ class Simulator:
         self._cache: dict[tuple[int, str], dict[str, Any]] = {}
         self._cache_k = -1
         self._geodetic: tuple[Any, Any, Any] | None = None
+        self._attitude = self.world.attitude_rad
         self._body_rates = np.zeros((n, 3))
         endpoint_config = options.endpoint or EndpointConfig(vehicles=n)
         kinds: tuple[LinkKind, ...] = (
@@ -272,6 +281,7 @@ class Simulator:
             self.close()
             raise
         self._limiter: RateLimiter | None = None
+        self._reported_drops = 0
 
     # ------------------------------------------------------------------ helpers
 
@@ -314,6 +324,7 @@ class Simulator:
             self._cache.clear()
             self._cache_k = self.world.k
             self._geodetic = ned_to_geodetic(self.world.position_ned_m, self.config.origin)
+            self._attitude = self.world.attitude_rad
         key = (i, name)
         cached = self._cache.get(key)
         if cached is not None:
@@ -348,7 +359,7 @@ class Simulator:
             }
         if name == "SYS_STATUS":
             ready = t >= vehicle.table["HW_READY_DELAY"] or vehicle.table["ARMING_CHECK"] == 0
-            health = _SENSORS | (_PREARM_CHECK if ready else 0)
+            health = _SENSORS | _GEOFENCE | (_PREARM_CHECK if ready else 0)
             return {
                 "onboard_control_sensors_present": _SENSORS | _PREARM_CHECK,
                 "onboard_control_sensors_enabled": _SENSORS | _PREARM_CHECK,
@@ -392,7 +403,7 @@ class Simulator:
                 "time_usec": unix_us,
             }
         if name == "ATTITUDE":
-            roll, pitch, yaw = (float(x) for x in world.attitude_rad[i])
+            roll, pitch, yaw = (float(x) for x in self._attitude[i])
             p, q, r = (float(x) for x in self._body_rates[i])
             return {
                 "time_boot_ms": boot_ms,
@@ -464,7 +475,7 @@ class Simulator:
                 for name in schedule.due(t):
                     fields = self._fields(vehicle.index, name)
                     if fields is not None:
-                        self.endpoint.send(LinkId(vehicle.index, kind), name, **fields)  # type: ignore[arg-type]
+                        self.endpoint.send(LinkId(vehicle.index, kind), name, **fields)
 
     # ------------------------------------------------------------------ incoming
 
@@ -734,11 +745,34 @@ class Simulator:
             self._send_texts(vehicle.index, texts)
             vehicle.setpoint_seqs.clear()
         self._send_telemetry()
+        if k % max(1, round(_DROP_REPORT_S / self.dt_s)) == 0:
+            self._report_drops()
         self._sense(k, t)
         if self.zenoh is not None and (
             k == 0 or k % max(1, round(_EPOCH_REPEAT_S / self.dt_s)) == 0
         ):
             self.zenoh.publish_epoch(k=k, t_s=t, epoch_unix_s=self.epoch_unix_s)
+
+    def dropped(self) -> dict[str, int]:
+        """Counts of dropped input by reason (endpoint and runtime)."""
+        counts = {k: v for k, v in self.endpoint.counters.items() if k.startswith("dropped")}
+        counts.update({k: v for k, v in self.counters.items() if k.startswith("dropped")})
+        return counts
+
+    def _report_drops(self) -> None:
+        counts = self.dropped()
+        total = sum(counts.values())
+        new = total - self._reported_drops
+        if new <= 0:
+            return
+        self._reported_drops = total
+        worst = max(counts, key=lambda key: counts[key]).removeprefix("dropped_")
+        logger.warning("dropped %d bad messages (total %d): %s", new, total, counts)
+        text = ap.StatusText(
+            ap.Severity.WARNING, f"Dropped {new} bad msgs (total {total}, {worst})"
+        )
+        for vehicle in self.vehicles:
+            self._send_texts(vehicle.index, (text,))
 
     def _sense(self, k: int, t: float) -> None:
         sensors = [self._sensor(v) for v in self.vehicles]
@@ -891,3 +925,183 @@ def _param_name(raw: Any) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
     return str(raw).split("\x00", 1)[0]
+
+
+class TargetsOnly:
+    """``--targets-only``: vessels and range sensors alone, driven by the fleet's poses.
+
+    The vehicles are someone else's (ArduPilot or PX4 SITL behind companions that publish
+    ``…/uav/<sysid>/pose``). Step k (t = k·Δt) is processed once every vehicle seen so far has a
+    pose at or after t (or the newest pose is ``wait_s`` ahead of t); positions are interpolated
+    to t (extrapolated ≤ ``max_extrapolation_s``). Each measurement epoch draws the seed's (N, M)
+    numbers, as the batch runner does, and publishes ranges for the vehicles with a position.
+
+    Parameters
+    ----------
+    options : SimOptions
+        ``zenoh`` is required; ``endpoint``/``start``/``vehicle_model`` are not used.
+    """
+
+    def __init__(
+        self,
+        options: SimOptions,
+        *,
+        wait_s: float = 0.5,
+        max_extrapolation_s: float = 0.3,
+    ) -> None:
+        if options.zenoh is None:
+            raise ValueError("--targets-only needs Zenoh (drop --no-zenoh)")
+        scenario = options.scenario
+        self.options = options
+        self.dt_s = scenario.dt_s
+        self.wait_s = wait_s
+        self.max_extrapolation_s = max_extrapolation_s
+        self.sysids = tuple(range(1, options.vehicles + 1))
+        self.vessel_ids = tuple(v.id for v in scenario.vessels)
+        steps = scenario.steps
+        if options.duration_s is not None:
+            steps = max(steps, math.ceil(options.duration_s / self.dt_s))
+        self.track: VesselTrack = vessel_track(
+            [vessel_from_config(v) for v in scenario.vessels],
+            dt_s=self.dt_s,
+            steps=steps,
+            rng=np.random.default_rng([options.seed, 2]),
+        )
+        sensor = scenario.sensor
+        self.sensor = RangeSensorParams(
+            sigma_m=sensor.sigma_m,
+            interval_s=sensor.interval_s,
+            dropout_probability=sensor.dropout_probability,
+            max_range_m=sensor.max_range_m,
+        )
+        self._rngs = sensor_rngs(options.seed)
+        self.stop_event = threading.Event()
+        self.counters: dict[str, int] = {}
+        self.next_k: int | None = None
+        self.recorder = TruthRecorder(options.record_dir) if options.record_dir else None
+        try:
+            self.zenoh: ZenohSide = ZenohSide(
+                options.zenoh, fleet=scenario.fleet, sysids=self.sysids, subscribe_poses=True
+            )
+        except Exception:
+            if self.recorder is not None:
+                self.recorder.close()
+            raise
+
+    def _count(self, key: str) -> None:
+        self.counters[key] = self.counters.get(key, 0) + 1
+
+    def dropped(self) -> dict[str, int]:
+        """Counts of dropped input by reason."""
+        counts = {k: v for k, v in self.zenoh.counters.items() if "invalid" in k}
+        counts.update({k: v for k, v in self.counters.items() if k.startswith("dropped")})
+        return counts
+
+    def poll(self) -> int:
+        """Process every step the received poses allow; returns how many."""
+        poses = {s: h for s, h in self.zenoh.poses().items() if s in self.sysids and h}
+        if not poses:
+            return 0
+        newest = {s: max(p.t_s for p in h) for s, h in poses.items()}
+        latest = max(newest.values())
+        if self.next_k is None:
+            first = min(min(p.t_s for p in h) for h in poses.values())
+            self.next_k = max(0, math.ceil(first / self.dt_s - 1e-9))
+            # Epochs before the first pose are drawn and discarded so that epoch e always uses
+            # the seed's e-th draws (as in the batch runner and the full simulator).
+            n, m = len(self.sysids), len(self.vessel_ids)
+            for k in range(self.next_k):
+                if is_measurement_step(k, self.dt_s, self.sensor.interval_s):
+                    draw_sensor_epoch(self._rngs, n, m)
+        done = 0
+        while not self.stop_event.is_set():
+            t = self.next_k * self.dt_s
+            if any(newest[s] < t - 1e-9 for s in poses) and latest < t + self.wait_s:
+                break
+            if latest < t - 1e-9:
+                break
+            self._step(self.next_k, t, poses)
+            self.next_k += 1
+            done += 1
+        return done
+
+    def _step(self, k: int, t: float, poses: dict[int, list[Any]]) -> None:
+        n, m = len(self.sysids), len(self.vessel_ids)
+        vessel_p, vessel_v = self.track.state_at(k, t)
+        positions = np.full((n, 3), np.nan)
+        attitudes = np.zeros((n, 3))
+        for s, history in poses.items():
+            nearest = min(history, key=lambda h: abs(h.t_s - t))
+            attitudes[s - 1] = nearest.attitude_rad
+            p = interpolate_position(
+                t,
+                [h.t_s for h in history],
+                [h.position_ned_m for h in history],
+                [h.velocity_ned_mps for h in history],
+                max_extrapolation_s=self.max_extrapolation_s,
+            )
+            if p is None:
+                self._count("dropped_no_pose")
+            else:
+                positions[s - 1] = p
+        known = np.all(np.isfinite(positions), axis=1)
+        if is_measurement_step(k, self.dt_s, self.sensor.interval_s):
+            noise, uniform = draw_sensor_epoch(self._rngs, n, m)
+            for i in np.flatnonzero(known):
+                ranges = measure(
+                    WorldState(
+                        k=k,
+                        t_s=t,
+                        position_ned_m=positions[i : i + 1],
+                        velocity_ned_mps=np.zeros((1, 3)),
+                        rotation=np.eye(3)[None],
+                        vessel_position_ned_m=vessel_p,
+                        vessel_velocity_ned_mps=vessel_v,
+                    ),
+                    noise[i : i + 1],
+                    uniform[i : i + 1],
+                    [self.sensor],
+                )[0]
+                self.zenoh.publish_ranges(
+                    self.sysids[i], k=k, t_s=t, target_ids=self.vessel_ids, range_m=ranges
+                )
+        record = {
+            "t_s": round(t, 9),
+            "k": k,
+            "targets": [
+                {
+                    "id": vid,
+                    "position_ned_m": vessel_p[j].tolist(),
+                    "velocity_ned_mps": vessel_v[j].tolist(),
+                }
+                for j, vid in enumerate(self.vessel_ids)
+            ],
+            "vehicles": [
+                {
+                    "sysid": self.sysids[i],
+                    "position_ned_m": positions[i].tolist(),
+                    "attitude_rad": attitudes[i].tolist(),
+                }
+                for i in np.flatnonzero(known)
+            ],
+        }
+        if self.recorder is not None:
+            self.recorder.write(record)
+
+    def done(self) -> bool:
+        """The duration has been reached."""
+        d = self.options.duration_s
+        return d is not None and self.next_k is not None and self.next_k * self.dt_s > d + 1e-9
+
+    def run(self) -> int:
+        """Follow the fleet's poses until stopped (or the duration is reached)."""
+        while not self.stop_event.is_set() and not self.done():
+            if self.poll() == 0:
+                self.stop_event.wait(0.005)
+        return 0
+
+    def close(self) -> None:
+        """Flush records and close the Zenoh session (idempotent)."""
+        if self.recorder is not None:
+            self.recorder.close()
+        self.zenoh.close()

@@ -12,6 +12,7 @@ import contextlib
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -76,11 +77,20 @@ class SimProcess:
     tcp_base: int | None
     args: list[str]
     output: list[str] = field(default_factory=list)
+    drain: threading.Thread | None = None
 
     def stop(self, timeout_s: float = 10.0) -> str:
         """SIGTERM, wait, return everything it printed."""
         if self.proc.poll() is None:
             self.proc.terminate()
+        if self.drain is not None:  # the drain thread owns stdout
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self.drain.join(timeout=5)
+            return "".join(self.output)
         try:
             out, _ = self.proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -145,14 +155,13 @@ def start_sim(
         sim.output.append(line)
         if line.strip() == "ready":
             # Keep draining stdout so the pipe never fills and blocks the simulator.
-            import threading
-
             def drain() -> None:
                 assert proc.stdout is not None
                 for rest in proc.stdout:
                     sim.output.append(rest)
 
-            threading.Thread(target=drain, daemon=True).start()
+            sim.drain = threading.Thread(target=drain, daemon=True)
+            sim.drain.start()
             return sim
     out = sim.stop()
     raise AssertionError(f"simulator did not become ready:\n{out}")

@@ -345,6 +345,29 @@ def test_takeoff_velocity_setpoints_timeout_and_land(gcs: Client, comp: Client) 
         m = comp.recv(0.02)
         reached = m is not None and m.get_type() == "LOCAL_POSITION_NED" and m.vx > 1.9
     assert reached
+
+    # Velocity + yaw rate (1479) and velocity + yaw angle (2503).
+    def send_yaw(mask: int, yaw: float, yaw_rate: float) -> None:
+        comp.mav.set_position_target_local_ned_send(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, 0.0, 0, 0, 0, 0, 0, yaw, yaw_rate
+        )
+
+    rates: list[float] = []
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and len(rates) < 10:
+        send_yaw(1479, 0.0, 0.5)
+        m = comp.recv(0.02)
+        if m is not None and m.get_type() == "ATTITUDE" and m.get_srcSystem() == 1:
+            rates.append(m.yawspeed)
+    assert rates[-1] == pytest.approx(0.5, abs=0.01)
+    yaw = None
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and (yaw is None or abs(yaw - 2.0) > 0.01):
+        send_yaw(2503, 2.0, 0.0)
+        m = comp.recv(0.02)
+        if m is not None and m.get_type() == "ATTITUDE" and m.get_srcSystem() == 1:
+            yaw = m.yaw
+    assert yaw == pytest.approx(2.0, abs=0.01)
     # A position mask is ignored with one STATUSTEXT.
     send(2.0, mask=3576)
     comp.wait_type("STATUSTEXT", sysid=1, cond=lambda m: "type_mask 3576" in m.text)

@@ -74,19 +74,20 @@ def test_ranges_truth_and_record(tmp_path: Path) -> None:
         bus.subscribe(key_truth(fleet), on_truth)
         got: list[tuple[int, RangesMessage]] = []
         deadline = time.monotonic() + 20
-        while len(got) < 6 and time.monotonic() < deadline:
+        # Wait for ranges whose step's truth also arrived (subscriptions take a moment).
+        while sum(m.k in truths for _, m in got) < 8 and time.monotonic() < deadline:
             with contextlib.suppress(queue.Empty):
                 got.append(ranges.get(timeout=0.5))
-        assert len(got) >= 6, "ranges did not arrive"
-        time.sleep(0.3)
+        assert sum(m.k in truths for _, m in got) >= 8, "ranges/truth did not arrive"
+        time.sleep(1.0)  # ≥ 20 s of sim time recorded
     finally:
         bus.close()
         out = sim.stop()
     assert "stopped at" in out
     noise_rng, _ = sensor_rngs(3)
     # The epoch draws in order: epoch e is at k = 20 e (2 s at Δt = 0.1 s).
-    first_k = min(m.k for _, m in got)
-    noises = {e * 20: noise_rng.standard_normal((2, 3)) for e in range(first_k // 20 + 10)}
+    last_k = max(m.k for _, m in got)
+    noises = {e * 20: noise_rng.standard_normal((2, 3)) for e in range(last_k // 20 + 1)}
     checked = 0
     for sysid, m in got:
         assert m.k % 20 == 0 and m.t_s == pytest.approx(m.k * 0.1)
@@ -99,7 +100,7 @@ def test_ranges_truth_and_record(tmp_path: Path) -> None:
         expected = true_range + 10.0 * noises[m.k][sysid - 1]
         np.testing.assert_allclose(m.range_m, np.maximum(expected, 0.0), rtol=0, atol=1e-9)
         checked += 1
-    assert checked >= 4
+    assert checked >= 8
     lines = (tmp_path / "truth.jsonl").read_text().splitlines()
     records = [json.loads(line) for line in lines]  # every line complete after SIGTERM
     assert len(records) >= 100
@@ -194,3 +195,70 @@ def test_lockstep_waits_for_companions_and_reproduces_eq1() -> None:
         u = np.array(sent[k])
         p, R = unicycle_step(p, R, u, 0.1, UnicycleLimits())
         np.testing.assert_allclose(truths[k + 1].vehicle_position_ned_m, p, rtol=0, atol=1e-12)
+
+
+def test_targets_only_measures_from_interpolated_poses(tmp_path: Path) -> None:
+    """Poses at t = 0.05 + 0.1 j (between filter steps) of vehicles moving linearly; ranges at
+    k = 20 e equal eq. (4) on the interpolated positions with the seed's draws."""
+    from estimator.wire import PoseMessage, key_pose
+
+    port = zenoh_port()
+    fleet = "zt3"
+    sim = start_sim(
+        vehicles=2,
+        zenoh=True,
+        extra=[
+            "--targets-only", "--seed", "5", "--fleet", fleet, "--case", "sync",
+            "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--record", str(tmp_path),
+        ],
+    )  # fmt: skip
+    got: queue.SimpleQueue[tuple[int, RangesMessage]] = queue.SimpleQueue()
+    bus = bus_to(port)
+
+    def position(sysid: int, t: float) -> np.ndarray:
+        return np.array([10.0 * sysid + 1.5 * t, -20.0 + 0.5 * t, -20.0])
+
+    try:
+        for sysid in (1, 2):
+            bus.subscribe(
+                key_ranges(fleet, sysid),
+                lambda key, p, s=sysid: got.put(
+                    (s, decode(p, fleet=fleet, expected_type=RangesMessage))
+                ),
+            )
+        pubs = {s: bus.publisher(key_pose(fleet, s)) for s in (1, 2)}
+        time.sleep(0.5)  # let the simulator's subscription reach us
+        for j in range(0, 430):
+            t = 0.05 + 0.1 * j
+            for s in (1, 2):
+                pose = PoseMessage(
+                    sender=s,
+                    k=round(t / 0.1),
+                    t_s=t,
+                    position_ned_m=position(s, t),
+                    velocity_ned_mps=np.array([1.5, 0.5, 0.0]),
+                    attitude_rad=np.zeros(3),
+                )
+                pubs[s].put(encode(pose, fleet))
+            time.sleep(0.004)
+        time.sleep(0.5)
+    finally:
+        bus.close()
+        out = sim.stop()
+    assert "stopped at" in out, out
+    messages: list[tuple[int, RangesMessage]] = []
+    while not got.empty():
+        messages.append(got.get())
+    assert {m.k for _, m in messages} >= {20, 40}
+    noise_rng, _ = sensor_rngs(5)
+    # Epoch e is at k = 20 e; k = 0 (before the first pose at 0.05 s) is drawn and skipped.
+    draws = {20 * e: noise_rng.standard_normal((2, 3)) for e in range(25)}
+    from vehicle_sim.core.vessel import paper_case_vessels, vessel_state_at
+
+    for sysid, m in messages:
+        t = m.k * 0.1
+        q, _ = vessel_state_at(paper_case_vessels("sync"), t)
+        expected = np.linalg.norm(q - position(sysid, t), axis=1) + 10.0 * draws[m.k][sysid - 1]
+        np.testing.assert_allclose(m.range_m, expected, rtol=0, atol=1e-9)
+    records = [json.loads(x) for x in (tmp_path / "truth.jsonl").read_text().splitlines()]
+    assert records[0]["k"] == 1 and len(records[5]["vehicles"]) == 2

@@ -57,6 +57,7 @@ __all__ = [
     "build_world",
     "demands_to_arrays",
     "home_line_ned_m",
+    "interpolate_position",
     "measure",
     "step_world",
     "truth_record",
@@ -486,6 +487,56 @@ def body_rates_between(
     scale = np.where(sin_theta > 1e-12, theta / np.maximum(sin_theta, 1e-300), 1.0)
     result: FloatArray = v * (scale / dt_s)[..., None]
     return result
+
+
+def interpolate_position(
+    t_s: float,
+    pose_t_s: ArrayLike,
+    pose_position_ned_m: ArrayLike,
+    pose_velocity_ned_mps: ArrayLike,
+    *,
+    max_extrapolation_s: float,
+) -> FloatArray | None:
+    """A vehicle's position at ``t_s`` from its received poses (``--targets-only``).
+
+    Linear interpolation between the two poses around ``t_s``; past the newest pose, constant-
+    velocity extrapolation up to ``max_extrapolation_s``; None when ``t_s`` is before the oldest
+    pose or too far past the newest.
+
+    Parameters
+    ----------
+    t_s : float
+    pose_t_s : array_like, shape (K,)
+        Pose times (any order), s.
+    pose_position_ned_m, pose_velocity_ned_mps : array_like, shape (K, 3)
+    max_extrapolation_s : float
+
+    Returns
+    -------
+    FloatArray, shape (3,), or None
+    """
+    times = as_finite("pose_t_s", pose_t_s)
+    positions = as_finite("pose_position_ned_m", pose_position_ned_m)
+    velocities = as_finite("pose_velocity_ned_mps", pose_velocity_ned_mps)
+    if times.ndim != 1 or positions.shape != (times.size, 3) or velocities.shape != positions.shape:
+        raise ValueError("pose arrays must have shapes (K,), (K, 3), (K, 3)")
+    if times.size == 0:
+        return None
+    order = np.argsort(times, kind="stable")
+    times, positions, velocities = times[order], positions[order], velocities[order]
+    if t_s < times[0] - 1e-9:
+        return None
+    if t_s >= times[-1]:
+        ahead = t_s - times[-1]
+        if ahead > max_extrapolation_s + 1e-9:
+            return None
+        result: FloatArray = positions[-1] + velocities[-1] * ahead
+        return result
+    j = int(np.searchsorted(times, t_s, side="right"))
+    t0, t1 = times[j - 1], times[j]
+    w = 0.0 if t1 <= t0 else (t_s - t0) / (t1 - t0)
+    interpolated: FloatArray = (1.0 - w) * positions[j - 1] + w * positions[j]
+    return interpolated
 
 
 def measure(

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vehicle_sim.core import autopilot as ap
 
@@ -285,3 +287,66 @@ def test_parameter_table_names_are_unique_and_short() -> None:
 
 def test_status_text_is_cut_to_50_chars() -> None:
     assert len(ap.StatusText(ap.Severity.INFO, "x" * 80).text) == 50
+
+
+_floats = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_op = st.one_of(
+    st.tuples(st.just("arm"), st.booleans(), st.booleans()),
+    st.tuples(st.just("mode"), st.integers(-1, 12)),
+    st.tuples(st.just("takeoff"), _floats),
+    st.tuples(st.just("land")),
+    st.tuples(st.just("rtl")),
+    st.tuples(st.just("rates"), st.integers(0, 255), _floats, _floats),
+    st.tuples(
+        st.just("velocity"),
+        st.sampled_from([1, 8, 0, 3]),
+        st.sampled_from([3527, 1479, 2503, 0]),
+        _floats,
+    ),
+    st.tuples(st.just("tick"), st.floats(0.0, 5.0), st.floats(-60.0, 0.0)),
+)
+
+
+@settings(deadline=None)
+@given(st.lists(_op, max_size=40), st.sampled_from(["unicycle", "multirotor"]))
+def test_any_message_sequence_keeps_the_state_consistent(ops: list, model: str) -> None:
+    t = table(DISARM_DELAY=3)
+    s = ap.initial_state(airborne=False)
+    now = 0.0
+    position = GROUND.copy()
+    for op in ops:
+        kind = op[0]
+        if kind == "arm":
+            s = ap.arm_disarm(s, t, arm=op[1], force=op[2], t_s=now).state
+        elif kind == "mode":
+            s = ap.set_mode(s, op[1], t_s=now).state
+        elif kind == "takeoff":
+            s = ap.takeoff(s, t, height_m=op[1], t_s=now).state
+        elif kind == "land":
+            s = ap.land(s, t_s=now).state
+        elif kind == "rtl":
+            s = ap.return_to_launch(s, t_s=now).state
+        elif kind == "rates":
+            s = ap.accept_attitude_target(
+                s, t, vehicle_model=model, type_mask=op[1],  # type: ignore[arg-type]
+                body_rates_rad_s=(op[2], 0.0, op[3]), thrust=op[3], t_s=now,
+            ).state  # fmt: skip
+        elif kind == "velocity":
+            s = ap.accept_position_target(
+                s, vehicle_model=model, frame=op[1], type_mask=op[2],  # type: ignore[arg-type]
+                velocity_mps=(op[3], 0.0, 0.0), yaw_rad=op[3], yaw_rate_rad_s=op[3],
+                current_yaw_rad=0.0, t_s=now,
+            ).state  # fmt: skip
+        else:
+            now += op[1]
+            position = np.array([0.0, 0.0, op[2] if not s.landed else 0.0])
+            s, _ = ap.update(s, t, t_s=now, position_local_ned_m=position)
+        d = ap.demand(s, t, position_local_ned_m=position, yaw_rad=0.0)
+        assert all(math.isfinite(x) for x in (*d.u, *d.velocity_ned_mps, d.yaw_rate_rad_s))
+        assert s.mode in ap.Mode
+        if not s.armed:
+            assert s.landed and d.kind is ap.DemandKind.GROUND and s.setpoint is None
+        if s.holding:
+            assert s.mode is ap.Mode.GUIDED
+        if d.kind is ap.DemandKind.RATES:
+            assert model == "unicycle" and s.mode is ap.Mode.GUIDED and 0.0 <= d.u[0] <= 10.0

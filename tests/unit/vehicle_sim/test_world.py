@@ -213,3 +213,17 @@ def test_non_finite_demands_rejected() -> None:
     config, state = world(1)
     with pytest.raises(ValueError):
         step(state, config, [Demand(DemandKind.RATES, u=(math.nan, 0.0, 0.0, 0.0))])
+
+
+def test_interpolate_position_between_extrapolate_and_refuse() -> None:
+    from vehicle_sim.core.world import interpolate_position
+
+    t = np.array([0.2, 0.0, 0.1])  # unordered on purpose
+    p = np.array([[2.0, 0, 0], [0.0, 0, 0], [1.0, 0, 0]])
+    v = np.array([[10.0, 0, 0], [10.0, 0, 0], [10.0, 0, 0]])
+    got = interpolate_position(0.15, t, p, v, max_extrapolation_s=0.2)
+    assert got is not None and got.tolist() == pytest.approx([1.5, 0, 0])
+    ahead = interpolate_position(0.3, t, p, v, max_extrapolation_s=0.2)
+    assert ahead is not None and ahead[0] == pytest.approx(3.0)
+    assert interpolate_position(0.5, t, p, v, max_extrapolation_s=0.2) is None
+    assert interpolate_position(-0.1, t, p, v, max_extrapolation_s=0.2) is None

@@ -1,0 +1,139 @@
+"""Companion speed (issue 4 §8): CPU per companion, setpoint latency, Zenoh bytes per step, and
+the real-time factor of the 3 × 3 stack (3 UAVs, 3 vessels, 3 companions) on this machine.
+
+1. Real time (speedup 1), 3 companions with 3 targets and 2 peers each at 10 Hz for
+   ``--seconds`` wall s: CPU per companion from /proc (% of one core); latency from the tick
+   that read the step's telemetry to the setpoint sent (median, p99, from each companion's
+   status); Zenoh bytes published per step.
+2. Lockstep (the highest rate the stack sustains, each step waiting for every companion):
+   ``--lockstep-seconds`` of fleet time; real-time factor = fleet s / wall s.
+
+    python benchmarks/bench_companion.py [--seconds 20] [--lockstep-seconds 60] [--json PATH]
+
+Aim: ≤ 3 % of a core, p99 ≤ 5 ms, ≥ 10× real time on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "integration"))
+sys.path.insert(0, str(REPO))
+
+from companion_testkit import Fleet, wait_for  # noqa: E402
+
+from estimator.peer_bus import PeerBus, ZenohOptions  # noqa: E402
+from estimator.wire import StatusMessage, WireError, decode, key_all  # noqa: E402
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    ticks = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / ticks  # utime + stime
+
+
+def real_time(seconds: float, directory: Path) -> dict[str, Any]:
+    fleet = Fleet.allocate(directory, 3)
+    status: dict[int, dict[str, Any]] = {}
+    lock = threading.Lock()
+    bus = None
+    try:
+        for sysid in (1, 2, 3):
+            fleet.start_companion(sysid, ["--autostart"])
+        fleet.start_sim(["--speedup", "1", "--start", "airborne", "--case", "spread"])
+        bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(fleet.hub(),)))
+
+        def on_status(key: str, payload: bytes) -> None:
+            try:
+                msg = decode(payload, fleet="default", expected_type=StatusMessage)
+            except WireError:
+                return
+            with lock:
+                status[msg.sender] = dict(msg.body)
+
+        bus.subscribe(key_all("default", "status"), on_status)
+
+        def streaming() -> bool:
+            with lock:
+                states = [s.get("engagement") for s in status.values()]
+            return len(states) == 3 and all(e == "streaming" for e in states)
+
+        wait_for(streaming, 30, "streaming")
+        time.sleep(2.0)  # settle
+        pids = {s: p.popen.pid for s, p in fleet.companions.items()}
+        cpu0 = {s: _cpu_s(pid) for s, pid in pids.items()}
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        wall = time.monotonic() - t0
+        cpu = {s: 100.0 * (_cpu_s(pid) - cpu0[s]) / wall for s, pid in pids.items()}
+        with lock:
+            loops = {s: status[s]["loop"] for s in status}
+        return {
+            "cpu_percent_of_one_core": cpu,
+            "latency_p50_ms": {s: 1e3 * loop["latency_p50_s"] for s, loop in loops.items()},
+            "latency_p99_ms": {s: 1e3 * loop["latency_p99_s"] for s, loop in loops.items()},
+            "zenoh_bytes_per_step": {s: loop["zenoh_bytes_per_step"] for s, loop in loops.items()},
+        }
+    finally:
+        if bus is not None:
+            bus.close()
+        fleet.stop_all()
+
+
+def lockstep(seconds: float, directory: Path) -> dict[str, Any]:
+    fleet = Fleet.allocate(directory, 3)
+    try:
+        for sysid in (1, 2, 3):
+            fleet.start_companion(sysid, ["--lockstep", "--autostart"])
+        wait_for(lambda: all("ready" in p.output() for p in fleet.companions.values()), 30,
+                 "ready")  # fmt: skip
+        fleet.start_sim(["--lockstep", "--start", "airborne", "--duration", str(seconds)])
+        t0 = time.monotonic()
+        wait_for(fleet.sim_done, 20 * seconds, "the lockstep run")
+        wall = time.monotonic() - t0
+        return {"fleet_s": seconds, "wall_s": wall, "real_time_factor": seconds / wall}
+    finally:
+        fleet.stop_all()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--lockstep-seconds", type=float, default=60.0)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        rt = real_time(args.seconds, Path(tmp) / "rt")
+        ls = lockstep(args.lockstep_seconds, Path(tmp) / "ls")
+    result = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "real_time": rt,
+        "lockstep": ls,
+    }
+    for s in sorted(rt["cpu_percent_of_one_core"]):
+        print(
+            f"companion {s}: CPU {rt['cpu_percent_of_one_core'][s]:5.1f} % of a core, "
+            f"latency median {rt['latency_p50_ms'][s]:.2f} ms p99 {rt['latency_p99_ms'][s]:.2f} "
+            f"ms, Zenoh {rt['zenoh_bytes_per_step'][s]:.0f} B/step"
+        )
+    print(
+        f"lockstep 3 x 3: {ls['fleet_s']:.0f} s of fleet time in {ls['wall_s']:.1f} s wall = "
+        f"{ls['real_time_factor']:.1f}x real time"
+    )
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

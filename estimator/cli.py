@@ -1,0 +1,284 @@
+"""``hullwatch-companion``: the per-vehicle companion process (issue 4 §1).
+
+Bad flags or a bad scenario exit with code 2 and one line; Ctrl-C / SIGTERM stop cleanly with
+the records flushed. The defaults fly vehicle ``--sysid`` of a ``hullwatch-sim`` on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+
+from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
+from estimator.mavlink_link import LinkError
+from estimator.peer_bus import BusError, ZenohOptions, default_endpoints, validate_endpoint
+from estimator.runtime import Companion, CompanionOptions
+from estimator.wire import validate_fleet
+
+__all__ = ["build_parser", "main"]
+
+_LOG = logging.getLogger("estimator")
+_PROG = "hullwatch-companion"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that fails with one line and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"{_PROG}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _number(text: str, *, positive: bool = False, non_negative: bool = False) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} must be finite")
+    if positive and value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    if non_negative and value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def _positive(text: str) -> float:
+    return _number(text, positive=True)
+
+
+def _non_negative(text: str) -> float:
+    return _number(text, non_negative=True)
+
+
+def _finite(text: str) -> float:
+    return _number(text)
+
+
+def _sysid(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= value <= 250:
+        raise argparse.ArgumentTypeError(f"sysid {value} must be in [1, 250]")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= value <= 250:
+        raise argparse.ArgumentTypeError(f"{value} must be in [1, 250]")
+    return value
+
+
+def _baud(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"baud {value} must be > 0")
+    return value
+
+
+def _endpoint(text: str) -> str:
+    try:
+        return validate_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _fleet(text: str) -> str:
+    try:
+        return validate_fleet(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _mavlink_url(text: str) -> str:
+    known = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:", "/dev/", "COM")
+    if not text.startswith(known) and not Path(text).exists():
+        raise argparse.ArgumentTypeError(
+            f"{text!r} must be udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device"
+        )
+    if text.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
+        host, sep, port = text.split(":", 1)[1].rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {text.split(':')[0]}:HOST:PORT")
+    return text
+
+
+def _epoch(text: str) -> str | float:
+    if text in ("auto", "scenario"):
+        return text
+    return _non_negative(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (every address and port is an option)."""
+    p = _Parser(
+        prog=_PROG,
+        description="Per-vehicle companion: DEKF + pursuit over MAVLink and Zenoh.",
+    )
+    p.add_argument("--sysid", type=_sysid, default=1, help="vehicle system id (default 1)")
+    p.add_argument(
+        "--mavlink",
+        type=_mavlink_url,
+        default=None,
+        metavar="URL",
+        help="pymavlink URL (default udpin:127.0.0.1:<14539+sysid>)",
+    )
+    p.add_argument("--baud", type=_baud, default=115200, help="serial baud rate")
+    world = p.add_mutually_exclusive_group()
+    world.add_argument("--case", choices=("sync", "spread"), default=None, help="default spread")
+    world.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
+    p.add_argument("--trackers", type=_count, default=None, help="fleet size N of a paper case")
+    p.add_argument("--fleet", type=_fleet, default=None, help="fleet name (default: scenario's)")
+    p.add_argument("--profile", choices=("rates", "velocity"), default="rates")
+    p.add_argument("--autostart", action="store_true", help="engage without `track start`")
+    p.add_argument("--lockstep", action="store_true", help="answer the simulator's clock")
+    p.add_argument(
+        "--epoch",
+        type=_epoch,
+        default="auto",
+        help="fleet epoch: auto (default), scenario, or Unix seconds",
+    )
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR")
+    p.add_argument("--takeoff-height", type=_positive, default=None, metavar="M")
+    p.add_argument("--fence-radius", type=_positive, default=1000.0, metavar="M")
+    p.add_argument("--fence-min-height", type=_finite, default=10.0, metavar="M")
+    p.add_argument("--fence-max-height", type=_finite, default=120.0, metavar="M")
+    p.add_argument("--height-offset", type=_finite, default=0.0, metavar="M")
+    p.add_argument("--min-separation", type=_positive, default=5.0, metavar="M")
+    p.add_argument(
+        "--fusion-deadline",
+        type=_positive,
+        default=0.5,
+        metavar="FRACTION",
+        help="free running: fuse after this fraction of a step (default 0.5)",
+    )
+    z = p.add_argument_group("zenoh")
+    z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    z.add_argument("--zenoh-listen", type=_endpoint, action="append", default=None,
+                   metavar="ENDPOINT", help="default tcp/127.0.0.1:<7448+sysid>")  # fmt: skip
+    z.add_argument("--zenoh-connect", type=_endpoint, action="append", default=None,
+                   metavar="ENDPOINT", help="default tcp/127.0.0.1:7448")  # fmt: skip
+    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _read_key(path: Path) -> bytes:
+    data = path.read_bytes()
+    if len(data) == 32:
+        return data
+    text = data.decode("ascii", errors="replace").strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    raise ValueError(f"{path}: a signing key must be 32 raw bytes or 64 hex characters")
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    if args.scenario is not None:
+        scenario = load_scenario(args.scenario)
+        if args.trackers is not None:
+            scenario = dataclasses.replace(scenario, trackers=args.trackers)
+    else:
+        scenario = paper_scenario(args.case or "spread", trackers=args.trackers or 3)
+    if args.fleet is not None:
+        scenario = dataclasses.replace(scenario, fleet=args.fleet)
+    return scenario
+
+
+def options_from_args(args: argparse.Namespace) -> CompanionOptions:
+    """Build the companion's options; raises ScenarioError / ValueError / OSError (one line)."""
+    scenario = _scenario(args)
+    defaults = default_endpoints("companion", args.sysid)
+    zenoh = ZenohOptions(
+        mode=args.zenoh_mode,
+        listen=tuple(args.zenoh_listen) if args.zenoh_listen else defaults.listen,
+        connect=tuple(args.zenoh_connect) if args.zenoh_connect else defaults.connect,
+        config_file=args.zenoh_config,
+    )
+    url = args.mavlink or f"udpin:127.0.0.1:{14539 + args.sysid}"
+    return CompanionOptions(
+        sysid=args.sysid,
+        mavlink_url=url,
+        baud=args.baud,
+        scenario=scenario,
+        zenoh=zenoh,
+        profile=args.profile,
+        autostart=args.autostart,
+        lockstep=args.lockstep,
+        epoch=args.epoch,
+        signing_key=_read_key(args.signing_key) if args.signing_key is not None else None,
+        record_dir=args.record,
+        takeoff_height_m=args.takeoff_height,
+        fence_radius_m=args.fence_radius,
+        fence_min_height_m=args.fence_min_height,
+        fence_max_height_m=args.fence_max_height,
+        height_offset_m=args.height_offset,
+        min_separation_m=args.min_separation,
+        fusion_deadline_fraction=min(1.0, args.fusion_deadline),
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run a companion; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        options = options_from_args(args)
+    except (ScenarioError, ValueError, OSError) as exc:
+        print(f"{_PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        companion = Companion(options)
+    except (LinkError, BusError, OSError, ValueError) as exc:
+        print(f"{_PROG}: error: {exc}", file=sys.stderr)
+        return 1
+
+    def stop(signum: int, frame: FrameType | None) -> None:
+        companion.stop_event.set()
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        print(
+            f"{_PROG}: sysid {options.sysid}, MAVLink {options.mavlink_url}, profile "
+            f"{options.profile}, fleet {options.scenario.fleet!r}, zenoh listen "
+            f"{', '.join(options.zenoh.listen)}" + (", lockstep" if options.lockstep else ""),
+            flush=True,
+        )
+        print("ready", flush=True)
+        companion.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        companion.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        print(
+            f"{_PROG}: stopped at k = {companion.last_k}; dropped {companion.dropped()}; "
+            f"counters {companion.counters}",
+            flush=True,
+        )
+    return 0

@@ -1,0 +1,1407 @@
+"""The companion's imperative shell: one loop on fleet time (issue 4 §3–§5).
+
+Per filter step k (fleet time t = k·Δt; in ``--lockstep`` the simulator's STEP k):
+
+A. the pose of step k (fleet frame) and the ranges that arrived → :func:`correct` → the own
+   DEKF message and (γ, γ̇) of step k are published;
+B. once every live neighbour's DEKF and γ messages of step k are in (free running: or a deadline
+   inside the step has passed; late ones are dropped and counted) → :func:`fuse_predict_control`
+   with the Metropolis weights of the messages present → u_k → setpoint (``rates`` or
+   ``velocity``) → lockstep ACK naming the setpoint's MAVLink sequence → record line.
+
+If fleet time jumps n > 1 steps, the missed steps get one (n−1)·Δt prediction on top of the
+one already made (an n·Δt prediction from the last fused estimate), no fusion, and an overrun
+is counted. Transport callbacks only fill the mailboxes; everything else happens in this loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Literal
+
+import numpy as np
+
+from estimator.clock import FleetClock, RateLimiter, step_of
+from estimator.core.dekf import metropolis_row
+from estimator.core.frames import geodetic_to_ned
+from estimator.core.reference_path import phase_slots, rank_among_live
+from estimator.core.rotation import (
+    euler_rates,
+    euler_to_rotation,
+    reorthonormalize,
+    rotation_to_euler,
+    so3_exp,
+)
+from estimator.core.scenario import (
+    Scenario,
+    adjacency,
+    initial_tracker_states,
+    target_priors,
+    tracker_params,
+)
+from estimator.core.tracker import (
+    InformationMessage,
+    StepDiagnostics,
+    TrackerState,
+    correct,
+    fuse_predict_control,
+    initial_tracker_state,
+    predict_only,
+)
+from estimator.core.types import FloatArray
+from estimator.mailbox import DropCounters, LatestMailbox, StepMailbox
+from estimator.mavlink_link import LinkMessage, MavlinkLink, Stack
+from estimator.peer_bus import PeerBus, Publisher, ZenohOptions
+from estimator.wire import (
+    ClockKind,
+    ClockMessage,
+    DekfMessage,
+    GammaMessage,
+    PoseMessage,
+    RangesMessage,
+    StatusMessage,
+    WireError,
+    check_step_window,
+    decode_command,
+    decode_sample,
+    encode,
+    encode_reply,
+    key_alive,
+    key_alive_all,
+    key_all,
+    key_clock,
+    key_cmd,
+    key_dekf,
+    key_gamma,
+    key_pose,
+    key_ranges,
+    key_status,
+    sysid_from_key,
+)
+
+__all__ = ["Companion", "CompanionOptions", "Engagement", "Profile"]
+
+_LOG = logging.getLogger(__name__)
+
+Profile = Literal["rates", "velocity"]
+
+# ArduCopter custom modes; PX4 main mode OFFBOARD in custom_mode bits 16–23.
+_COPTER_GUIDED = 4
+_PX4_OFFBOARD_MAIN = 6
+_FLAG_ARMED = 128
+_CMD_NAV_TAKEOFF = 22
+_CMD_DO_SET_MODE = 176
+_CMD_ARM = 400
+_RESULT_ACCEPTED = 0
+_STREAM_RATES_HZ = {
+    "SYSTEM_TIME": 10.0,
+    "ATTITUDE": 10.0,
+    "LOCAL_POSITION_NED": 10.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "SYS_STATUS": 1.0,
+}
+_POSE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")
+_STEP_WINDOW = 50
+_MAX_RANGE_M = 100_000.0  # messages further than this from the current step are invalid ("window")
+_KEEP_STEPS = 8
+
+
+class Engagement:
+    """Engagement states (issue 4 §3)."""
+
+    IDLE = "idle"
+    ENGAGING = "engaging"
+    STREAMING = "streaming"
+    HOLD = "hold"
+    PILOT = "pilot"  # the autopilot left GUIDED/OFFBOARD: never fight the pilot
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CompanionOptions:
+    """Everything a companion needs (the CLI builds it).
+
+    Attributes
+    ----------
+    sysid : int
+        The vehicle's (and this companion's) MAVLink system id; tracker index sysid − 1.
+    mavlink_url, baud : str, int
+        pymavlink connection string and serial baud rate.
+    scenario : Scenario
+        Filter, control, targets' priors, fleet name, epoch, origin.
+    zenoh : ZenohOptions
+    profile : "rates" or "velocity"
+    autostart : bool
+        Engage without waiting for ``track start``.
+    lockstep : bool
+        Answer the simulator's STEP k with an ACK; fuse every live peer's message, no deadline.
+    epoch : "auto", "scenario" or a Unix time
+        "auto": the scenario's epoch with the Hullwatch simulator, else the fleet's (…/clock) or
+        the first Unix time seen.
+    signing_key : bytes or None
+    record_dir : Path or None
+    takeoff_height_m : float or None
+        NAV_TAKEOFF height above home (None: the tracker's ``paper_safe`` start height).
+    fence_radius_m, fence_min_height_m, fence_max_height_m : float
+        Geofence cylinder about the fleet origin (heights above the origin).
+    height_offset_m : float
+        Added to this tracker's flying height (the law sees the vehicle that much lower).
+    min_separation_m : float
+        Warn when a peer is closer.
+    fusion_deadline_fraction : float
+        Free running: fuse what arrived after this fraction of a step's wall duration.
+    lockstep_peer_wait_s : float
+        Lockstep: wall bound on waiting for one step's peer messages.
+    """
+
+    sysid: int
+    mavlink_url: str
+    scenario: Scenario
+    zenoh: ZenohOptions
+    baud: int = 115200
+    profile: Profile = "rates"
+    autostart: bool = False
+    lockstep: bool = False
+    epoch: str | float = "auto"
+    signing_key: bytes | None = None
+    record_dir: Path | None = None
+    takeoff_height_m: float | None = None
+    fence_radius_m: float = 1000.0
+    fence_min_height_m: float = 10.0
+    fence_max_height_m: float = 120.0
+    height_offset_m: float = 0.0
+    min_separation_m: float = 5.0
+    fusion_deadline_fraction: float = 0.5
+    lockstep_peer_wait_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.sysid <= 250:
+            raise ValueError(f"sysid {self.sysid} must be in [1, 250]")
+        if self.profile not in ("rates", "velocity"):
+            raise ValueError(f"profile {self.profile!r} must be rates or velocity")
+        if not (0.0 < self.fusion_deadline_fraction <= 1.0):
+            raise ValueError("fusion_deadline_fraction must be in (0, 1]")
+        if not self.fence_min_height_m < self.fence_max_height_m:
+            raise ValueError("fence_min_height_m must be < fence_max_height_m")
+        for name in ("fence_radius_m", "min_separation_m", "lockstep_peer_wait_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0")
+        if not math.isfinite(self.height_offset_m):
+            raise ValueError("height_offset_m must be finite")
+        if isinstance(self.epoch, str) and self.epoch not in ("auto", "scenario"):
+            raise ValueError("epoch must be 'auto', 'scenario' or a Unix time")
+
+
+@dataclass(slots=True)
+class _Pose:
+    """The autopilot's latest pose in the fleet frame, with the fleet times of its parts."""
+
+    position_ned_m: FloatArray | None = None
+    position_t_s: float | None = None
+    velocity_ned_mps: FloatArray = field(default_factory=lambda: np.zeros(3))
+    attitude_rad: FloatArray | None = None
+    attitude_t_s: float | None = None
+    relative_height_m: float = 0.0
+    local_origin_ned_m: FloatArray | None = None  # the autopilot's EKF origin, fleet frame
+
+    def stamp(self) -> float | None:
+        if self.position_t_s is None or self.attitude_t_s is None:
+            return None
+        return min(self.position_t_s, self.attitude_t_s)
+
+
+@dataclass(slots=True)
+class _Pending:
+    """A step between phase A and phase B."""
+
+    k: int
+    t_s: float
+    own: InformationMessage
+    started_s: float
+    deadline_s: float
+    position_ned_m: FloatArray
+    attitude_rad: FloatArray
+    ranges: list[dict[str, Any]]
+    neighbours: tuple[int, ...]
+    live: tuple[int, ...]
+    input_s: float
+
+
+class Companion:
+    """One companion process: MAVLink link, Zenoh bus, DEKF + pursuit loop.
+
+    Parameters
+    ----------
+    options : CompanionOptions
+    clock : callable
+        Monotonic wall clock.
+    """
+
+    def __init__(
+        self, options: CompanionOptions, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.options = options
+        self._clock = clock
+        sc = options.scenario
+        self.scenario = sc
+        self.fleet = sc.fleet
+        self.sysid = options.sysid
+        self.params = tracker_params(sc)
+        self.target_ids = np.asarray([v.id for v in sc.vessels], dtype=np.int64)
+        self._target_index = {int(t): j for j, t in enumerate(self.target_ids)}
+        prior_mean, prior_cov = target_priors(sc)
+        self.n_state = int(prior_mean.shape[-1])
+        index = options.sysid - 1
+        positions, _att, gammas = initial_tracker_states(
+            sc if sc.trackers > index else _with_trackers(sc, index + 1), "paper_safe"
+        )
+        self._start_height_m = float(-positions[index, 2])
+        self.state: TrackerState = initial_tracker_state(
+            self.params, prior_mean, prior_cov, np.asarray(gammas[index])
+        )
+        self.stop_event = threading.Event()
+        # Zenoh callbacks wake the loop's select through this pair (no polling latency).
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self.drops = DropCounters()
+        self.dekf_box: StepMailbox[DekfMessage] = StepMailbox(_KEEP_STEPS, self.drops)
+        self.gamma_box: StepMailbox[GammaMessage] = StepMailbox(_KEEP_STEPS, self.drops)
+        self.poses: LatestMailbox[PoseMessage] = LatestMailbox(clock)
+        self._ranges: queue.SimpleQueue[RangesMessage] = queue.SimpleQueue()
+        self._steps: queue.SimpleQueue[ClockMessage] = queue.SimpleQueue()
+        self._live_lock = threading.Lock()
+        self._live: set[int] = set()
+        self._cmd_lock = threading.Lock()
+        self._commands: list[str] = []
+        self.counters: dict[str, int] = {}
+        self.engagement = Engagement.IDLE
+        self.engagement_reason = "waiting for track start"
+        self.requested = options.autostart
+        self.stack: Stack | None = None
+        self.fleet_clock: FleetClock | None = None
+        self._clock_epoch_heard: float | None = None
+        self._last_system_time: tuple[int, int] | None = None
+        self._mode: int | None = None
+        self._armed = False
+        self._pose = _Pose()
+        self._last_raw: dict[str, LinkMessage] = {}
+        self._heartbeat_asked_s = -1.0
+        self._virtual_rotation: FloatArray | None = None
+        self._last_k: int | None = None
+        self._pending: _Pending | None = None
+        self._joining = False
+        self._step_wall_s = self.params.dt_s
+        self._last_step_start_s: float | None = None
+        self._lockstep_k: int | None = None
+        self._lockstep_since_s: float | None = None
+        self._started_s = clock()
+        self._engage_next_s = 0.0
+        self._engage_command: int | None = None
+        self._takeoff_sent_s: float | None = None
+        self._armed_at_s: float | None = None
+        self._offboard_stream_since_s: float | None = None
+        self._last_setpoint: dict[str, Any] = {}
+        self._last_diag: StepDiagnostics | None = None
+        self._min_separation_m: float | None = None
+        self._separation_warned = False
+        self._stale_reported = False
+        self._loop_busy_s: list[float] = []
+        self.latency_s: list[float] = []
+        self._tick_started_s = clock()
+        self.zenoh_bytes = 0
+        self._record: IO[str] | None = None
+        self._records_pending = 0
+        if options.record_dir is not None:
+            options.record_dir.mkdir(parents=True, exist_ok=True)
+            self._record = (options.record_dir / f"companion-{self.sysid}.jsonl").open(
+                "w", encoding="utf-8"
+            )
+        self.link = MavlinkLink(
+            options.mavlink_url,
+            sysid=options.sysid,
+            baud=options.baud,
+            signing_key=options.signing_key,
+            clock=clock,
+        )
+        try:
+            self.bus = PeerBus(options.zenoh)
+        except Exception:
+            self.link.close()
+            self._close_record()
+            raise
+        try:
+            self._declare()
+        except Exception:
+            self.close()
+            raise
+        self._heartbeat = RateLimiter(1.0, clock)
+        self._status_limiter = RateLimiter(0.4, clock)
+        self._streams_requested = False
+
+    # ------------------------------------------------------------------ zenoh
+
+    def _declare(self) -> None:
+        bus, fleet, me = self.bus, self.fleet, self.sysid
+        self._pub_dekf: Publisher = bus.publisher(key_dekf(fleet, me), drop_if_congested=False)
+        self._pub_gamma: Publisher = bus.publisher(key_gamma(fleet, me), drop_if_congested=False)
+        self._pub_pose: Publisher = bus.publisher(key_pose(fleet, me))
+        self._pub_status: Publisher = bus.publisher(key_status(fleet, me))
+        self._pub_clock: Publisher = bus.publisher(key_clock(fleet), drop_if_congested=False)
+        bus.subscribe(key_all(fleet, "dekf"), self._on_dekf)
+        bus.subscribe(key_all(fleet, "gamma"), self._on_gamma)
+        bus.subscribe(key_all(fleet, "pose"), self._on_pose)
+        bus.subscribe(key_ranges(fleet, me), self._on_ranges)
+        bus.subscribe(key_clock(fleet), self._on_clock)
+        bus.declare_queryable(key_cmd(fleet, me), self._on_cmd)
+        bus.watch_liveliness(key_alive_all(fleet), self._on_alive)
+        bus.declare_token(key_alive(fleet, me))  # last: the simulator waits for it
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):  # buffer full: the loop is awake anyway
+            self._wake_w.send(b"w")
+
+    def _drain_wake(self) -> None:
+        with contextlib.suppress(OSError):
+            while self._wake_r.recv(4096):
+                pass
+
+    def _invalid(self, kind: str, reason: str) -> None:
+        self.drops.add("invalid")
+        self.drops.add(f"{kind}_{reason}")
+
+    def _in_window(self, kind: str, k: int) -> bool:
+        current = self._last_k
+        if current is None:
+            return True
+        try:
+            check_step_window(k, current, _STEP_WINDOW)
+        except WireError as exc:
+            self._invalid(kind, exc.reason)
+            return False
+        return True
+
+    def _on_dekf(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_sample(key, payload, fleet=self.fleet, expected_type=DekfMessage)
+        except WireError as exc:
+            self._invalid("dekf", exc.reason)
+            return
+        if msg.sender == self.sysid:
+            return
+        if msg.state_size != self.n_state or not np.array_equal(msg.target_ids, self.target_ids):
+            self._invalid("dekf", "targets")
+            return
+        if self._in_window("dekf", msg.k):
+            self.dekf_box.put(msg.sender, msg.k, msg)
+            self._wake()
+
+    def _on_gamma(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_sample(key, payload, fleet=self.fleet, expected_type=GammaMessage)
+        except WireError as exc:
+            self._invalid("gamma", exc.reason)
+            return
+        if msg.sender != self.sysid and self._in_window("gamma", msg.k):
+            self.gamma_box.put(msg.sender, msg.k, msg)
+            self._wake()
+
+    def _on_pose(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_sample(key, payload, fleet=self.fleet, expected_type=PoseMessage)
+        except WireError as exc:
+            self._invalid("pose", exc.reason)
+            return
+        if msg.sender != self.sysid:
+            self.poses.put(msg.sender, msg)
+
+    def _on_ranges(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_sample(key, payload, fleet=self.fleet, expected_type=RangesMessage)
+        except WireError as exc:
+            self._invalid("ranges", exc.reason)
+            return
+        if not np.all(msg.range_m <= _MAX_RANGE_M):
+            self._invalid("ranges", "value")  # finite but absurd: would overflow the filter
+            return
+        if self._in_window("ranges", msg.k):
+            self._ranges.put(msg)
+
+    def _on_clock(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_sample(key, payload, fleet=self.fleet, expected_type=ClockMessage)
+        except WireError as exc:
+            self._invalid("clock", exc.reason)
+            return
+        if msg.kind is ClockKind.STEP:
+            self._steps.put(msg)
+            self._wake()
+        elif msg.kind is ClockKind.EPOCH and self._clock_epoch_heard is None:
+            self._clock_epoch_heard = msg.epoch_unix_s
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        sysid = sysid_from_key(key)
+        if sysid is None:
+            return
+        with self._live_lock:
+            if alive:
+                self._live.add(sysid)
+            else:
+                self._live.discard(sysid)
+        if not alive:
+            self.poses.discard(sysid)
+
+    def _on_cmd(self, payload: bytes) -> bytes:
+        try:
+            command = decode_command(payload)
+        except WireError as exc:
+            self.drops.add("invalid")
+            self.drops.add(f"cmd_{exc.reason}")
+            return encode_reply(False, f"bad command: {exc.detail}")
+        if command == "track start":
+            reason = self.refusal()
+            if reason:
+                return encode_reply(False, reason)
+        with self._cmd_lock:
+            self._commands.append(command)
+        return encode_reply(True, f"{command}: accepted")
+
+    @property
+    def last_k(self) -> int | None:
+        """The last step completed."""
+        return self._last_k
+
+    def live(self) -> tuple[int, ...]:
+        """Live companions' sysids (liveliness tokens), self included."""
+        with self._live_lock:
+            return tuple(sorted(self._live | {self.sysid}))
+
+    def neighbours(self, live: tuple[int, ...]) -> tuple[int, ...]:
+        """Live peers this tracker fuses with (the scenario's graph among known trackers)."""
+        peers = tuple(s for s in live if s != self.sysid)
+        graph = self.scenario.graph
+        if graph.kind == "complete":
+            return peers
+        n = max((*live, self.scenario.trackers))
+        adj = adjacency(graph, n) if n <= self.scenario.trackers else None
+        if adj is None:
+            return peers
+        return tuple(s for s in peers if adj[self.sysid - 1, s - 1])
+
+    # ------------------------------------------------------------------ engagement
+
+    def refusal(self) -> str:
+        """Why ``track start`` cannot be accepted now ("" if it can)."""
+        if self.stack is None:
+            return "autopilot not identified yet (no HEARTBEAT)"
+        if self.options.profile == "rates" and self.stack is not Stack.HULLWATCH:
+            return (
+                f"profile rates needs the Hullwatch simulator (this is {self.stack.value}); "
+                "use --profile velocity"
+            )
+        if self.fleet_clock is None or not self.fleet_clock.has_time:
+            return "no Unix time from the autopilot (SYSTEM_TIME): refusing to engage"
+        if self._link_stale():
+            return "autopilot link stale (no telemetry for 1 s)"
+        return ""
+
+    def _link_stale(self) -> bool:
+        """No telemetry for 1 s — except in lockstep, where the simulator sets the pace and a
+        STEP's telemetry is fresh by construction however long the previous step took."""
+        return self.link.stale and not (self.options.lockstep and self._lockstep_k is not None)
+
+    def _in_offboard_mode(self) -> bool:
+        if self._mode is None:
+            return False
+        if self.stack is Stack.PX4:
+            return (self._mode >> 16) & 0xFF == _PX4_OFFBOARD_MAIN
+        return self._mode == _COPTER_GUIDED
+
+    def _takeoff_height(self) -> float:
+        h = self.options.takeoff_height_m
+        if h is None:
+            h = max(self._start_height_m, self.options.fence_min_height_m)
+        return h + self.options.height_offset_m
+
+    def _set_engagement(self, state: str, reason: str) -> None:
+        if state != self.engagement or reason != self.engagement_reason:
+            _LOG.info("sysid %d: %s (%s)", self.sysid, state, reason)
+        self.engagement = state
+        self.engagement_reason = reason
+
+    def _handle_commands(self) -> None:
+        with self._cmd_lock:
+            commands, self._commands = self._commands, []
+        for command in commands:
+            if command == "track start":
+                self.requested = True
+                if self.engagement in (Engagement.IDLE, Engagement.HOLD, Engagement.PILOT):
+                    self._set_engagement(Engagement.ENGAGING, "track start")
+            else:
+                self.requested = False
+                if self.engagement != Engagement.IDLE:
+                    self._set_engagement(Engagement.HOLD, "track stop")
+
+    def _engage_tick(self) -> None:
+        """Advance the engagement state machine (non-blocking; commands retried each second)."""
+        self._handle_commands()
+        now = self._clock()
+        if self.engagement == Engagement.IDLE and self.requested:
+            reason = self.refusal()
+            if reason:
+                if self.engagement_reason != reason:
+                    _LOG.warning("sysid %d: not engaging: %s", self.sysid, reason)
+                self.engagement_reason = reason
+                if self.options.profile == "rates" and self.stack not in (None, Stack.HULLWATCH):
+                    self.requested = False
+                return
+            self._set_engagement(Engagement.ENGAGING, "autostart")
+        if self.engagement == Engagement.STREAMING:
+            if not self._in_offboard_mode() and not self._px4_waiting_offboard():
+                self._set_engagement(Engagement.PILOT, "autopilot left GUIDED/OFFBOARD")
+                _LOG.warning(
+                    "sysid %d: autopilot left GUIDED/OFFBOARD (mode %s): stopped commanding",
+                    self.sysid,
+                    self._mode,
+                )
+                self.requested = False
+            elif self.stack is Stack.PX4 and not self._in_offboard_mode():
+                self._px4_offboard(now)
+            return
+        if self.engagement != Engagement.ENGAGING:
+            return
+        if self._engage_command is not None:
+            state = self.link.commands.get(self._engage_command)
+            if state is not None and state.answered_s is not None:
+                # Answered: go on at once (accepted) or retry soon (refused), not in 1 s.
+                self._engage_next_s = min(self._engage_next_s, state.answered_s + 0.2)
+                self._engage_command = None
+        if now < self._engage_next_s:
+            return
+        if self._link_stale() or self._mode is None:
+            return
+        self._engage_next_s = now + 1.0
+        if self.stack is Stack.PX4:
+            self._engage_px4(now)
+        else:
+            self._engage_copter(now)
+
+    def _airborne(self) -> bool:
+        return self._armed and self._pose.relative_height_m > 1.0
+
+    def _engage_copter(self, now: float) -> None:
+        link = self.link
+        height = self._takeoff_height()
+        if self._mode == _COPTER_GUIDED and self._airborne():
+            if self._takeoff_sent_s is None or self._pose.relative_height_m >= height - 1.0:
+                self._start_streaming("airborne in GUIDED")
+                return
+            self.engagement_reason = f"climbing to {height:.1f} m"
+            return
+        if self._mode != _COPTER_GUIDED:
+            self._engage_send(_CMD_DO_SET_MODE, 1, _COPTER_GUIDED)
+            self.engagement_reason = "switching to GUIDED"
+            return
+        if not self._armed:
+            result = link.command_result(_CMD_ARM)
+            if result is not None and result != _RESULT_ACCEPTED:
+                self.engagement_reason = f"arming refused (MAV_RESULT {result}), retrying"
+            self._engage_send(_CMD_ARM, 1)
+            self._takeoff_sent_s = None
+            self._armed_at_s = None
+            return
+        if self._armed_at_s is None:
+            self._armed_at_s = now
+        if self._takeoff_sent_s is None or link.command_result(_CMD_NAV_TAKEOFF) not in (
+            None,
+            _RESULT_ACCEPTED,
+        ):
+            self._engage_send(_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, height)
+            self._takeoff_sent_s = now
+            self.engagement_reason = f"takeoff to {height:.1f} m"
+
+    def _engage_send(self, command: int, *params: float) -> None:
+        self.link.command(command, *params)
+        self._engage_command = command
+
+    def _engage_px4(self, now: float) -> None:
+        link = self.link
+        height = self._takeoff_height()
+        if self._in_offboard_mode():
+            self._start_streaming("in OFFBOARD")
+            return
+        if self._airborne() and self._pose.relative_height_m >= height - 1.0:
+            self._start_streaming("airborne: streaming before OFFBOARD")
+            self._offboard_stream_since_s = now
+            return
+        if not self._armed:
+            link.command(_CMD_ARM, 1)
+            self.engagement_reason = "arming"
+            return
+        if self._takeoff_sent_s is None:
+            origin_alt = self.scenario.origin.alt_m
+            home_amsl = (
+                origin_alt
+                - (self._pose.position_ned_m[2] if self._pose.position_ned_m is not None else 0.0)
+                - self._pose.relative_height_m
+            )
+            link.command(_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                         home_amsl + height)  # fmt: skip
+            self._takeoff_sent_s = now
+            self.engagement_reason = f"takeoff to {height:.1f} m"
+
+    def _px4_waiting_offboard(self) -> bool:
+        return self.stack is Stack.PX4 and self._offboard_stream_since_s is not None
+
+    def _px4_offboard(self, now: float) -> None:
+        since = self._offboard_stream_since_s
+        if since is not None and now - since >= 1.0 and now >= self._engage_next_s:
+            self.link.command(_CMD_DO_SET_MODE, 1, _PX4_OFFBOARD_MAIN, 0)
+            self._engage_next_s = now + 1.0
+        if self._in_offboard_mode():
+            self._offboard_stream_since_s = None
+
+    def _start_streaming(self, reason: str) -> None:
+        self._virtual_rotation = None  # level at the measured yaw, from now
+        self._set_engagement(Engagement.STREAMING, reason)
+
+    # ------------------------------------------------------------------ telemetry
+
+    def _on_telemetry(self, messages: list[LinkMessage]) -> None:
+        pose = self._pose
+        origin = self.scenario.origin
+        for msg in messages:
+            f = msg.fields
+            name = msg.name
+            if name in _POSE_MESSAGES:
+                self._last_raw[name] = msg  # replayed once the fleet clock exists
+            if name == "HEARTBEAT":
+                self._mode = int(f["custom_mode"])
+                self._armed = bool(int(f["base_mode"]) & _FLAG_ARMED)
+            elif name == "SYSTEM_TIME":
+                self._last_system_time = (int(f["time_unix_usec"]), int(f["time_boot_ms"]))
+                if self.fleet_clock is not None:
+                    self.fleet_clock.on_system_time(*self._last_system_time)
+            elif name == "GPS_GLOBAL_ORIGIN":
+                pose.local_origin_ned_m = geodetic_to_ned(
+                    f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] * 1e-3, origin
+                )
+            elif name == "ATTITUDE":
+                t = self._fleet_t(f["time_boot_ms"])
+                if t is not None:
+                    pose.attitude_rad = np.array(
+                        [f["roll"], f["pitch"], f["yaw"]], dtype=np.float64
+                    )
+                    pose.attitude_t_s = t
+            elif name == "LOCAL_POSITION_NED":
+                t = self._fleet_t(f["time_boot_ms"])
+                pose.velocity_ned_mps = np.array([f["vx"], f["vy"], f["vz"]], dtype=np.float64)
+                if t is not None and pose.local_origin_ned_m is not None:
+                    local = np.array([f["x"], f["y"], f["z"]], dtype=np.float64)
+                    pose.position_ned_m = pose.local_origin_ned_m + local
+                    pose.position_t_s = t
+            elif name == "GLOBAL_POSITION_INT":
+                pose.relative_height_m = f["relative_alt"] * 1e-3
+                t = self._fleet_t(f["time_boot_ms"])
+                if t is not None and pose.local_origin_ned_m is None:
+                    pose.position_ned_m = geodetic_to_ned(
+                        f["lat"] * 1e-7, f["lon"] * 1e-7, f["alt"] * 1e-3, origin
+                    )
+                    pose.velocity_ned_mps = (
+                        np.array([f["vx"], f["vy"], f["vz"]], dtype=np.float64) * 0.01
+                    )
+                    pose.position_t_s = t
+            elif name == "STATUSTEXT":
+                text = f["text"]
+                if isinstance(text, bytes):
+                    text = text.decode("utf-8", "replace")
+                _LOG.info("sysid %d autopilot: %s", self.sysid, str(text).rstrip("\x00"))
+
+    def _fleet_t(self, time_boot_ms: int) -> float | None:
+        if self.fleet_clock is None:
+            return None
+        return self.fleet_clock.fleet_time_of_boot_ms(int(time_boot_ms))
+
+    def _identify(self) -> None:
+        if self.stack is not None:
+            return
+        stack = self.link.identify()
+        if stack is None:
+            return
+        self.stack = stack
+        _LOG.info("sysid %d: autopilot is %s", self.sysid, stack.value)
+        epoch = self.options.epoch
+        if isinstance(epoch, float | int):
+            clock = FleetClock(float(epoch))
+        elif epoch == "scenario" or stack is Stack.HULLWATCH:
+            clock = FleetClock(self.scenario.epoch_unix_s)
+        else:
+            clock = FleetClock(self._clock_epoch_heard)
+        self.fleet_clock = clock
+        if self._last_system_time is not None:
+            clock.on_system_time(*self._last_system_time)
+        self._on_telemetry([self._last_raw[n] for n in _POSE_MESSAGES if n in self._last_raw])
+        if not self._streams_requested:
+            self.link.request_streams(_STREAM_RATES_HZ)
+            self._streams_requested = True
+
+    # ------------------------------------------------------------------ the step
+
+    def _pose_ready(self, t_s: float) -> bool:
+        stamp = self._pose.stamp()
+        return stamp is not None and stamp >= t_s - 5e-4
+
+    def _take_ranges(self, k: int) -> tuple[FloatArray, list[dict[str, Any]]]:
+        ranges = np.full(len(self.target_ids), np.nan)
+        used: list[dict[str, Any]] = []
+        held: list[RangesMessage] = []
+        while True:
+            try:
+                msg = self._ranges.get_nowait()
+            except queue.Empty:
+                break
+            if msg.k > k:
+                held.append(msg)  # sensed after this step: next one
+                continue
+            for tid, rng in zip(msg.target_ids, msg.range_m, strict=True):
+                j = self._target_index.get(int(tid))
+                if j is None:
+                    self.drops.add("ranges_unknown_target")
+                    continue
+                ranges[j] = float(rng)
+                used.append({"id": int(tid), "t_s": msg.t_s, "range_m": float(rng)})
+        for msg in held:
+            self._ranges.put(msg)
+        return ranges, used
+
+    def _join_from_peers(self, p: _Pending) -> None:
+        """A late starter adopts a neighbour's message of step k as its own (its estimate) and
+        the mean of the neighbours' (γ, γ̇) of step k (issue 4 §5)."""
+        dekf, gammas = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
+        sources = [s for s in p.neighbours if s in dekf]
+        if not sources:
+            return  # try again next step (the first one may predate our subscriptions)
+        source = dekf[sources[0]]
+        p.own = InformationMessage(
+            information_vector=np.array(source.information_vector),
+            information_matrix=np.array(source.information_matrix),
+        )
+        peers = [gammas[s] for s in p.neighbours if s in gammas]
+        if peers:
+            self.state = TrackerState(
+                mean=self.state.mean,
+                covariance=self.state.covariance,
+                gamma_rad=np.asarray(np.mean([m.gamma_rad for m in peers]), dtype=np.float64),
+                gamma_rate_rad_s=np.asarray(
+                    np.mean([m.gamma_rate_rad_s for m in peers]), dtype=np.float64
+                ),
+                held_centre_ned_m=self.state.held_centre_ned_m,
+                held_radius_m=self.state.held_radius_m,
+            )
+        self._joining = False
+        self.counters["joined"] = 1
+        _LOG.info("sysid %d: joined at k=%d from sysid %d", self.sysid, p.k, source.sender)
+
+    def _begin_step(self, k: int, t_s: float) -> None:
+        """Phase A: correction with this step's ranges; publish the own DEKF and γ messages."""
+        now = self._clock()
+        last = self._last_k
+        if last is not None:
+            if k <= last:
+                if k < last - _STEP_WINDOW:  # fleet time went back (restart): start over
+                    _LOG.warning("sysid %d: fleet time went back to k=%d", self.sysid, k)
+                    self._last_k = None
+                    self.dekf_box.reset()
+                    self.gamma_box.reset()
+                return
+            if k - last > 1:
+                self.state = predict_only(self.params, self.state, k - last - 1)
+                self._count("overruns")
+                self._count("missed_steps", k - last - 1)
+        elif k > 0:
+            self._joining = True  # started late: adopt a neighbour's estimate at phase B
+        if self._last_step_start_s is not None and last is not None:
+            per_step = (now - self._last_step_start_s) / max(1, k - last)
+            self._step_wall_s = 0.8 * self._step_wall_s + 0.2 * per_step
+        self._last_step_start_s = now
+        pose = self._pose
+        assert pose.position_ned_m is not None and pose.attitude_rad is not None
+        position = pose.position_ned_m.copy()
+        attitude = pose.attitude_rad.copy()
+        ranges, used = self._take_ranges(k)
+        try:
+            with np.errstate(all="ignore"):
+                corrected, own = correct(self.params, self.state, ranges, position)
+            _check_finite(own.information_vector, own.information_matrix)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            # Never crash on input: skip this step's ranges (counted) and go on.
+            self._count("step_errors")
+            _LOG.warning("sysid %d: step %d ranges not used: %s", self.sysid, k, exc)
+            used = []
+            corrected, own = correct(
+                self.params, self.state, np.full(len(self.target_ids), np.nan), position
+            )
+        self.state = corrected
+        live = self.live()
+        neighbours = self.neighbours(live)
+        dekf = DekfMessage(
+            sender=self.sysid,
+            k=k,
+            t_s=t_s,
+            degree=len(neighbours),
+            target_ids=self.target_ids,
+            information_vector=own.information_vector,
+            information_matrix=own.information_matrix,
+        )
+        gamma = GammaMessage(
+            sender=self.sysid,
+            k=k,
+            t_s=t_s,
+            gamma_rad=float(self.state.gamma_rad),
+            gamma_rate_rad_s=float(self.state.gamma_rate_rad_s),
+            slot_rad=self._slot(live),
+        )
+        self._put(self._pub_dekf, encode(dekf, self.fleet))
+        self._put(self._pub_gamma, encode(gamma, self.fleet))
+        deadline = now + self.options.fusion_deadline_fraction * self._step_wall_s
+        self._pending = _Pending(
+            k=k,
+            t_s=t_s,
+            own=own,
+            started_s=now,
+            deadline_s=deadline,
+            position_ned_m=position,
+            attitude_rad=attitude,
+            ranges=used,
+            neighbours=neighbours,
+            live=live,
+            input_s=self._tick_started_s,
+        )
+
+    def _put(self, publisher: Publisher, payload: bytes) -> None:
+        self.zenoh_bytes += len(payload)
+        try:
+            publisher.put(payload)
+        except Exception as exc:  # a closing session must not kill the loop
+            self._count("publish_errors")
+            _LOG.debug("publish failed: %s", exc)
+
+    def _slot(self, live: tuple[int, ...]) -> float:
+        return float(phase_slots(rank_among_live(self.sysid, live), len(live)))
+
+    def _peers_in(self, p: _Pending) -> bool:
+        dekf, gamma = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
+        return all(s in dekf and s in gamma for s in p.neighbours)
+
+    def _fusion_due(self, p: _Pending) -> bool:
+        if self._peers_in(p):
+            return True
+        now = self._clock()
+        if self._last_k is None and p.k > 0:
+            return True  # a late start: peers' messages of k may predate our subscriptions
+        if self.options.lockstep:
+            # Peers that left meanwhile are not waited for.
+            live = set(self.live())
+            dekf, gamma = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
+            if all(s in dekf and s in gamma for s in p.neighbours if s in live):
+                return True
+            return now - p.started_s > self.options.lockstep_peer_wait_s
+        return now >= p.deadline_s
+
+    def _finish_step(self, p: _Pending) -> None:
+        """Phase B: fuse, law, setpoint, ACK, records."""
+        if self._joining:
+            self._join_from_peers(p)
+        dekf, gammas = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
+        present = [s for s in p.neighbours if s in dekf]
+        missing = len(p.neighbours) - len(present)
+        if missing:
+            self._count("fused_partial")
+        weights = metropolis_row(
+            len(p.neighbours), np.asarray([dekf[s].degree for s in present], dtype=np.float64),
+            missing_peers=missing,
+        )  # fmt: skip
+        vectors = np.stack(
+            [p.own.information_vector, *(np.asarray(dekf[s].information_vector) for s in present)]
+        )
+        matrices = np.stack(
+            [p.own.information_matrix, *(np.asarray(dekf[s].information_matrix) for s in present)]
+        )
+        g_peers = [s for s in p.neighbours if s in gammas]
+        neighbour_gamma = np.asarray([gammas[s].gamma_rad for s in g_peers], dtype=np.float64)
+        neighbour_rate = np.asarray([gammas[s].gamma_rate_rad_s for s in g_peers], dtype=np.float64)
+        slot = self._slot(p.live)
+        position_law = p.position_ned_m + np.array([0.0, 0.0, self.options.height_offset_m])
+        yaw = float(p.attitude_rad[2])
+        if self.options.profile == "velocity":
+            if self._virtual_rotation is None or self.engagement != Engagement.STREAMING:
+                self._virtual_rotation = euler_to_rotation(np.array([0.0, 0.0, yaw]))
+            law_rotation = self._virtual_rotation
+        else:
+            law_rotation = euler_to_rotation(p.attitude_rad)
+        state_k = self.state
+
+        def step(
+            w: FloatArray, zs: FloatArray, oms: FloatArray, gn: FloatArray, gr: FloatArray
+        ) -> tuple[TrackerState, FloatArray, FloatArray, StepDiagnostics]:
+            with np.errstate(all="ignore"):
+                out = fuse_predict_control(
+                    self.params,
+                    state_k,
+                    w,
+                    InformationMessage(information_vector=zs, information_matrix=oms),
+                    gn,
+                    gr,
+                    np.ones(len(gn)),
+                    np.asarray(slot),
+                    position_law,
+                    law_rotation,
+                    p.t_s,
+                )
+            _check_finite(out[0].mean, out[0].covariance, out[1], out[0].gamma_rad)
+            return out
+
+        try:
+            self.state, u, _gamma, diag = step(
+                weights, vectors, matrices, neighbour_gamma, neighbour_rate
+            )
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            # A peer's message that passed validation still broke the step: fuse alone.
+            self._count("step_errors")
+            _LOG.warning("sysid %d: step %d fused without peers: %s", self.sysid, p.k, exc)
+            present, g_peers = [], []
+            self.state, u, _gamma, diag = step(
+                np.ones(1), vectors[:1], matrices[:1], np.zeros(0), np.zeros(0)
+            )
+        self._last_diag = diag
+        self._engage_tick()
+        if self.options.lockstep and self.link.can_send():
+            # The ACK names the sequence the setpoint below will carry; sent first so that the
+            # simulator, woken by the setpoint's datagram, finds both.
+            ack = ClockMessage(
+                kind=ClockKind.ACK,
+                sender=self.sysid,
+                k=p.k,
+                t_s=p.t_s,
+                setpoint_sequence=self.link.next_seq(),
+            )
+            self._put(self._pub_clock, encode(ack, self.fleet))
+        setpoint, seq = self._send_setpoint(u, law_rotation)
+        if seq is not None:  # input read at the tick that began the step → setpoint sent
+            self.latency_s.append(self._clock() - p.input_s)
+            if len(self.latency_s) > 100_000:
+                del self.latency_s[:50_000]
+        self._publish_pose(p)
+        self._write_record(p, state_k, diag, u, setpoint, dekf, present, gammas, g_peers, slot)
+        self._last_k = p.k
+        self._count("steps")
+        self._pending = None
+        self.dekf_box.forget_before(p.k + 1)
+        self.gamma_box.forget_before(p.k + 1)
+
+    def _send_setpoint(
+        self, u: FloatArray, law_rotation: FloatArray
+    ) -> tuple[dict[str, Any], int | None]:
+        """The setpoint of this step, if commanding (or a hold answering a lockstep STEP)."""
+        dt = self.params.dt_s
+        v = float(u[0])
+        rates = (float(u[1]), float(u[2]), float(u[3]))
+        streaming = self.engagement == Engagement.STREAMING
+        stale = self._link_stale()
+        if stale and streaming and not self._stale_reported:
+            _LOG.warning("sysid %d: autopilot link stale: not commanding", self.sysid)
+        self._stale_reported = stale
+        commanding = streaming and not stale
+        hold = self.engagement == Engagement.HOLD or (self.options.lockstep and not commanding)
+        seq: int | None = None
+        setpoint: dict[str, Any] = {}
+        can_send = self.link.can_send() and (not stale or self.options.lockstep)
+        if self.options.profile == "velocity":
+            # v_NED = R_virtual [v, 0, 0]ᵀ, yaw rate = ψ̇ of the virtual attitude (issue 4 §3).
+            velocity = law_rotation[:, 0] * v
+            yaw_rate = float(euler_rates(rotation_to_euler(law_rotation), np.asarray(rates))[2])
+            half = so3_exp(np.asarray(rates) * (0.5 * dt))
+            self._virtual_rotation = reorthonormalize(law_rotation @ half @ half)
+            velocity = self._fence_velocity(velocity)
+            if commanding:
+                setpoint = {"velocity_ned_mps": velocity.tolist(), "yaw_rate_rad_s": yaw_rate}
+                if can_send:
+                    seq = self.link.send_velocity(
+                        (float(velocity[0]), float(velocity[1]), float(velocity[2])), yaw_rate
+                    )
+            elif hold and can_send:
+                setpoint = {"velocity_ned_mps": [0.0, 0.0, 0.0], "yaw_rate_rad_s": 0.0}
+                seq = self.link.send_velocity((0.0, 0.0, 0.0), 0.0)
+        else:
+            lo, hi = self.params.u_min[0], self.params.u_max[0]
+            thrust = min(1.0, max(0.0, (v - lo) / (hi - lo))) if hi > lo else 0.0
+            if commanding:
+                setpoint = {"surge_mps": v, "body_rates_rad_s": list(rates), "thrust": thrust}
+                if can_send:
+                    seq = self.link.send_rates(rates, thrust)
+            elif hold and can_send:
+                setpoint = {"surge_mps": lo, "body_rates_rad_s": [0.0, 0.0, 0.0], "thrust": 0.0}
+                seq = self.link.send_rates((0.0, 0.0, 0.0), 0.0)
+        if seq is not None:
+            setpoint["mavlink_seq"] = seq
+            setpoint["hold"] = not commanding
+            self._count("setpoints")
+        self._last_setpoint = setpoint
+        return setpoint, seq
+
+    def _fence_velocity(self, velocity: FloatArray) -> FloatArray:
+        """Cap a velocity setpoint at the geofence cylinder (no motion further outside)."""
+        pos = self._pose.position_ned_m
+        if pos is None:
+            return velocity
+        out = velocity.copy()
+        height = -float(pos[2])
+        o = self.options
+        if height < o.fence_min_height_m and out[2] > 0.0:
+            out[2] = 0.0
+        if height > o.fence_max_height_m and out[2] < 0.0:
+            out[2] = 0.0
+        horizontal = pos[:2]
+        distance = float(np.hypot(*horizontal))
+        if distance > o.fence_radius_m:
+            radial = horizontal / distance
+            outward = float(out[:2] @ radial)
+            if outward > 0.0:
+                out[:2] -= outward * radial
+        return out
+
+    # ------------------------------------------------------------------ outputs
+
+    def _publish_pose(self, p: _Pending) -> None:
+        msg = PoseMessage(
+            sender=self.sysid,
+            k=p.k,
+            t_s=p.t_s,
+            position_ned_m=p.position_ned_m,
+            velocity_ned_mps=self._pose.velocity_ned_mps,
+            attitude_rad=p.attitude_rad,
+        )
+        self._put(self._pub_pose, encode(msg, self.fleet))
+        self._update_separation(p.position_ned_m)
+
+    def _update_separation(self, position: FloatArray) -> None:
+        peers = self.poses.fresh(2.0)
+        if not peers:
+            self._min_separation_m = None
+            return
+        d = min(float(np.linalg.norm(m.position_ned_m - position)) for m in peers.values())
+        self._min_separation_m = d
+        if d < self.options.min_separation_m and not self._separation_warned:
+            _LOG.warning("sysid %d: separation to a peer %.1f m < %.1f m", self.sysid, d,
+                         self.options.min_separation_m)  # fmt: skip
+        self._separation_warned = d < self.options.min_separation_m
+
+    def _count(self, key: str, n: int = 1) -> None:
+        self.counters[key] = self.counters.get(key, 0) + n
+
+    def dropped(self) -> dict[str, int]:
+        """Drop counters for records and status (always with "stale" and "invalid")."""
+        out = {"stale": 0, "invalid": 0}
+        out.update(self.drops.snapshot())
+        return out
+
+    def _write_record(
+        self,
+        p: _Pending,
+        state_k: TrackerState,
+        diag: StepDiagnostics,
+        u: FloatArray,
+        setpoint: dict[str, Any],
+        dekf: dict[int, DekfMessage],
+        present: list[int],
+        gammas: dict[int, GammaMessage],
+        g_peers: list[int],
+        slot: float,
+    ) -> None:
+        if self._record is None:
+            return
+        n = self.n_state
+        rows, cols = np.triu_indices(n)
+        fused = [
+            {
+                "sysid": self.sysid,
+                "k": p.k,
+                "degree": len(p.neighbours),
+                "targets": [
+                    {
+                        "id": int(tid),
+                        "information_vector": p.own.information_vector[j].tolist(),
+                        "information_matrix_upper": p.own.information_matrix[j][
+                            rows, cols
+                        ].tolist(),
+                    }
+                    for j, tid in enumerate(self.target_ids)
+                ],
+            }
+        ]
+        for s in present:
+            m = dekf[s]
+            fused.append(
+                {
+                    "sysid": s,
+                    "k": m.k,
+                    "degree": m.degree,
+                    "targets": [
+                        {
+                            "id": int(tid),
+                            "information_vector": m.information_vector[j].tolist(),
+                            "information_matrix_upper": m.information_matrix[j][
+                                rows, cols
+                            ].tolist(),
+                        }
+                        for j, tid in enumerate(m.target_ids)
+                    ],
+                }
+            )
+        record = {
+            "t_s": p.t_s,
+            "k": p.k,
+            "sysid": self.sysid,
+            "position_ned_m": p.position_ned_m.tolist(),
+            "attitude_rad": p.attitude_rad.tolist(),
+            "gamma_rad": float(state_k.gamma_rad),
+            "gamma_rate_rad_s": float(state_k.gamma_rate_rad_s),
+            "slot_rad": slot,
+            "radius_m": float(diag.radius_m),
+            "centre_ned_m": diag.centre_ned_m.tolist(),
+            "reference_point_ned_m": diag.reference_point_ned_m.tolist(),
+            "u": u.tolist(),
+            "setpoint": setpoint,
+            "engagement": self.engagement,
+            "estimates": [
+                {
+                    "id": int(tid),
+                    "position_ned_m": diag.estimate_position_ned_m[j].tolist(),
+                    "velocity_ned_mps": diag.estimate_velocity_ned_mps[j].tolist(),
+                    "sigma_position_m": float(diag.sigma_position_m[j]),
+                }
+                for j, tid in enumerate(self.target_ids)
+            ],
+            "ranges": p.ranges,
+            "fused": fused,
+            "peer_gamma": [
+                {
+                    "sysid": s,
+                    "k": gammas[s].k,
+                    "gamma_rad": gammas[s].gamma_rad,
+                    "gamma_rate_rad_s": gammas[s].gamma_rate_rad_s,
+                }
+                for s in g_peers
+            ],
+            "rank": rank_among_live(self.sysid, p.live),
+            "live": list(p.live),
+            "neighbours": list(p.neighbours),
+            "min_separation_m": self._min_separation_m,
+            "dropped": self.dropped(),
+        }
+        self._record.write(json.dumps(record, separators=(",", ":")) + "\n")
+        self._records_pending += 1
+        if self._records_pending >= 10:  # readable while running, cheap enough at 10 Hz
+            self._record.flush()
+            self._records_pending = 0
+
+    def status_body(self) -> dict[str, Any]:
+        """The status object published at ≥ 2 Hz (and printed by the GCS)."""
+        diag = self._last_diag
+        body: dict[str, Any] = {
+            "sysid": self.sysid,
+            "engagement": self.engagement,
+            "reason": self.engagement_reason,
+            "stack": None if self.stack is None else self.stack.value,
+            "profile": self.options.profile,
+            "mode": self._mode,
+            "armed": self._armed,
+            "link_stale": self.link.stale,
+            "k": self._last_k,
+            "live": list(self.live()),
+            "neighbours": list(self.neighbours(self.live())),
+            "dropped": self.dropped(),
+            "counters": dict(self.counters),
+            "link_counters": dict(self.link.counters),
+            "min_separation_m": self._min_separation_m,
+            "loop": {
+                "step_wall_s": self._step_wall_s,
+                "latency_p50_s": _percentile(self.latency_s[-2000:], 50),
+                "latency_p99_s": _percentile(self.latency_s[-2000:], 99),
+                "zenoh_bytes_per_step": self.zenoh_bytes / max(1, self.counters.get("steps", 1)),
+                "busy_p50_s": _percentile(self._loop_busy_s, 50),
+                "busy_max_s": max(self._loop_busy_s, default=0.0),
+            },
+            "setpoint": self._last_setpoint,
+        }
+        if diag is not None:
+            body.update(
+                centre_ned_m=diag.centre_ned_m.tolist(),
+                radius_m=float(diag.radius_m),
+                slot_rad=self._slot(self.live()),
+                gamma_rad=float(self.state.gamma_rad),
+                estimates=[
+                    {
+                        "id": int(tid),
+                        "position_ned_m": diag.estimate_position_ned_m[j].tolist(),
+                        "sigma_position_m": float(diag.sigma_position_m[j]),
+                    }
+                    for j, tid in enumerate(self.target_ids)
+                ],
+            )
+        return body
+
+    def _publish_status(self) -> None:
+        k = self._last_k or 0
+        t = k * self.params.dt_s
+        try:
+            msg = StatusMessage(sender=self.sysid, k=k, t_s=t, body=self.status_body())
+            self._put(self._pub_status, encode(msg, self.fleet))
+        except WireError as exc:
+            self._count("status_errors")
+            _LOG.debug("status not sent: %s", exc)
+
+    # ------------------------------------------------------------------ loop
+
+    def _next_step(self) -> tuple[int, float] | None:
+        """The step to start now, if any (lockstep: the simulator's STEP; else fleet time)."""
+        if self.fleet_clock is None:
+            return None
+        dt = self.params.dt_s
+        if self.options.lockstep:
+            while True:
+                try:
+                    msg = self._steps.get_nowait()
+                except queue.Empty:
+                    break
+                if self._lockstep_k is None or msg.k > self._lockstep_k:
+                    self._lockstep_k, self._lockstep_since_s = msg.k, self._clock()
+            stamp = self._pose.stamp()
+            if self._lockstep_k is None and self._last_k is None and stamp is not None:
+                # Joined between STEP messages: follow the telemetry's step.
+                k_pose = step_of(stamp, dt)
+                if self._clock() - self._started_s > 0.3:
+                    self._lockstep_k, self._lockstep_since_s = k_pose, self._clock()
+            k = self._lockstep_k
+            if k is None or (self._last_k is not None and k <= self._last_k):
+                return None
+            t = k * dt
+            if self._pose_ready(t):
+                return k, t
+            since = self._lockstep_since_s or self._clock()
+            if self._clock() - since > 1.0 and self._pose.stamp() is not None:
+                self._count("stale_pose_steps")
+                return k, t
+            return None
+        stamp = self._pose.stamp()
+        if stamp is None:
+            return None
+        k = step_of(stamp, dt)
+        if self._last_k is not None and k <= self._last_k:
+            return None
+        return k, k * dt
+
+    def tick(self) -> None:
+        """One loop iteration: input, periodic work, the step's phases."""
+        started = self._clock()
+        messages = self.link.poll()
+        self._tick_started_s = started
+        if messages:
+            self._on_telemetry(messages)
+        self._identify()
+        if self._heartbeat.due():
+            self.link.send_heartbeat()
+            self.link.check_streams()
+            if self.link.maybe_reconnect():
+                _LOG.warning("sysid %d: MAVLink silent, reconnecting %s", self.sysid,
+                             self.link.url)  # fmt: skip
+                self._streams_requested = False
+                self.stack = None
+                if self.fleet_clock is not None:
+                    self.fleet_clock.reset()
+                    self.fleet_clock = None
+        if (
+            self.stack is None
+            and self.link.identity.first_heartbeat_s is None
+            and self.link.last_message_s is not None
+            and started - self._heartbeat_asked_s > 0.5
+        ):
+            self.link.request_message(0)  # HEARTBEAT now rather than in up to 1 s
+            self._heartbeat_asked_s = started
+        self._engage_tick()
+        if self._pending is None:
+            ready_identity = self.stack is not None or (started - self._started_s > 3.0)
+            nxt = self._next_step() if ready_identity else None
+            if (
+                nxt is not None
+                and self._pose.position_ned_m is not None
+                and (self._pose.attitude_rad is not None)
+            ):
+                self._begin_step(*nxt)
+        pending = self._pending
+        if pending is not None and self._fusion_due(pending):
+            self._finish_step(pending)
+        if self._status_limiter.due():
+            self._publish_status()
+        busy = self._clock() - started
+        self._loop_busy_s.append(busy)
+        if len(self._loop_busy_s) > 10_000:
+            del self._loop_busy_s[:5_000]
+
+    def run(self) -> int:
+        """Loop until :attr:`stop_event` is set; returns 0."""
+        wake = (self._wake_r.fileno(),)
+        while not self.stop_event.is_set():
+            self.tick()
+            timeout = 0.01
+            if self._pending is not None and not self.options.lockstep:
+                timeout = max(0.0, min(timeout, self._pending.deadline_s - self._clock()))
+            self.link.wait(timeout, also=wake)
+            self._drain_wake()
+        return 0
+
+    def _close_record(self) -> None:
+        if self._record is not None:
+            self._record.flush()
+            self._record.close()
+            self._record = None
+
+    def close(self) -> None:
+        """Flush records, close the Zenoh session and the MAVLink link (idempotent)."""
+        self._close_record()
+        bus = getattr(self, "bus", None)
+        if bus is not None:
+            try:
+                bus.close()
+            except Exception as exc:  # closing must not mask why we stop
+                _LOG.warning("zenoh close: %s", exc)
+        self.link.close()
+        for sock in (self._wake_r, self._wake_w):
+            sock.close()
+
+
+def _check_finite(*arrays: FloatArray) -> None:
+    for a in arrays:
+        if not np.all(np.isfinite(a)):
+            raise ValueError("non-finite filter quantities")
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else 0.0
+
+
+def _with_trackers(scenario: Scenario, trackers: int) -> Scenario:
+    import dataclasses
+
+    return dataclasses.replace(scenario, trackers=trackers)

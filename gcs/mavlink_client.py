@@ -1,0 +1,837 @@
+"""The ground station's MAVLink adapter: the only pymavlink import of ``gcs`` (DESIGN.md §1, §4).
+
+:class:`MavlinkClient` opens a pymavlink connection from a URL users know (``udpin:``,
+``udpout:``, ``udp:``, ``udpbcast:``, ``tcp:``, ``tcpin:``, or a serial device with a baud rate,
+checked by :func:`parse_url`), sends as the GCS (sysid 255, component 190) and is polled
+non-blocking from the caller's loop. What leaves it is plain Python: :class:`VehicleView` (per
+sysid: autopilot, type, mode, armed, position, speed, link age, packet loss) and
+:class:`AckResult`, so pymavlink objects never reach the monitor or the commands.
+
+Pure parts (no sockets, importable without side effects beyond pymavlink's dialect): the mode
+tables (:func:`mode_name`, :func:`mode_request`), :class:`SequenceLoss` (loss from one stream's
+8-bit sequence numbers) and :func:`parse_url`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import logging
+import os
+import select
+import socket
+import struct
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Final, Literal
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # after MAVLINK20 is set
+
+__all__ = [
+    "ARDUCOPTER_MODES",
+    "GCS_COMPONENT",
+    "GCS_SYSID",
+    "MAV_RESULT_NAMES",
+    "PX4_MODES",
+    "AckResult",
+    "LinkError",
+    "MavlinkClient",
+    "MavlinkUrl",
+    "ModeRequest",
+    "SequenceLoss",
+    "TlogRecorder",
+    "UrlError",
+    "VehicleView",
+    "autopilot_name",
+    "known_mode_names",
+    "mode_name",
+    "mode_request",
+    "parse_url",
+    "read_tlog",
+    "tlog_heartbeats",
+]
+
+_LOG = logging.getLogger(__name__)
+_M: Any = mavutil.mavlink
+
+GCS_SYSID: Final = 255
+GCS_COMPONENT: Final = 190  # MAV_COMP_ID_MISSIONPLANNER
+
+MAV_AUTOPILOT_GENERIC: Final = 0
+MAV_AUTOPILOT_ARDUPILOTMEGA: Final = 3
+MAV_AUTOPILOT_INVALID: Final = 8
+MAV_AUTOPILOT_PX4: Final = 12
+_MAV_TYPE_GCS: Final = 6
+_MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: Final = 1
+_MAV_MODE_FLAG_SAFETY_ARMED: Final = 128
+_MAV_RESULT_IN_PROGRESS: Final = 5
+
+MAV_CMD_NAV_RETURN_TO_LAUNCH: Final = 20
+MAV_CMD_NAV_LAND: Final = 21
+MAV_CMD_NAV_TAKEOFF: Final = 22
+MAV_CMD_DO_SET_MODE: Final = 176
+MAV_CMD_COMPONENT_ARM_DISARM: Final = 400
+
+#: ArduCopter custom_mode numbers (ArduCopter ``mode.h``).
+ARDUCOPTER_MODES: Final[Mapping[str, int]] = {
+    "STABILIZE": 0,
+    "ACRO": 1,
+    "ALT_HOLD": 2,
+    "AUTO": 3,
+    "GUIDED": 4,
+    "LOITER": 5,
+    "RTL": 6,
+    "CIRCLE": 7,
+    "LAND": 9,
+    "DRIFT": 11,
+    "SPORT": 13,
+    "FLIP": 14,
+    "AUTOTUNE": 15,
+    "POSHOLD": 16,
+    "BRAKE": 17,
+    "THROW": 18,
+    "AVOID_ADSB": 19,
+    "GUIDED_NOGPS": 20,
+    "SMART_RTL": 21,
+    "FLOWHOLD": 22,
+    "FOLLOW": 23,
+    "ZIGZAG": 24,
+    "SYSTEMID": 25,
+    "AUTOROTATE": 26,
+    "AUTO_RTL": 27,
+    "TURTLE": 28,
+}
+_ARDUCOPTER_NAMES: Final[Mapping[int, str]] = {v: k for k, v in ARDUCOPTER_MODES.items()}
+
+#: PX4 modes as (main_mode, sub_mode); custom_mode = main << 16 | sub << 24 (px4_custom_mode.h).
+PX4_MODES: Final[Mapping[str, tuple[int, int]]] = {
+    "MANUAL": (1, 0),
+    "ALTCTL": (2, 0),
+    "POSCTL": (3, 0),
+    "AUTO.READY": (4, 1),
+    "AUTO.TAKEOFF": (4, 2),
+    "AUTO.LOITER": (4, 3),
+    "AUTO.MISSION": (4, 4),
+    "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6),
+    "AUTO.FOLLOW_TARGET": (4, 8),
+    "AUTO.PRECLAND": (4, 9),
+    "ACRO": (5, 0),
+    "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0),
+}
+_PX4_NAMES: Final[Mapping[tuple[int, int], str]] = {v: k for k, v in PX4_MODES.items()}
+_PX4_MAIN_NAMES: Final[Mapping[int, str]] = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+}
+
+MAV_RESULT_NAMES: Final[Mapping[int, str]] = {
+    0: "ACCEPTED",
+    1: "TEMPORARILY_REJECTED",
+    2: "DENIED",
+    3: "UNSUPPORTED",
+    4: "FAILED",
+    5: "IN_PROGRESS",
+    6: "CANCELLED",
+}
+
+_AUTOPILOT_NAMES: Final[Mapping[int, str]] = {
+    0: "generic",
+    3: "ArduPilot",
+    8: "none",
+    12: "PX4",
+}
+
+
+class UrlError(ValueError):
+    """A MAVLink URL that cannot be right (one line for a user)."""
+
+
+class LinkError(RuntimeError):
+    """The link could not be opened or used (port in use, host unknown, …): one line."""
+
+
+def autopilot_name(autopilot: int | None) -> str:
+    """``HEARTBEAT.autopilot`` as a short name (``ArduPilot``, ``PX4``, ``autopilot 7``)."""
+    if autopilot is None:
+        return "?"
+    return _AUTOPILOT_NAMES.get(autopilot, f"autopilot {autopilot}")
+
+
+def mode_name(autopilot: int, custom_mode: int, base_mode: int = 1) -> str:
+    """Name of a HEARTBEAT's mode for ArduCopter (custom mode numbers) or PX4 (main/sub modes).
+
+    Unknown numbers come back as ``MODE(n)``; without the custom-mode flag, ``BASE(n)``.
+    """
+    if not base_mode & _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return f"BASE({base_mode})"
+    if autopilot == MAV_AUTOPILOT_PX4:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        name = _PX4_NAMES.get((main, sub)) or _PX4_NAMES.get((main, 0))
+        if name is not None:
+            return name
+        main_name = _PX4_MAIN_NAMES.get(main)
+        return f"{main_name}.{sub}" if main_name is not None else f"MODE({custom_mode})"
+    return _ARDUCOPTER_NAMES.get(custom_mode, f"MODE({custom_mode})")
+
+
+@dataclass(frozen=True, slots=True)
+class ModeRequest:
+    """What to send to switch to a mode: MAV_CMD_DO_SET_MODE param1..3 and SET_MODE fields."""
+
+    name: str
+    base_mode: int
+    custom_mode: int
+    params: tuple[float, float, float]
+
+
+def known_mode_names() -> tuple[str, ...]:
+    """Every mode name :func:`mode_request` knows (ArduCopter first, then PX4)."""
+    return (*ARDUCOPTER_MODES, *(n for n in PX4_MODES if n not in ARDUCOPTER_MODES))
+
+
+def mode_request(autopilot: int, name: str) -> ModeRequest:
+    """The mode change for ``name`` (case-insensitive) on an ArduPilot or PX4 vehicle.
+
+    Raises
+    ------
+    ValueError
+        If the autopilot has no such mode (the message lists the known ones).
+    """
+    key = name.strip().upper()
+    flag = _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if autopilot == MAV_AUTOPILOT_PX4:
+        if key not in PX4_MODES:
+            raise ValueError(f"unknown PX4 mode {name!r}; known: {', '.join(PX4_MODES)}")
+        main, sub = PX4_MODES[key]
+        return ModeRequest(
+            key, flag, main << 16 | sub << 24, (float(flag), float(main), float(sub))
+        )
+    if key not in ARDUCOPTER_MODES:
+        raise ValueError(f"unknown ArduCopter mode {name!r}; known: {', '.join(ARDUCOPTER_MODES)}")
+    number = ARDUCOPTER_MODES[key]
+    return ModeRequest(key, flag, number, (float(flag), float(number), 0.0))
+
+
+class SequenceLoss:
+    """Packet loss of one MAVLink stream (one sender's (sysid, compid)) from its 8-bit ``seq``.
+
+    A gap of g packets between consecutive sequence numbers counts g as lost; a repeated number
+    (a duplicate) counts nothing. Reordering is rare on the links used and reads as loss.
+    """
+
+    __slots__ = ("_last", "lost", "received")
+
+    def __init__(self) -> None:
+        self._last: int | None = None
+        self.received = 0
+        self.lost = 0
+
+    def update(self, seq: int) -> int:
+        """Account for one received packet; return how many were lost just before it."""
+        seq &= 0xFF
+        self.received += 1
+        last, self._last = self._last, seq
+        if last is None:
+            return 0
+        gap = (seq - last - 1) & 0xFF
+        if gap == 0xFF:  # the same number again: a duplicate, not 255 losses
+            return 0
+        self.lost += gap
+        return gap
+
+    @property
+    def loss_fraction(self) -> float:
+        """lost / (lost + received); 0 before anything arrived."""
+        total = self.lost + self.received
+        return self.lost / total if total else 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class MavlinkUrl:
+    """A checked MAVLink URL; ``text`` is what pymavlink is given."""
+
+    kind: Literal["udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin", "serial"]
+    host: str
+    port: int
+    baud: int
+    text: str
+
+
+_NET_KINDS: Final = ("udpin", "udpout", "udpbcast", "udp", "tcpin", "tcp")
+_LISTEN_KINDS: Final = ("udpin", "udp", "tcpin")
+
+
+def parse_url(text: str) -> MavlinkUrl:
+    """Check a pymavlink URL: ``udpin:HOST:PORT`` (likewise udpout, udp, udpbcast, tcp, tcpin),
+    or a serial device ``/dev/ttyUSB0[,BAUD]`` / ``COM3[,BAUD]``.
+
+    Raises
+    ------
+    UrlError
+        One line naming the URL and what is wrong (anything pymavlink would silently read as a
+        serial port name).
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise UrlError("MAVLink URL is empty")
+    text = text.strip()
+    scheme, sep, rest = text.partition(":")
+    if sep and scheme in _NET_KINDS:
+        host, colon, port_text = rest.rpartition(":")
+        if not colon or not host or ":" in host or any(c.isspace() for c in host):
+            raise UrlError(f"MAVLink URL {text!r} must be {scheme}:HOST:PORT")
+        if not port_text.isascii() or not port_text.isdigit():
+            raise UrlError(f"MAVLink URL {text!r}: port {port_text!r} is not a number")
+        port = int(port_text)
+        low = 0 if scheme in _LISTEN_KINDS else 1
+        if not low <= port <= 65535:
+            raise UrlError(f"MAVLink URL {text!r}: port {port} must be in [{low}, 65535]")
+        return MavlinkUrl(scheme, host, port, 0, f"{scheme}:{host}:{port}")  # type: ignore[arg-type]
+    device, comma, baud_text = text.partition(",")
+    is_serial = device.startswith("/dev/") or (
+        device.upper().startswith("COM") and device[3:].isdigit()
+    )
+    if not is_serial:
+        raise UrlError(
+            f"MAVLink URL {text!r} must be udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+            "tcpin:HOST:PORT or a serial device (/dev/ttyUSB0,57600)"
+        )
+    baud = 115200
+    if comma:
+        if not baud_text.isdigit() or int(baud_text) <= 0:
+            raise UrlError(f"MAVLink URL {text!r}: baud rate {baud_text!r} must be a number > 0")
+        baud = int(baud_text)
+    return MavlinkUrl("serial", device, 0, baud, device)
+
+
+@dataclass(slots=True)
+class VehicleView:
+    """What the GCS knows about one vehicle (sysid), from its autopilot component's messages.
+
+    Times are the client's clock (monotonic wall seconds); positions are the autopilot's own
+    (GLOBAL_POSITION_INT: WGS84 and height above home; LOCAL_POSITION_NED: its local origin).
+    """
+
+    sysid: int
+    autopilot: int | None = None
+    vehicle_type: int | None = None
+    base_mode: int = 0
+    custom_mode: int | None = None
+    system_status: int | None = None
+    heartbeats: int = 0
+    first_seen_s: float = 0.0
+    last_seen_s: float = 0.0
+    last_heartbeat_s: float | None = None
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    altitude_m: float | None = None
+    height_m: float | None = None
+    ground_speed_mps: float | None = None
+    local_ned_m: tuple[float, float, float] | None = None
+    battery_remaining_pct: int | None = None
+    last_text: str | None = None
+    received: int = 0
+    lost: int = 0
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self) -> str:
+        if self.custom_mode is None:
+            return "?"
+        return mode_name(self.autopilot or 0, self.custom_mode, self.base_mode)
+
+    @property
+    def loss_fraction(self) -> float:
+        total = self.lost + self.received
+        return self.lost / total if total else 0.0
+
+    def snapshot(self) -> VehicleView:
+        """A copy that later messages do not change."""
+        return dataclasses.replace(self)
+
+
+@dataclass(frozen=True, slots=True)
+class AckResult:
+    """The outcome of one command to one vehicle: ``result`` is MAV_RESULT, None on timeout."""
+
+    sysid: int
+    command: int
+    result: int | None
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == 0
+
+    @property
+    def result_name(self) -> str:
+        if self.result is None:
+            return "TIMEOUT"
+        return MAV_RESULT_NAMES.get(self.result, f"RESULT({self.result})")
+
+
+@dataclass(slots=True)
+class _Pending:
+    sysid: int
+    command: int
+    params: tuple[float, ...]
+    sent_s: float
+    confirmation: int = 0
+    result: int | None = None
+    done: bool = False
+
+
+@dataclass(slots=True)
+class _Counters:
+    values: dict[str, int] = field(default_factory=dict)
+
+    def add(self, key: str, n: int = 1) -> None:
+        self.values[key] = self.values.get(key, 0) + n
+
+
+def _resolve(host: str) -> None:
+    try:
+        socket.getaddrinfo(host, None, socket.AF_INET)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise LinkError(f"cannot resolve host {host!r}: {exc.args[-1]}") from None
+
+
+def _probe_bind(url: MavlinkUrl) -> None:
+    """Fail fast with a clear line if a UDP listen port is taken (pymavlink sets SO_REUSEADDR,
+    which on Linux lets a second socket share a port silently and steal its datagrams)."""
+    if url.kind not in ("udpin", "udp") or url.port == 0:
+        return
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((url.host, url.port))
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            raise LinkError(
+                f"cannot listen on {url.host}:{url.port} (UDP): address already in use "
+                "(another ground station or monitor holds it; choose another port with --mavlink)"
+            ) from None
+        raise LinkError(f"cannot listen on {url.host}:{url.port} (UDP): {exc.strerror}") from None
+    finally:
+        probe.close()
+
+
+class MavlinkClient:
+    """A GCS link polled from the caller's loop.
+
+    Parameters
+    ----------
+    url : str
+        A pymavlink URL (see :func:`parse_url`).
+    source_system, source_component : int
+        This ground station's ids (255 / 190 by default).
+    clock : callable
+        Monotonic seconds (injectable for tests).
+
+    Raises
+    ------
+    UrlError
+        A malformed URL.
+    LinkError
+        The link cannot be opened (port in use, unknown host, TCP connection refused, …).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        source_system: int = GCS_SYSID,
+        source_component: int = GCS_COMPONENT,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.url = parse_url(url)
+        if not 1 <= source_system <= 255:
+            raise ValueError(f"source_system {source_system} must be in [1, 255]")
+        self._clock = clock
+        self.vehicles: dict[int, VehicleView] = {}
+        self._loss: dict[tuple[int, int], SequenceLoss] = {}
+        self._pending: dict[tuple[int, int], _Pending] = {}
+        self.counters = _Counters()
+        self._last_heartbeat_sent_s: float | None = None
+        if self.url.kind != "serial":
+            _resolve(self.url.host)
+        _probe_bind(self.url)
+        try:
+            with contextlib.redirect_stdout(None):  # pymavlink prints its TCP retries
+                self._conn: Any = mavutil.mavlink_connection(
+                    self.url.text,
+                    baud=self.url.baud or 115200,
+                    source_system=source_system,
+                    source_component=source_component,
+                    robust_parsing=True,
+                    retries=0,
+                    reconnect_delay=0.2,
+                )
+        except OSError as exc:
+            reason = exc.strerror or str(exc)
+            raise LinkError(f"cannot open MAVLink {self.url.text}: {reason}") from None
+        except Exception as exc:  # pymavlink/serial raise assorted types
+            raise LinkError(f"cannot open MAVLink {self.url.text}: {exc}") from None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def close(self) -> None:
+        """Close the connection (idempotent)."""
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            with contextlib.suppress(Exception):
+                conn.close()
+
+    def __enter__(self) -> MavlinkClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _live_conn(self) -> Any:
+        if self._conn is None:
+            raise LinkError(f"MAVLink {self.url.text} is closed")
+        return self._conn
+
+    # ------------------------------------------------------------------ receiving
+
+    def wait_readable(self, timeout_s: float) -> None:
+        """Block up to ``timeout_s`` until data may be readable (never raises)."""
+        conn = self._conn
+        fd = getattr(conn, "fd", None) if conn is not None else None
+        if fd is None or timeout_s <= 0:
+            if timeout_s > 0:
+                time.sleep(min(timeout_s, 0.01))
+            return
+        with contextlib.suppress(OSError, ValueError):
+            select.select([fd], [], [], timeout_s)
+
+    def poll(self, max_messages: int = 5000) -> int:
+        """Read what is waiting (non-blocking) and update the views; return how many."""
+        conn = self._live_conn()
+        n = 0
+        while n < max_messages:
+            try:
+                msg = conn.recv_match(blocking=False)
+            except (OSError, ValueError) as exc:
+                self.counters.add("recv_errors")
+                _LOG.debug("recv on %s: %s", self.url.text, exc)
+                break
+            if msg is None:
+                break
+            n += 1
+            self._handle(msg)
+        return n
+
+    def _handle(self, msg: Any) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters.add("bad_data")
+            return
+        sysid, compid = int(msg.get_srcSystem()), int(msg.get_srcComponent())
+        if sysid == 0 or sysid == self._conn.mav.srcSystem:
+            return  # our own echo, or another ground station with our sysid
+        now = self._clock()
+        if mtype == "HEARTBEAT" and int(msg.type) == _MAV_TYPE_GCS:
+            self.counters.add("other_gcs")
+            return
+        loss = self._loss.setdefault((sysid, compid), SequenceLoss())
+        lost = loss.update(int(msg.get_seq()))
+        view = self.vehicles.get(sysid)
+        if view is None:
+            if mtype != "HEARTBEAT" or int(msg.autopilot) == MAV_AUTOPILOT_INVALID:
+                return  # a vehicle is known from its autopilot's HEARTBEAT first
+            view = self.vehicles[sysid] = VehicleView(sysid=sysid, first_seen_s=now)
+        view.received += 1
+        view.lost += lost
+        view.last_seen_s = now
+        if mtype == "HEARTBEAT":
+            if int(msg.autopilot) == MAV_AUTOPILOT_INVALID:
+                return  # a companion or other non-autopilot component of that vehicle
+            view.autopilot = int(msg.autopilot)
+            view.vehicle_type = int(msg.type)
+            view.base_mode = int(msg.base_mode)
+            view.custom_mode = int(msg.custom_mode)
+            view.system_status = int(msg.system_status)
+            view.heartbeats += 1
+            view.last_heartbeat_s = now
+        elif mtype == "GLOBAL_POSITION_INT":
+            view.lat_deg = msg.lat * 1e-7
+            view.lon_deg = msg.lon * 1e-7
+            view.altitude_m = msg.alt * 1e-3
+            view.height_m = msg.relative_alt * 1e-3
+            view.ground_speed_mps = float(msg.vx**2 + msg.vy**2) ** 0.5 * 1e-2
+        elif mtype == "LOCAL_POSITION_NED":
+            view.local_ned_m = (float(msg.x), float(msg.y), float(msg.z))
+            if view.ground_speed_mps is None:
+                view.ground_speed_mps = float(msg.vx**2 + msg.vy**2) ** 0.5
+        elif mtype == "SYS_STATUS":
+            view.battery_remaining_pct = int(msg.battery_remaining)
+        elif mtype == "STATUSTEXT":
+            text = msg.text
+            view.last_text = text.decode(errors="replace") if isinstance(text, bytes) else text
+        elif mtype == "COMMAND_ACK":
+            self._on_ack(sysid, msg)
+
+    def _on_ack(self, sysid: int, msg: Any) -> None:
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, self._conn.mav.srcSystem):
+            return  # another ground station's command (a udpin link hears everything)
+        pending = self._pending.get((sysid, int(msg.command)))
+        if pending is None or pending.done:
+            return
+        if int(msg.result) == _MAV_RESULT_IN_PROGRESS:
+            return
+        pending.result = int(msg.result)
+        pending.done = True
+
+    def views(self) -> list[VehicleView]:
+        """Snapshots of every vehicle seen, by sysid."""
+        return [self.vehicles[s].snapshot() for s in sorted(self.vehicles)]
+
+    # ------------------------------------------------------------------ sending
+
+    def send_heartbeat(self, *, every_s: float = 1.0) -> None:
+        """Send the GCS HEARTBEAT if ``every_s`` has passed since the last one (udpout peers
+        and the simulator learn our address from it)."""
+        now = self._clock()
+        last = self._last_heartbeat_sent_s
+        if last is not None and now - last < every_s:
+            return
+        self._last_heartbeat_sent_s = now
+        self._send(lambda mav: mav.heartbeat_send(_MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def request_streams(self, sysid: int, rate_hz: int) -> None:
+        """REQUEST_DATA_STREAM(ALL, rate) to a vehicle (ArduPilot streams nothing until asked)."""
+        self._send(lambda mav: mav.request_data_stream_send(sysid, 1, 0, int(rate_hz), 1))
+
+    def _send(self, fn: Callable[[Any], None]) -> None:
+        conn = self._live_conn()
+        try:
+            fn(conn.mav)
+        except OSError as exc:
+            self.counters.add("send_errors")
+            _LOG.debug("send on %s: %s", self.url.text, exc)
+
+    def send_command(self, sysid: int, command: int, params: Iterable[float]) -> None:
+        """Send COMMAND_LONG to (sysid, 1) and track its COMMAND_ACK (see :meth:`wait_acks`)."""
+        p = tuple(float(x) for x in params)
+        p = (p + (0.0,) * 7)[:7]
+        pending = _Pending(sysid, command, p, self._clock())
+        self._pending[(sysid, command)] = pending
+        self._send_pending(pending)
+
+    def _send_pending(self, pending: _Pending) -> None:
+        self._send(
+            lambda mav: mav.command_long_send(
+                pending.sysid, 1, pending.command, pending.confirmation, *pending.params
+            )
+        )
+
+    def wait_acks(
+        self,
+        keys: Iterable[tuple[int, int]],
+        timeout_s: float,
+        *,
+        resend_every_s: float = 1.0,
+    ) -> list[AckResult]:
+        """Wait until every (sysid, command) sent has its final COMMAND_ACK or ``timeout_s``
+        passed; unanswered commands are resent every ``resend_every_s`` (confirmation + 1)."""
+        wanted = [self._pending[k] for k in keys]
+        deadline = self._clock() + timeout_s
+        while True:
+            self.poll()
+            now = self._clock()
+            if all(p.done for p in wanted) or now >= deadline:
+                break
+            for p in wanted:
+                if not p.done and now - p.sent_s >= resend_every_s:
+                    p.confirmation = min(p.confirmation + 1, 255)
+                    p.sent_s = now
+                    self._send_pending(p)
+            self.send_heartbeat()
+            self.wait_readable(min(0.05, max(deadline - now, 0.0)))
+        out = [AckResult(p.sysid, p.command, p.result if p.done else None) for p in wanted]
+        for p in wanted:
+            self._pending.pop((p.sysid, p.command), None)
+        return out
+
+    def command(
+        self, sysid: int, command: int, params: Iterable[float], *, timeout_s: float
+    ) -> AckResult:
+        """COMMAND_LONG and wait for its COMMAND_ACK (None result on timeout)."""
+        self.send_command(sysid, command, params)
+        return self.wait_acks([(sysid, command)], timeout_s)[0]
+
+    # ------------------------------------------------------------------ discovery
+
+    def discover(
+        self, timeout_s: float, *, want: int | None = None, idle_s: float = 0.05
+    ) -> dict[int, VehicleView]:
+        """Listen (sending GCS heartbeats) until the vehicles are known.
+
+        With ``want``: until that sysid's HEARTBEAT, or until some other vehicle's second
+        HEARTBEAT shows a full heartbeat period passed without it. Without: until one vehicle's
+        second HEARTBEAT (every vehicle at the same rate has then been heard). Either way at most
+        ``timeout_s``. Returns the vehicles seen.
+        """
+        deadline = self._clock() + timeout_s
+        while True:
+            self.send_heartbeat()
+            self.poll()
+            if want is not None and want in self.vehicles:
+                break
+            if any(v.heartbeats >= 2 for v in self.vehicles.values()):
+                break
+            now = self._clock()
+            if now >= deadline:
+                break
+            self.wait_readable(min(idle_s, deadline - now))
+        return {s: self.vehicles[s].snapshot() for s in sorted(self.vehicles)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Telemetry logs (tlog): pymavlink's logfile format, 8-byte big-endian µs Unix time + raw packet
+
+
+class TlogRecorder:
+    """Record a MAVLink link to a tlog that ``mavlogdump.py`` and ``mavutil`` read.
+
+    Every packet received (any sysid, unfiltered) is written as its raw bytes behind the
+    receive time. The recorder heartbeats as a GCS (so a ``udpout:`` peer such as the
+    simulator's command port streams to it) and sends nothing else unless asked to
+    (:meth:`request_streams`).
+
+    Parameters
+    ----------
+    url : str
+        A pymavlink URL (see :func:`parse_url`).
+    path : path-like
+        The tlog to create (truncated if it exists).
+    source_system, source_component : int
+        The ids the heartbeats carry.
+    unix_clock : callable
+        Unix seconds for the packets' stamps (injectable for tests).
+
+    Raises
+    ------
+    UrlError, LinkError, OSError
+        A malformed URL, a link that cannot be opened, a file that cannot be created.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        path: str | os.PathLike[str],
+        *,
+        source_system: int = GCS_SYSID,
+        source_component: int = GCS_COMPONENT,
+        unix_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self._client = MavlinkClient(
+            url, source_system=source_system, source_component=source_component
+        )
+        self._unix_clock = unix_clock
+        self.heartbeats: dict[int, int] = {}
+        self.packets = 0
+        self.bytes_written = 0
+        try:
+            self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError:
+            self._client.close()
+            raise
+
+    @property
+    def url(self) -> str:
+        return self._client.url.text
+
+    def poll(self, max_messages: int = 5000) -> int:
+        """Write what is waiting (non-blocking); return how many packets."""
+        conn = self._client._live_conn()
+        n = 0
+        while n < max_messages:
+            try:
+                msg = conn.recv_match(blocking=False)
+            except (OSError, ValueError) as exc:
+                _LOG.debug("recv on %s: %s", self.url, exc)
+                break
+            if msg is None:
+                break
+            if msg.get_type() == "BAD_DATA":
+                continue
+            raw = msg.get_msgbuf()
+            if not raw:
+                continue
+            usec = int(self._unix_clock() * 1e6)
+            self._file.write(struct.pack(">Q", usec) + bytes(raw))
+            self.bytes_written += 8 + len(raw)
+            n += 1
+            if msg.get_type() == "HEARTBEAT":
+                sysid = int(msg.get_srcSystem())
+                self.heartbeats[sysid] = self.heartbeats.get(sysid, 0) + 1
+        self.packets += n
+        return n
+
+    def send_heartbeat(self, *, every_s: float = 1.0) -> None:
+        """The GCS HEARTBEAT, at most every ``every_s``."""
+        self._client.send_heartbeat(every_s=every_s)
+
+    def request_streams(self, sysid: int, rate_hz: int) -> None:
+        """REQUEST_DATA_STREAM(ALL, rate) to a vehicle."""
+        self._client.request_streams(sysid, rate_hz)
+
+    def wait_readable(self, timeout_s: float) -> None:
+        """Block up to ``timeout_s`` until data may be readable."""
+        self._client.wait_readable(timeout_s)
+
+    def flush(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+
+    def close(self) -> None:
+        """Flush and close the file and the link (idempotent)."""
+        if not self._file.closed:
+            self._file.flush()
+            self._file.close()
+        self._client.close()
+
+
+def read_tlog(path: str | os.PathLike[str]) -> list[tuple[float, int, str]]:
+    """(Unix time [s], sysid, message type) of every packet of a tlog, read with pymavlink's
+    own log reader (``mavutil.mavlink_connection(path)``), BAD_DATA skipped."""
+    conn: Any = mavutil.mavlink_connection(os.fspath(path), robust_parsing=True)
+    out: list[tuple[float, int, str]] = []
+    try:
+        while True:
+            msg = conn.recv_match()
+            if msg is None:
+                break
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                continue
+            out.append((float(getattr(msg, "_timestamp", 0.0)), int(msg.get_srcSystem()), mtype))
+    finally:
+        with contextlib.suppress(Exception):
+            conn.close()
+    return out
+
+
+def tlog_heartbeats(path: str | os.PathLike[str]) -> dict[int, int]:
+    """HEARTBEATs per sysid in a tlog."""
+    counts: dict[int, int] = {}
+    for _t, sysid, mtype in read_tlog(path):
+        if mtype == "HEARTBEAT":
+            counts[sysid] = counts.get(sysid, 0) + 1
+    return counts

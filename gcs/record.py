@@ -1,0 +1,206 @@
+"""``hullwatch-gcs record DIR``: the MAVLink stream as a tlog, the companions' status as JSONL.
+
+``DIR/mavlink.tlog`` is pymavlink's logfile format (8-byte big-endian µs Unix time + the raw
+packet), readable by ``mavlogdump.py`` and ``mavutil.mavlink_connection``. The default link is
+the simulator's command port (``udpout:127.0.0.1:18570``), which streams to every GCS that
+heartbeats to it, so a recorder and a monitor on 14550 run side by side.
+``DIR/status.jsonl`` holds one line per Zenoh ``…/uav/<sysid>/status`` message:
+``{"sysid", "k", "t_s", "received_unix_s", "body"}`` (``t_s`` is fleet time; the receive
+stamp is for debugging only).
+
+Stops on SIGINT/SIGTERM or after ``--duration`` wall seconds, files flushed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import signal
+import sys
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from estimator.peer_bus import BusError, PeerBus
+from estimator.wire import StatusMessage, WireError, decode_sample, key_all
+from gcs.commands import (
+    DEFAULT_COMMAND_URL,
+    EXIT_FAILURE,
+    EXIT_OK,
+    EXIT_USAGE,
+    build_zenoh_options,
+    mavlink_url_arg,
+    zenoh_options,
+)
+from gcs.mavlink_client import LinkError, TlogRecorder, UrlError
+
+__all__ = ["STATUS_FILE", "TLOG_FILE", "register", "run"]
+
+TLOG_FILE = "mavlink.tlog"
+STATUS_FILE = "status.jsonl"
+_PROG = "hullwatch-gcs record"
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+def _rate(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= value <= 50:
+        raise argparse.ArgumentTypeError(f"{value} must be in [0, 50] Hz")
+    return value
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``record`` subcommand."""
+    p = subparsers.add_parser(
+        "record",
+        help="record the MAVLink stream (tlog) and the companions' Zenoh status (JSONL)",
+        description="Write DIR/mavlink.tlog (readable by mavlogdump.py) and DIR/status.jsonl "
+        "until Ctrl-C, SIGTERM or --duration.",
+    )
+    p.add_argument("dir", type=Path, metavar="DIR", help="run folder (created if needed)")
+    p.add_argument(
+        "--mavlink",
+        type=mavlink_url_arg,
+        default=DEFAULT_COMMAND_URL,
+        metavar="URL",
+        help=f"pymavlink URL (default {DEFAULT_COMMAND_URL}, the simulator's command port)",
+    )
+    zenoh_options(p)
+    p.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no status.jsonl)")
+    p.add_argument(
+        "--duration", type=_positive, default=None, metavar="S", help="stop after S wall s"
+    )
+    p.add_argument(
+        "--request-streams",
+        type=_rate,
+        default=0,
+        metavar="HZ",
+        help="ask each new vehicle for its streams at HZ (ArduPilot needs it; default 0: never)",
+    )
+    p.set_defaults(func=run)
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.flag = False
+
+    def __call__(self, signum: int, frame: FrameType | None) -> None:
+        self.flag = True
+
+
+class _StatusSink:
+    """Zenoh callback → queue (the loop writes the file)."""
+
+    def __init__(self, fleet: str) -> None:
+        self.fleet = fleet
+        self.lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.invalid = 0
+
+    def on_status(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode_sample(key, payload, fleet=self.fleet, expected_type=StatusMessage)
+        except WireError:
+            self.invalid += 1
+            return
+        line = {
+            "sysid": msg.sender,
+            "k": msg.k,
+            "t_s": msg.t_s,
+            "received_unix_s": time.time(),
+            "body": msg.body,
+        }
+        try:
+            self.lines.put(json.dumps(line, separators=(",", ":"), allow_nan=False))
+        except (TypeError, ValueError):
+            self.invalid += 1
+
+
+def run(args: argparse.Namespace) -> int:
+    """Record until stopped; returns the exit code."""
+    directory: Path = args.dir
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"{_PROG}: error: cannot create {directory}: {exc.strerror}", file=sys.stderr)
+        return EXIT_FAILURE
+    try:
+        recorder = TlogRecorder(args.mavlink, directory / TLOG_FILE)
+    except UrlError as exc:
+        print(f"{_PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except (LinkError, OSError) as exc:
+        print(f"{_PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    bus: PeerBus | None = None
+    sink: _StatusSink | None = None
+    status_file = None
+    if not args.no_zenoh:
+        sink = _StatusSink(args.fleet)
+        try:
+            bus = PeerBus(build_zenoh_options(args))
+            bus.subscribe(key_all(args.fleet, "status"), sink.on_status)
+        except (BusError, ValueError) as exc:
+            print(f"{_PROG}: warning: Zenoh unavailable ({exc}); MAVLink only", file=sys.stderr)
+            bus, sink = None, None
+        else:
+            status_file = (directory / STATUS_FILE).open("w", encoding="utf-8")
+    stop = _Stop()
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    print(f"{_PROG}: recording {recorder.url} → {directory / TLOG_FILE}", flush=True)
+    end = time.monotonic() + args.duration if args.duration is not None else math.inf
+    asked: set[int] = set()
+    last_flush = time.monotonic()
+    try:
+        while not stop.flag and time.monotonic() < end:
+            recorder.send_heartbeat()
+            recorder.poll()
+            if args.request_streams > 0:
+                for sysid in recorder.heartbeats:
+                    if sysid not in asked:
+                        asked.add(sysid)
+                        recorder.request_streams(sysid, args.request_streams)
+            if sink is not None and status_file is not None:
+                while True:
+                    try:
+                        status_file.write(sink.lines.get_nowait() + "\n")
+                    except queue.Empty:
+                        break
+            now = time.monotonic()
+            if now - last_flush >= 1.0:  # readable while running
+                recorder.flush()
+                if status_file is not None:
+                    status_file.flush()
+                last_flush = now
+            recorder.wait_readable(min(0.05, max(end - now, 0.0)))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        recorder.close()
+        if bus is not None:
+            bus.close()
+        if status_file is not None:
+            status_file.close()
+    seen = ", ".join(f"{s}: {n}" for s, n in sorted(recorder.heartbeats.items())) or "none"
+    print(
+        f"{_PROG}: {recorder.packets} packets ({recorder.bytes_written} bytes); "
+        f"heartbeats per sysid {seen}",
+        flush=True,
+    )
+    return EXIT_OK
