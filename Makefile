@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 PY := $(BIN)/python
 STAMP := $(VENV)/.hullwatch-installed
 
-.PHONY: install demo lint typecheck test test-fast test-slow bench clean
+.PHONY: install demo lint typecheck test test-fast test-integration test-slow bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,22 +29,29 @@ lint: install
 typecheck: install
 	$(BIN)/mypy
 
-# The test command of the README: the fast suite, then the slow/SITL stage, each timed.
+FAST := not integration and not sitl and not slow
+INTEGRATION := integration and not sitl and not slow
+SLOW := sitl or slow
+
+# The test command of the README: three timed stages (pytest's exit 5, "no tests collected",
+# fails a stage like any error).
 test: install
-	@start=$$(date +%s); \
-	$(PY) -m pytest -q -m "not slow and not sitl" -p no:cacheprovider; \
-	rc=$$?; echo "== stage test-fast: $$(( $$(date +%s) - start )) s (exit $$rc)"; \
-	[ $$rc -eq 0 ] || exit $$rc; \
-	start=$$(date +%s); \
-	$(PY) -m pytest -q -m "slow or sitl" -p no:cacheprovider; \
-	rc=$$?; echo "== stage test-slow: $$(( $$(date +%s) - start )) s (exit $$rc)"; \
-	exit $$rc
+	@for stage in fast integration slow; do \
+	  case $$stage in fast) m="$(FAST)";; integration) m="$(INTEGRATION)";; slow) m="$(SLOW)";; esac; \
+	  start=$$(date +%s); \
+	  $(PY) -m pytest -q -p no:cacheprovider -m "$$m"; rc=$$?; \
+	  echo "== stage test-$$stage: $$(( $$(date +%s) - start )) s (exit $$rc)"; \
+	  [ $$rc -eq 0 ] || exit $$rc; \
+	done
 
 test-fast: install
-	$(PY) -m pytest -q -m "not slow and not sitl"
+	$(PY) -m pytest -q -m "$(FAST)"
+
+test-integration: install
+	$(PY) -m pytest -q -m "$(INTEGRATION)"
 
 test-slow: install
-	$(PY) -m pytest -q -m "slow or sitl"
+	$(PY) -m pytest -q -m "$(SLOW)"
 
 bench: install
 	$(PY) benchmarks/bench_dekf.py

@@ -18,7 +18,13 @@ from types import FrameType
 
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from estimator.mavlink_link import LinkError
-from estimator.peer_bus import BusError, ZenohOptions, default_endpoints, validate_endpoint
+from estimator.peer_bus import (
+    BusError,
+    ZenohOptions,
+    default_endpoints,
+    to_zenoh_config,
+    validate_endpoint,
+)
 from estimator.runtime import Companion, CompanionOptions
 from estimator.wire import validate_fleet
 
@@ -176,6 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--zenoh-connect", type=_endpoint, action="append", default=None,
                    metavar="ENDPOINT", help="default tcp/127.0.0.1:7448")  # fmt: skip
     z.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
+    p.add_argument(
+        "--check-config",
+        action="store_true",
+        help="check the arguments, scenario, key and zenoh config, print the resolved endpoints, "
+        "then exit 0 without opening the MAVLink link or a Zenoh session",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -251,6 +263,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return 2
+    if args.check_config:
+        try:
+            to_zenoh_config(options.zenoh)  # reads and checks the config file
+        except BusError as exc:
+            print(f"{_PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        z = options.zenoh
+        print(
+            f"{_PROG}: config ok: sysid {options.sysid}, MAVLink {options.mavlink_url}, fleet "
+            f"{options.scenario.fleet!r}, zenoh {z.mode}, listen {', '.join(z.listen) or '-'}, "
+            f"connect {', '.join(z.connect) or '-'}"
+        )
+        return 0
     try:
         companion = Companion(options)
     except (LinkError, BusError, OSError, ValueError) as exc:

@@ -537,6 +537,8 @@ class Companion:
     def _set_engagement(self, state: str, reason: str) -> None:
         if state != self.engagement or reason != self.engagement_reason:
             _LOG.info("sysid %d: %s (%s)", self.sysid, state, reason)
+        if state == Engagement.ENGAGING and self.engagement != Engagement.ENGAGING:
+            self._takeoff_sent_s = None  # a new attempt: airborne already means stream at once
         self.engagement = state
         self.engagement_reason = reason
 

@@ -62,6 +62,7 @@ __all__ = [
     "COMMANDS",
     "KEY_KINDS",
     "MAGIC",
+    "MAX_RANGE_M",
     "MAX_STATUS_BYTES",
     "MAX_TARGETS",
     "MAX_VEHICLES",
@@ -119,6 +120,8 @@ __all__ = [
 MAGIC: Final = b"HW"
 WIRE_VERSION: Final = 1
 MAX_TARGETS: Final = 64
+#: Largest range a RANGES message may carry [m] (10,000 km).
+MAX_RANGE_M: Final = 1.0e7
 MAX_VEHICLES: Final = 1024
 MAX_STATUS_BYTES: Final = 60_000
 MAX_REASON_BYTES: Final = 1024
@@ -427,7 +430,8 @@ class PoseMessage:
 class RangesMessage:
     """Range measurements (eq. 4) of the sensor on vehicle ``sender`` at sensing time ``t_s``.
 
-    A missing measurement is simply absent; every range is finite and ≥ 0.
+    A missing measurement is simply absent; every range is finite, ≥ 0 and ≤ :data:`MAX_RANGE_M`
+    (a larger value is no measurement of anything a UAV could see, and would overflow a filter).
     """
 
     sender: int
@@ -440,8 +444,8 @@ class RangesMessage:
         _common(self, self.sender, self.k, self.t_s)
         ids = _id_array("target_ids", self.target_ids, _U32_MAX, max_count=MAX_TARGETS)
         ranges = _float_array("range_m", self.range_m, (ids.shape[0],))
-        if np.any(ranges < 0.0):
-            raise WireError("value", "range_m must be >= 0")
+        if np.any(ranges < 0.0) or np.any(ranges > MAX_RANGE_M):
+            raise WireError("value", f"range_m must be in [0, {MAX_RANGE_M:g}] m")
         object.__setattr__(self, "target_ids", ids)
         object.__setattr__(self, "range_m", ranges)
 

@@ -34,9 +34,17 @@ def _subcommands() -> tuple[Callable[[Any], None], ...]:
     """Each subcommand module's ``register(subparsers)``: it adds its parser(s) with
     ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code. Imported here, not at
     module level, because those modules use this module's parser class and exit codes."""
-    from gcs import commands, monitor, router
+    from gcs import commands, launch, monitor, record, replay, report, router
 
-    return (monitor.register, commands.register, router.register)
+    return (
+        monitor.register,
+        commands.register,
+        router.register,
+        launch.register,
+        record.register,
+        report.register,
+        replay.register,
+    )
 
 
 class OneLineParser(argparse.ArgumentParser):

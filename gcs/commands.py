@@ -397,7 +397,7 @@ def _track(
     where = ", ".join(options.connect) or "the configured endpoints"
     while True:
         now = time.monotonic()
-        if connected_at is None and bus.peer_count() > 0:
+        if connected_at is None and (bus.peer_count() > 0 or bus.connected_sessions()):
             connected_at = now
         settled = connected_at is not None and now - connected_at >= _ZENOH_SETTLE_S
         if args.sysid is not None and args.sysid in alive.sysids():

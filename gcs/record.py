@@ -195,6 +195,12 @@ def run(args: argparse.Namespace) -> int:
         recorder.close()
         if bus is not None:
             bus.close()
+        if sink is not None and status_file is not None:
+            while True:
+                try:
+                    status_file.write(sink.lines.get_nowait() + "\n")
+                except queue.Empty:
+                    break
         if status_file is not None:
             status_file.close()
     seen = ", ".join(f"{s}: {n}" for s, n in sorted(recorder.heartbeats.items())) or "none"

@@ -19,6 +19,7 @@ from hypothesis.extra import numpy as hnp
 
 from estimator import wire
 from estimator.wire import (
+    MAX_RANGE_M,
     ClockKind,
     ClockMessage,
     DekfMessage,
@@ -76,7 +77,7 @@ def ranges_messages(draw: st.DrawFn) -> RangesMessage:
         k=draw(step),
         t_s=draw(finite),
         target_ids=draw(unique_ids(m, 2**32 - 1)),
-        range_m=draw(hnp.arrays(np.float64, (m,), elements=st.floats(0.0, 1e12))),
+        range_m=draw(hnp.arrays(np.float64, (m,), elements=st.floats(0.0, MAX_RANGE_M))),
     )
 
 

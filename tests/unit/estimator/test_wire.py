@@ -580,3 +580,16 @@ def test_status_body_is_compact_json() -> None:
     payload = wire.encode(status(), FLEET)
     (size,) = struct.unpack_from("<I", payload, 26)
     assert json.loads(payload[30:]) == status().body and size == len(payload) - 30
+
+
+def test_absurd_ranges_are_rejected_at_the_boundary() -> None:
+    """A finite but absurd range (1e300 m) would overflow the filter: the wire refuses it."""
+    from estimator.wire import MAX_RANGE_M, RangesMessage, WireError
+
+    with pytest.raises(WireError) as exc:
+        RangesMessage(sender=1, k=0, t_s=0.0, target_ids=np.array([1]), range_m=np.array([1e300]))
+    assert exc.value.reason == "value"
+    ok = RangesMessage(
+        sender=1, k=0, t_s=0.0, target_ids=np.array([1]), range_m=np.array([MAX_RANGE_M])
+    )
+    assert ok.range_m[0] == MAX_RANGE_M

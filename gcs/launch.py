@@ -1,0 +1,512 @@
+"""``hullwatch-gcs up``: the whole demo with one command (issue 5 §1).
+
+Starts, on loopback with Zenoh in peer mode and no router (DESIGN.md §4–§5):
+
+1. one companion per UAV (``python -m estimator --autostart``), each listening on Zenoh port
+   ``zenoh_port + sysid`` and connecting to the simulator's ``zenoh_port``;
+2. the recorder (``python -m gcs record``: the tlog from the simulator's command port, the
+   companions' status as JSONL);
+3. the live monitor (``python -m gcs monitor`` on the GCS port), unless ``--no-monitor``;
+4. the simulator (``python -m vehicle_sim``), airborne by default, free running at
+   ``--speedup`` or in ``--lockstep``, for ``--duration`` seconds of fleet time.
+
+Every port is checked before anything starts; a taken one is named with the option that moves
+it. The run ends when the simulator's duration is reached, on Ctrl-C or SIGTERM, or when a
+process dies; every process started is then stopped (SIGTERM, a bounded wait, SIGKILL), and
+``report`` turns the flat run folder into ``metrics.json`` and the figures. The folder
+(``--record DIR``, default ``runs/<timestamp>/``) holds ``mavlink.tlog``, ``status.jsonl``,
+``truth.jsonl``, ``companion-<sysid>.jsonl``, the processes' logs, ``run.json`` (what was run),
+``metrics.json``, CSV and PNG.
+
+Programs are started as ``sys.executable -m …``, so ``up`` works from a venv whose console
+scripts are not on PATH.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import errno
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
+from gcs.records import RecordError
+from gcs.report import MANIFEST_FILE, RunSettings, summary, write_report
+
+__all__ = ["Ports", "port_conflict", "register", "run"]
+
+_PROG = "hullwatch-gcs up"
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+_STOP_WAIT_S = 10.0  # per shutdown: SIGTERM, then SIGKILL after this
+_READY_WAIT_S = 30.0  # a companion must print "ready" within this (wall)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Ports:
+    """The loopback ports of one ``up`` (DESIGN.md §4–§5 defaults)."""
+
+    companion_base: int = 14540  # vehicle i's companion link: UDP base + i
+    gcs: int = 14550  # the monitor's UDP port (the simulator's GCS target)
+    command: int = 18570  # the simulator's GCS socket (commands, the recorder)
+    zenoh: int = 7448  # simulator TCP; companion s listens on zenoh + s
+
+    def __post_init__(self) -> None:
+        for name in ("companion_base", "gcs", "command", "zenoh"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
+                raise ValueError(f"{name} port must be in [1, 65535], got {value!r}")
+
+    def wanted(self, vehicles: int, monitor: bool) -> list[tuple[int, int, str, str]]:
+        """(port, socket type, what, option) of every port this run binds."""
+        out: list[tuple[int, int, str, str]] = [
+            (self.companion_base + i, socket.SOCK_DGRAM, f"companion link of vehicle {i + 1}",
+             "--companion-port BASE")
+            for i in range(vehicles)
+        ]  # fmt: skip
+        out.append((self.command, socket.SOCK_DGRAM, "simulator GCS/command port",
+                    "--command-port PORT"))  # fmt: skip
+        if monitor:
+            out.append((self.gcs, socket.SOCK_DGRAM, "monitor GCS port", "--gcs-port PORT"))
+        out.append((self.zenoh, socket.SOCK_STREAM, "simulator Zenoh", "--zenoh-port BASE"))
+        out += [
+            (self.zenoh + s, socket.SOCK_STREAM, f"Zenoh of companion {s}", "--zenoh-port BASE")
+            for s in range(1, vehicles + 1)
+        ]
+        return out
+
+
+def port_conflict(ports: Ports, vehicles: int, *, monitor: bool) -> str | None:
+    """One line naming the first port of this run already in use (None if all are free)."""
+    seen: set[tuple[int, int]] = set()
+    for port, kind, what, option in ports.wanted(vehicles, monitor):
+        proto = "udp" if kind == socket.SOCK_DGRAM else "tcp"
+        if not 1 <= port <= 65535:
+            return f"port {port}/{proto} ({what}) is out of range; choose another with {option}"
+        if (port, kind) in seen:
+            return f"port {port}/{proto} ({what}) is used twice; choose another with {option}"
+        seen.add((port, kind))
+        probe = socket.socket(socket.AF_INET, kind)
+        try:
+            if kind == socket.SOCK_STREAM:
+                # TIME_WAIT leftovers of a previous run are no conflict; a listener is.
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind(("127.0.0.1", port))
+        except OSError as exc:
+            reason = "is already in use" if exc.errno == errno.EADDRINUSE else exc.strerror
+            return f"port {port}/{proto} ({what}) {reason}; choose another with {option}"
+        finally:
+            probe.close()
+    return None
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= value <= 250:
+        raise argparse.ArgumentTypeError(f"{value} must be in [1, 250]")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port {value} must be in [1, 65535]")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed {value} must be >= 0")
+    return value
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``up`` subcommand."""
+    p = subparsers.add_parser(
+        "up",
+        help="run the demo: simulator, one companion per UAV, recorder, live monitor",
+        description="Start hullwatch-sim and one companion per UAV on loopback (Zenoh peer "
+        "mode, no router), engage tracking, show the live monitor, and at the end stop "
+        "everything and write the run folder with metrics.json and the figures.",
+    )
+    p.add_argument("--vehicles", type=_count, default=None, metavar="N", help="UAVs (default 3)")
+    world = p.add_mutually_exclusive_group()
+    world.add_argument("--case", choices=("sync", "spread"), default=None, help="default spread")
+    world.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="TOML file")
+    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default="unicycle")
+    p.add_argument("--profile", choices=("rates", "velocity"), default="rates",
+                   help="companion setpoint profile (default rates)")  # fmt: skip
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speedup", type=_positive, default=None, metavar="X",
+                      help="fleet time / wall time (default 1)")  # fmt: skip
+    pace.add_argument("--lockstep", action="store_true", help="simulator steps with companions")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+                   help="seconds of fleet time (default: until Ctrl-C)")  # fmt: skip
+    p.add_argument("--start", choices=("airborne", "ground"), default="airborne")
+    p.add_argument("--seed", type=_seed, default=0, help="sensor noise seed (default 0)")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="run folder (default runs/<timestamp>/)")  # fmt: skip
+    p.add_argument("--no-monitor", action="store_true", help="no live table (scripts, CI)")
+    p.add_argument("--no-figures", action="store_true", help="metrics.json and CSV only")
+    ports = p.add_argument_group("ports (all on 127.0.0.1)")
+    ports.add_argument("--companion-port", type=_port, default=14540, metavar="BASE",
+                       help="UDP companion links BASE + i (default 14540)")  # fmt: skip
+    ports.add_argument("--gcs-port", type=_port, default=14550, metavar="PORT",
+                       help="UDP port of the monitor (default 14550)")  # fmt: skip
+    ports.add_argument("--command-port", type=_port, default=18570, metavar="PORT",
+                       help="UDP GCS/command port of the simulator (default 18570)")  # fmt: skip
+    ports.add_argument("--zenoh-port", type=_port, default=7448, metavar="BASE",
+                       help="TCP Zenoh: simulator BASE, companion s BASE+s (7448)")  # fmt: skip
+    p.set_defaults(func=run)
+
+
+@dataclass
+class _Child:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log: Path | None
+    essential: bool = True  # its death ends the run
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def last_line(self) -> str:
+        if self.log is None:
+            return ""
+        try:
+            lines = [x for x in self.log.read_text(errors="replace").splitlines() if x.strip()]
+        except OSError:
+            return ""
+        return lines[-1].strip() if lines else ""
+
+    def output(self) -> str:
+        if self.log is None:
+            return ""
+        try:
+            return self.log.read_text(errors="replace")
+        except OSError:
+            return ""
+
+
+@dataclass
+class _Launcher:
+    directory: Path
+    children: list[_Child] = field(default_factory=list)
+    _logs: list[IO[bytes]] = field(default_factory=list)
+
+    def spawn(
+        self, name: str, argv: Sequence[str], *, to_terminal: bool = False, essential: bool = True
+    ) -> _Child:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        log: Path | None = None
+        if to_terminal:
+            out: int | IO[bytes] | None = None
+        else:
+            log = self.directory / f"{name}.log"
+            handle = log.open("wb")
+            self._logs.append(handle)
+            out = handle
+        popen = subprocess.Popen(
+            list(argv),
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT if out is not None else None,
+            env=env,
+            start_new_session=True,  # Ctrl-C reaches `up` only; `up` stops them in order
+        )
+        child = _Child(name, popen, log, essential)
+        self.children.append(child)
+        return child
+
+    def stop_all(self, wait_s: float = _STOP_WAIT_S) -> dict[str, int | None]:
+        """SIGTERM every child still running, wait up to ``wait_s`` for all, SIGKILL the rest."""
+        for child in self.children:
+            if child.alive():
+                with contextlib.suppress(ProcessLookupError):
+                    child.popen.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + wait_s
+        for child in self.children:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+        codes: dict[str, int | None] = {}
+        for child in self.children:
+            if child.alive():
+                with contextlib.suppress(ProcessLookupError):
+                    child.popen.kill()
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    child.popen.wait(timeout=5.0)
+                codes[child.name] = None  # killed
+            else:
+                codes[child.name] = child.popen.returncode
+        for handle in self._logs:
+            with contextlib.suppress(OSError):
+                handle.close()
+        return codes
+
+
+class _Stop:
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    def __call__(self, signum: int, frame: FrameType | None) -> None:
+        self.signal = signum
+
+
+def _default_folder() -> Path:
+    base = Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    folder, n = base, 1
+    while folder.exists():
+        n += 1
+        folder = base.with_name(f"{base.name}-{n}")
+    return folder
+
+
+def _scenario(args: argparse.Namespace, vehicles: int | None) -> Scenario:
+    if args.scenario is not None:
+        sc = load_scenario(args.scenario)
+        if vehicles is not None:
+            sc = dataclasses.replace(sc, trackers=vehicles)
+        return sc
+    return paper_scenario(args.case or "spread", trackers=vehicles or 3)
+
+
+def _world_args(args: argparse.Namespace, vehicles: int) -> list[str]:
+    if args.scenario is not None:
+        return ["--scenario", str(args.scenario.resolve())]
+    return ["--case", args.case or "spread"]
+
+
+def _wait_ready(children: Sequence[_Child], stop: _Stop, wall_s: float) -> _Child | None:
+    """Wait until each child printed ``ready``; return the first that died or timed out."""
+    deadline = time.monotonic() + wall_s
+    pending = list(children)
+    while pending and stop.signal is None:
+        for child in list(pending):
+            if "ready" in child.output():
+                pending.remove(child)
+            elif not child.alive():
+                return child
+        if time.monotonic() > deadline:
+            return pending[0] if pending else None
+        time.sleep(0.05)
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    """The ``up`` subcommand; returns the exit code."""
+    monitor = not args.no_monitor
+    try:
+        scenario = _scenario(args, args.vehicles)
+        ports = Ports(
+            companion_base=args.companion_port,
+            gcs=args.gcs_port,
+            command=args.command_port,
+            zenoh=args.zenoh_port,
+        )
+    except (ScenarioError, ValueError, OSError) as exc:
+        print(f"{_PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    n = scenario.trackers
+    conflict = port_conflict(ports, n, monitor=monitor)
+    if conflict is not None:
+        print(f"{_PROG}: error: {conflict}", file=sys.stderr)
+        return EXIT_FAILURE
+    directory: Path = args.record or _default_folder()
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"{_PROG}: error: cannot create {directory}: {exc.strerror}", file=sys.stderr)
+        return EXIT_FAILURE
+    manifest: dict[str, Any] = {
+        "program": "hullwatch-gcs up",
+        "case": None if args.scenario is not None else (args.case or "spread"),
+        "scenario_file": None,
+        "trackers": n,
+        "fleet": scenario.fleet,
+        "vehicle_model": args.vehicle_model,
+        "profile": args.profile,
+        "start": args.start,
+        "initial_state": "paper_safe" if args.start == "airborne" else "ground",
+        "lockstep": bool(args.lockstep),
+        "speedup": None if args.lockstep else (args.speedup or 1.0),
+        "duration_s": args.duration,
+        "seed": args.seed,
+        "height_offset_m": 0.0,
+        "ports": {
+            "companion_base": ports.companion_base,
+            "gcs": ports.gcs,
+            "command": ports.command,
+            "zenoh": ports.zenoh,
+        },
+        "wall_s": None,
+    }
+    if args.scenario is not None:
+        try:
+            shutil.copyfile(args.scenario, directory / "scenario.toml")
+        except OSError as exc:
+            print(f"{_PROG}: error: cannot copy {args.scenario}: {exc.strerror}", file=sys.stderr)
+            return EXIT_FAILURE
+        manifest["scenario_file"] = "scenario.toml"
+    _write_manifest(directory, manifest)
+
+    stop = _Stop()
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    launcher = _Launcher(directory)
+    py = sys.executable
+    hub = f"tcp/127.0.0.1:{ports.zenoh}"
+    world = _world_args(args, n)
+    code = EXIT_OK
+    sim_wall_s: float | None = None
+    try:
+        companions = []
+        for sysid in range(1, n + 1):
+            argv = [
+                py, "-m", "estimator", "--sysid", str(sysid), *world, "--trackers", str(n),
+                "--mavlink", f"udpin:127.0.0.1:{ports.companion_base + sysid - 1}",
+                "--zenoh-listen", f"tcp/127.0.0.1:{ports.zenoh + sysid}",
+                "--zenoh-connect", hub, "--profile", args.profile, "--autostart",
+                "--record", str(directory),
+            ]  # fmt: skip
+            if args.lockstep:
+                argv.append("--lockstep")
+            companions.append(launcher.spawn(f"companion-{sysid}", argv))
+        launcher.spawn(
+            "record",
+            [py, "-m", "gcs", "record", str(directory), "--mavlink",
+             f"udpout:127.0.0.1:{ports.command}", "--fleet", scenario.fleet,
+             "--zenoh-connect", hub],
+        )  # fmt: skip
+        failed = _wait_ready(companions, stop, _READY_WAIT_S)
+        if failed is not None:
+            why = failed.last_line() or "no output"
+            state = "exited" if not failed.alive() else "not ready"
+            print(f"{_PROG}: error: {failed.name} {state}: {why}", file=sys.stderr)
+            return _finish(launcher, EXIT_FAILURE, directory)
+        if stop.signal is not None:
+            return _finish(launcher, 130, directory)
+        if monitor:
+            launcher.spawn(
+                "monitor",
+                [py, "-m", "gcs", "monitor", "--mavlink", f"udpin:127.0.0.1:{ports.gcs}",
+                 "--fleet", scenario.fleet, "--zenoh-connect", hub],
+                to_terminal=True,
+                essential=False,
+            )  # fmt: skip
+        sim_argv = [
+            py, "-m", "vehicle_sim", "--vehicles", str(n), *world,
+            "--vehicle-model", args.vehicle_model, "--start", args.start,
+            "--seed", str(args.seed), "--record", str(directory),
+            "--companion-port", str(ports.companion_base), "--companion-bind-port", "0",
+            "--gcs-bind", f"127.0.0.1:{ports.command}",
+            "--gcs-target", f"127.0.0.1:{ports.gcs}",
+            "--zenoh-listen", hub,
+        ]  # fmt: skip
+        if args.lockstep:
+            sim_argv.append("--lockstep")
+        else:
+            sim_argv += ["--speedup", repr(args.speedup or 1.0)]
+        if args.duration is not None:
+            sim_argv += ["--duration", repr(args.duration)]
+        sim_started = time.monotonic()
+        sim = launcher.spawn("sim", sim_argv)
+        print(
+            f"{_PROG}: {n} UAVs, {len(scenario.vessels)} vessels, case {scenario.name}, "
+            + ("lockstep" if args.lockstep else f"speedup {args.speedup or 1.0:g}")
+            + (f", {args.duration:g} s" if args.duration else ", until Ctrl-C")
+            + f" → {directory}",
+            file=sys.stderr,
+            flush=True,
+        )
+        while stop.signal is None:
+            if not sim.alive():
+                sim_wall_s = time.monotonic() - sim_started
+                if sim.popen.returncode != 0:
+                    why = sim.last_line() or "no output"
+                    print(f"{_PROG}: error: the simulator exited with code "
+                          f"{sim.popen.returncode}: {why}", file=sys.stderr)  # fmt: skip
+                    code = EXIT_FAILURE
+                break
+            dead = [c for c in launcher.children if c.essential and c is not sim and not c.alive()]
+            if dead:
+                c = dead[0]
+                print(f"{_PROG}: error: {c.name} exited with code {c.popen.returncode}: "
+                      f"{c.last_line() or 'no output'}", file=sys.stderr)  # fmt: skip
+                code = EXIT_FAILURE
+                break
+            time.sleep(0.1)
+        if sim_wall_s is None:
+            sim_wall_s = time.monotonic() - sim_started
+        if stop.signal is not None:
+            print(f"{_PROG}: stopping ({signal.Signals(stop.signal).name})", file=sys.stderr)
+    finally:
+        codes = launcher.stop_all()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    killed = [name for name, c in codes.items() if c is None]
+    if killed:
+        print(f"{_PROG}: warning: killed after {_STOP_WAIT_S:g} s: {', '.join(killed)}",
+              file=sys.stderr)  # fmt: skip
+    manifest["wall_s"] = sim_wall_s
+    manifest["exit_codes"] = codes
+    _write_manifest(directory, manifest)
+    settings = RunSettings(
+        scenario=scenario,
+        vehicle_model=args.vehicle_model,
+        initial_state=manifest["initial_state"],
+        profile=args.profile,
+        wall_s=sim_wall_s,
+    )
+    try:
+        document, _written = write_report(directory, settings, make_figures=not args.no_figures)
+    except (RecordError, ValueError, OSError) as exc:
+        print(f"{_PROG}: error: no report: {exc}", file=sys.stderr)
+        return EXIT_FAILURE if code == EXIT_OK else code
+    print(summary(document), flush=True)
+    print(f"run folder: {directory}", flush=True)
+    if stop.signal is not None and code == EXIT_OK:
+        return EXIT_OK  # Ctrl-C is the normal end of an open-ended run
+    return code
+
+
+def _finish(launcher: _Launcher, code: int, directory: Path) -> int:
+    launcher.stop_all()
+    print(f"{_PROG}: logs in {directory}", file=sys.stderr)
+    return code
+
+
+def _write_manifest(directory: Path, manifest: dict[str, Any]) -> None:
+    (directory / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
