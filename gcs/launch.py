@@ -346,6 +346,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"{_PROG}: error: {conflict}", file=sys.stderr)
         return EXIT_FAILURE
     directory: Path = args.record or _default_folder()
+    if directory.is_dir() and any(
+        (directory / name).exists() for name in ("truth.jsonl", "mavlink.tlog", MANIFEST_FILE)
+    ):
+        print(f"{_PROG}: error: {directory} already holds a run; choose another --record DIR",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_USAGE
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
