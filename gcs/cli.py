@@ -29,7 +29,6 @@ EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
 
-
 def _subcommands() -> tuple[Callable[[Any], None], ...]:
     """Each subcommand module's ``register(subparsers)``: it adds its parser(s) with
     ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code. Imported here, not at

@@ -316,7 +316,7 @@ def _wait_ready(children: Sequence[_Child], stop: _Stop, wall_s: float) -> _Chil
     pending = list(children)
     while pending and stop.signal is None:
         for child in list(pending):
-            if "ready" in child.output():
+            if any(line.strip() == "ready" for line in child.output().splitlines()):
                 pending.remove(child)
             elif not child.alive():
                 return child

@@ -89,13 +89,19 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return out
 
 
-def load_run_records(directory: Path) -> RunRecords:
-    """Parse ``truth.jsonl`` and every ``companion-<sysid>.jsonl`` of a run folder."""
+def load_run_records(directory: Path, *, truth_required: bool = True) -> RunRecords:
+    """Parse ``truth.jsonl`` and every ``companion-<sysid>.jsonl`` of a run folder.
+
+    ``truth_required=False`` (replay: a real flight has no truth) reads the companions only
+    when there is no ``truth.jsonl``.
+    """
     if not directory.is_dir():
         raise RecordError(f"{directory}: no such run folder")
-    truth = read_jsonl(directory / TRUTH_FILE)
-    if not truth:
-        raise RecordError(f"{directory / TRUTH_FILE}: no records")
+    truth: list[dict[str, Any]] = []
+    if truth_required or (directory / TRUTH_FILE).exists():
+        truth = read_jsonl(directory / TRUTH_FILE)
+        if truth_required and not truth:
+            raise RecordError(f"{directory / TRUTH_FILE}: no records")
     companions: dict[int, CompanionRecords] = {}
     for path in sorted(directory.iterdir()):
         match = _COMPANION_FILE.match(path.name)
@@ -223,7 +229,10 @@ def run_data_from_records(
     first_targets = _field(records.truth[0], "targets", f"{records.directory / TRUTH_FILE}")
     if not isinstance(first_targets, list) or not first_targets:
         raise RecordError(f"{records.directory / TRUTH_FILE}: no targets")
-    ids = sorted(int(e["id"]) for e in first_targets if isinstance(e, Mapping) and "id" in e)
+    try:
+        ids = sorted(int(e["id"]) for e in first_targets)
+    except (TypeError, KeyError, ValueError):
+        raise RecordError(f"{records.directory / TRUTH_FILE}: a target without an id") from None
     n_t, n_n, n_m = len(steps), len(companions), len(ids)
 
     target_p = np.empty((1, n_t, n_m, 3))

@@ -239,7 +239,7 @@ def replay_companion(
 
 def replay_run(directory: Path, settings: RunSettings) -> list[ReplayResult]:
     """Replay every companion of a run folder."""
-    records = load_run_records(directory)
+    records = load_run_records(directory, truth_required=False)
     sc = settings.scenario
     params = tracker_params(sc)
     prior_mean, prior_cov = target_priors(sc)

@@ -33,6 +33,7 @@ __all__ = [
     "register",
     "resolve_settings",
     "run",
+    "summary",
     "write_report",
 ]
 

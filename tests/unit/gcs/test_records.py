@@ -259,6 +259,8 @@ def test_replay_reproduces_records_and_catches_a_perturbation(
     assert result.max_gamma_deviation_rad is not None and result.max_gamma_deviation_rad <= 1e-12
     assert main(["replay", str(tmp_path), "--trackers", "1"]) == 0
     capsys.readouterr()
+    (tmp_path / "truth.jsonl").unlink()  # a real flight has no truth: replay needs none
+    assert replay_run(tmp_path, settings)[0].max_estimate_deviation <= 1e-12
 
     # A recorded estimate 1e-6 m off (an input the core did not produce) must be flagged.
     path = tmp_path / "companion-1.jsonl"
