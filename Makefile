@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 PY := $(BIN)/python
 STAMP := $(VENV)/.hullwatch-installed
 
-.PHONY: install demo lint typecheck test test-fast test-integration test-slow bench clean
+.PHONY: install demo paper lint typecheck test test-fast test-integration test-slow bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,7 +19,13 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The main job: simulator (3 UAVs, 3 vessels) + 3 companions + the live monitor, 200 s of
+# fleet time in lockstep; leaves runs/<timestamp>/ (tlog, records, metrics.json, figures).
 demo: install
+	$(BIN)/hullwatch-gcs up --lockstep --duration 200
+
+# The paper's Section IV in seconds (in-process batch, 50 seeds).
+paper: install
 	$(BIN)/hullwatch-gcs batch --paper --out runs/paper
 
 lint: install

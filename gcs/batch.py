@@ -346,8 +346,9 @@ def _split_runs(plan: _Plan, h: dict[str, FloatArray]) -> list[RunData]:
         row0 += s
 
         def cut(name: str, a: slice = a, n: int = n, s: int = s) -> FloatArray:
-            arr = h[name][:, a]  # (T, S·N, …) → (S, T, N, …)
-            return np.ascontiguousarray(np.swapaxes(arr.reshape(T, s, n, *arr.shape[2:]), 0, 1))
+            # (T, S·N, …) → (S, T, N, …) as a view: no copy of the histories (hundreds of MB)
+            arr = h[name][:, a]
+            return np.swapaxes(arr.reshape(T, s, n, *arr.shape[2:]), 0, 1)
 
         slot = phase_slots(np.arange(n), n)
         out.append(

@@ -192,6 +192,9 @@ def fuse(
 ) -> tuple[FloatArray, FloatArray]:
     """Fusion, Algorithm 1 lines 15–16: z = Σₙ π[i,n] z̃ₙ, Ω = Σₙ π[i,n] Ω̃ₙ.
 
+    The messages' Ω̃ are symmetric (the wire carries an upper triangle; a correction adds
+    C Cᵀ/σ²), so the weighted sum is too, bit for bit; it is not symmetrised again.
+
     Parameters
     ----------
     weights:
@@ -207,17 +210,13 @@ def fuse(
         # Weights (R, K) over one shared set of K messages (K, M, n): a single GEMM.
         zf = w_full @ zs.reshape(zs.shape[0], -1)
         of = w_full @ oms.reshape(oms.shape[0], -1)
-        return (
-            zf.reshape(-1, *zs.shape[1:]),
-            symmetrize(of.reshape(-1, *oms.shape[1:])),
-        )
+        return zf.reshape(-1, *zs.shape[1:]), of.reshape(-1, *oms.shape[1:])
     if w_full.ndim == 2 and zs.ndim >= 4 and zs.shape[-4] == 1:
         # Batch layout: weights (R, K) shared, messages (..., 1, K, M, n): one GEMM per batch.
         zf = w_full @ zs[..., 0, :, :, :].reshape(*zs.shape[:-4], zs.shape[-3], -1)
         of = w_full @ oms[..., 0, :, :, :, :].reshape(*oms.shape[:-5], oms.shape[-4], -1)
-        return (
-            zf.reshape(*zf.shape[:-1], *zs.shape[-2:]),
-            symmetrize(of.reshape(*of.shape[:-1], *oms.shape[-3:])),
+        return zf.reshape(*zf.shape[:-1], *zs.shape[-2:]), of.reshape(
+            *of.shape[:-1], *oms.shape[-3:]
         )
     w = w_full[..., None, :]  # (..., 1, K)
     # One matrix product over the flattened messages: no (…, K, M, n, n) temporaries.
@@ -227,7 +226,7 @@ def fuse(
     omega = (w @ oms.reshape(*oms.shape[:-3], -1))[..., 0, :].reshape(
         *np.broadcast_shapes(w.shape[:-2], oms.shape[:-4]), *oms.shape[-3:]
     )
-    return z, symmetrize(omega)
+    return z, omega
 
 
 def predict(
@@ -240,6 +239,26 @@ def predict(
     """
     mean_next = _matvec(F, mean)
     cov_next = symmetrize(F @ covariance @ F.T + Q)
+    return mean_next, cov_next
+
+
+def predict_constant_velocity(
+    mean: FloatArray, covariance: FloatArray, dt_s: float, axes: int, Q: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`predict` for the constant-velocity F = [[I, Δt·I], [0, I]], written out by blocks.
+
+    With P = [[A, B], [Bᵀ, D]]: F P Fᵀ = [[A + Δt(B + Bᵀ) + Δt²D, B + Δt D], [Bᵀ + Δt D, D]].
+    Same numbers as the general form (to rounding) at about half the cost, and exactly symmetric.
+    """
+    a = axes
+    mean_next = mean.copy()
+    mean_next[..., :a] += dt_s * mean[..., a:]
+    cov_next = covariance + Q
+    d_dt = dt_s * covariance[..., a:, a:]
+    b = covariance[..., :a, a:]
+    cov_next[..., :a, a:] += d_dt
+    cov_next[..., a:, :a] += d_dt
+    cov_next[..., :a, :a] += dt_s * (b + np.swapaxes(b, -1, -2)) + dt_s * d_dt
     return mean_next, cov_next
 
 

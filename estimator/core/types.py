@@ -7,6 +7,7 @@ pose is a bug upstream and must not silently become a NaN setpoint).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,8 @@ class NonFiniteInputError(ValueError):
 def as_finite(name: str, value: Any) -> FloatArray:
     """Return ``value`` as a float64 array, raising if any element is NaN or Inf."""
     array = np.asarray(value, dtype=np.float64)
-    if not np.all(np.isfinite(array)):
+    # One pass: any NaN/Inf makes the sum non-finite; a non-finite sum of finite values
+    # (overflow) is then told apart by the exact element-wise check.
+    if not math.isfinite(float(np.sum(array))) and not np.all(np.isfinite(array)):
         raise NonFiniteInputError(f"{name} contains NaN or Inf")
     return array

@@ -96,9 +96,9 @@ class Up:
                 os.kill(pid, signal.SIGKILL)
 
 
-def _start_up(directory: Path, *extra: str) -> Up:
+def _start_up(directory: Path, *extra: str, ports: list[str] | None = None) -> Up:
     argv = [sys.executable, "-m", "gcs", "up", "--no-monitor", "--record", str(directory),
-            *_port_args(), *extra]  # fmt: skip
+            *(ports or _port_args()), *extra]  # fmt: skip
     popen = subprocess.Popen(
         argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
@@ -220,9 +220,12 @@ def test_tlog_holds_heartbeats_of_every_vehicle(up_run: tuple[Path, str, str]) -
     assert stamps == sorted(stamps) and abs(stamps[0] - time.time()) < 3600
 
 
-def test_sigterm_ends_an_open_ended_run_cleanly(tmp_path: Path) -> None:
+def test_commands_work_while_up_runs_and_sigterm_ends_it_cleanly(tmp_path: Path) -> None:
     directory = tmp_path / "run"
-    up = _start_up(directory, "--lockstep", "--no-figures")
+    ports = _port_args()
+    command_port = ports[ports.index("--command-port") + 1]
+    zenoh_port = ports[ports.index("--zenoh-port") + 1]
+    up = _start_up(directory, "--lockstep", "--no-figures", ports=ports)
     try:
         record = directory / "companion-1.jsonl"
         deadline = time.monotonic() + 60
@@ -233,6 +236,19 @@ def test_sigterm_ends_an_open_ended_run_cleanly(tmp_path: Path) -> None:
             time.sleep(0.1)
         assert up.popen.poll() is None, up.popen.communicate(timeout=5)
         assert len(up.children) >= VEHICLES + 2, up.children
+        # Issue 5 §3: commands work while `up` runs — MAVLink to the simulator's command port,
+        # `track` to the companions' queryable, and a monitor snapshot of the same fleet.
+        mav = ["--mavlink", f"udpout:127.0.0.1:{command_port}"]
+        guided = _gcs("mode", "GUIDED", "--sysid", "2", *mav, "--timeout", "15")
+        assert guided.returncode == 0, guided.stdout + guided.stderr
+        zen = ["--zenoh-connect", f"tcp/127.0.0.1:{zenoh_port}", "--timeout", "15"]
+        for action in ("stop", "start"):
+            track = _gcs("track", action, "--sysid", "3", *zen)
+            assert track.returncode == 0, track.stdout + track.stderr
+        snap = _gcs("monitor", "--once", "--json", *mav, "--no-zenoh")
+        assert snap.returncode == 0, snap.stderr
+        seen = json.loads(snap.stdout.strip().splitlines()[-1])
+        assert {v["sysid"] for v in seen["vehicles"]} == set(range(1, VEHICLES + 1)), seen
         up.popen.send_signal(signal.SIGTERM)
         code, out, err = up.wait(60)
         assert code == 0, err

@@ -442,3 +442,20 @@ def test_information_form_round_trip_hand_value() -> None:
     mean, cov = dekf.state_form(z, omega)
     np.testing.assert_allclose(mean, [2.0, 1.0])
     np.testing.assert_allclose(cov, P)
+
+
+@pytest.mark.parametrize("model", [PAPER_MODEL, SURFACE_MODEL], ids=lambda m: m.name)
+def test_block_prediction_equals_the_general_form_and_is_exactly_symmetric(
+    model: TargetModel,
+) -> None:
+    rng = np.random.default_rng(7)
+    n = model.dim
+    A = rng.standard_normal((5, 2, n, n))
+    P = A @ np.swapaxes(A, -1, -2) + n * np.eye(n)
+    x = rng.standard_normal((5, 2, n))
+    F, Q = model.transition_matrix(0.1), model.process_noise(0.1, 0.0025)
+    m1, P1 = dekf.predict(x, P, F, Q)
+    m2, P2 = dekf.predict_constant_velocity(x, P, 0.1, model.axes, Q)
+    np.testing.assert_allclose(m2, m1, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(P2, P1, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(P2, np.swapaxes(P2, -1, -2))
