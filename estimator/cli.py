@@ -20,10 +20,10 @@ from estimator.core.scenario import Scenario, ScenarioError, load_scenario, pape
 from estimator.mavlink_link import LinkError
 from estimator.peer_bus import (
     BusError,
-    ZenohOptions,
+    add_zenoh_arguments,
     default_endpoints,
     to_zenoh_config,
-    validate_endpoint,
+    zenoh_options_from_args,
 )
 from estimator.runtime import Companion, CompanionOptions
 from estimator.wire import validate_fleet
@@ -98,13 +98,6 @@ def _baud(text: str) -> int:
     return value
 
 
-def _endpoint(text: str) -> str:
-    try:
-        return validate_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def _fleet(text: str) -> str:
     try:
         return validate_fleet(text)
@@ -175,13 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FRACTION",
         help="free running: fuse after this fraction of a step (default 0.5)",
     )
-    z = p.add_argument_group("zenoh")
-    z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
-    z.add_argument("--zenoh-listen", type=_endpoint, action="append", default=None,
-                   metavar="ENDPOINT", help="default tcp/127.0.0.1:<7448+sysid>")  # fmt: skip
-    z.add_argument("--zenoh-connect", type=_endpoint, action="append", default=None,
-                   metavar="ENDPOINT", help="default tcp/127.0.0.1:7448")  # fmt: skip
-    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
+    add_zenoh_arguments(
+        p.add_argument_group("zenoh"),
+        listen_help="default tcp/127.0.0.1:<7448+sysid>",
+        connect_help="default tcp/127.0.0.1:7448",
+    )
     p.add_argument(
         "--check-config",
         action="store_true",
@@ -221,12 +212,7 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
     """Build the companion's options; raises ScenarioError / ValueError / OSError (one line)."""
     scenario = _scenario(args)
     defaults = default_endpoints("companion", args.sysid)
-    zenoh = ZenohOptions(
-        mode=args.zenoh_mode,
-        listen=tuple(args.zenoh_listen) if args.zenoh_listen else defaults.listen,
-        connect=tuple(args.zenoh_connect) if args.zenoh_connect else defaults.connect,
-        config_file=args.zenoh_config,
-    )
+    zenoh = zenoh_options_from_args(args, defaults)
     url = args.mavlink or f"udpin:127.0.0.1:{14539 + args.sysid}"
     return CompanionOptions(
         sysid=args.sysid,

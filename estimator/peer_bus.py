@@ -21,6 +21,7 @@ raised by a callback is caught, logged once per key and counted in
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import re
@@ -566,3 +567,40 @@ def _port_of(endpoint: str) -> str:
     address = re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
     port = address.rpartition(":")[2]
     return f":{port}" if port.isdigit() else ""
+
+
+# --- command-line options shared by every program that opens a bus ---------------------------
+
+
+def endpoint_argument(text: str) -> str:
+    """argparse ``type=`` for a Zenoh endpoint: one clear line for a malformed one."""
+    try:
+        return validate_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_zenoh_arguments(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    *,
+    listen_help: str,
+    connect_help: str,
+) -> None:
+    """``--zenoh-mode``, ``--zenoh-listen``, ``--zenoh-connect`` (both repeatable) and
+    ``--zenoh-config``; read them back with :func:`zenoh_options_from_args`."""
+    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    parser.add_argument("--zenoh-listen", type=endpoint_argument, action="append", default=None,
+                        metavar="ENDPOINT", help=listen_help)  # fmt: skip
+    parser.add_argument("--zenoh-connect", type=endpoint_argument, action="append", default=None,
+                        metavar="ENDPOINT", help=connect_help)  # fmt: skip
+    parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
+
+
+def zenoh_options_from_args(args: argparse.Namespace, defaults: ZenohOptions) -> ZenohOptions:
+    """The options of :func:`add_zenoh_arguments`, endpoints not given taken from ``defaults``."""
+    return ZenohOptions(
+        mode=args.zenoh_mode,
+        listen=tuple(args.zenoh_listen) if args.zenoh_listen else defaults.listen,
+        connect=tuple(args.zenoh_connect) if args.zenoh_connect else defaults.connect,
+        config_file=args.zenoh_config,
+    )

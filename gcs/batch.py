@@ -47,13 +47,8 @@ from vehicle_sim.core.range_sensor import (
     measure_ranges,
     sensor_rngs,
 )
-from vehicle_sim.core.vessel import (
-    ConstantVelocityVessel,
-    SinusoidVessel,
-    VesselSpec,
-    WaypointVessel,
-    vessel_states,
-)
+from vehicle_sim.core.vessel import VesselSpec, vessel_states
+from vehicle_sim.core.world import vessel_from_config
 
 ProgressCallback = Callable[[int], None]
 
@@ -74,33 +69,8 @@ class BatchConfig:
 
 
 def vessels_from_config(configs: Sequence[VesselConfig]) -> tuple[VesselSpec, ...]:
-    """The scenario's vessel descriptions as vehicle_sim motion models."""
-    out: list[VesselSpec] = []
-    for v in configs:
-        if v.kind == "sinusoid":
-            out.append(
-                SinusoidVessel(
-                    offset_ned_m=v.offset_ned_m,
-                    amplitude_ned_m=v.amplitude_ned_m,
-                    angular_rate_rad_s=v.angular_rate_rad_s,
-                    velocity_ned_mps=v.velocity_ned_mps,
-                )
-            )
-        elif v.kind == "waypoints":
-            out.append(
-                WaypointVessel(
-                    waypoints_ned_m=v.waypoints_ned_m, speed_mps=v.speed_mps, loop=v.loop
-                )
-            )
-        else:
-            out.append(
-                ConstantVelocityVessel(
-                    initial_position_ned_m=v.offset_ned_m,
-                    initial_velocity_ned_mps=v.velocity_ned_mps,
-                    process_noise_q_tilde=v.process_noise_q_tilde,
-                )
-            )
-    return tuple(out)
+    """The scenario's vessel descriptions as vehicle_sim motion models (as the simulator)."""
+    return tuple(vessel_from_config(v) for v in configs)
 
 
 def sensor_params(scenario: Scenario) -> RangeSensorParams:

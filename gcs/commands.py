@@ -30,7 +30,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from estimator.peer_bus import BusError, PeerBus, ZenohOptions, validate_endpoint
+from estimator.peer_bus import (
+    BusError,
+    PeerBus,
+    ZenohOptions,
+    add_zenoh_arguments,
+    zenoh_options_from_args,
+)
 from estimator.wire import (
     WireError,
     decode_reply,
@@ -71,7 +77,6 @@ __all__ = [
     "run_mavlink",
     "run_track",
     "sysid_arg",
-    "zenoh_endpoint_arg",
     "zenoh_options",
 ]
 
@@ -114,13 +119,6 @@ def mavlink_url_arg(text: str) -> str:
 def fleet_arg(text: str) -> str:
     try:
         return validate_fleet(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def zenoh_endpoint_arg(text: str) -> str:
-    try:
-        return validate_endpoint(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -178,35 +176,20 @@ def _mavlink_options(p: argparse.ArgumentParser) -> None:
 
 
 def zenoh_options(p: argparse.ArgumentParser) -> None:
-    """--fleet, --zenoh-connect, --zenoh-listen, --zenoh-config (shared with the monitor)."""
+    """--fleet and the Zenoh options (shared with the monitor and the recorder)."""
     p.add_argument(
         "--fleet", type=fleet_arg, default="default", help="fleet name (default 'default')"
     )
-    p.add_argument(
-        "--zenoh-connect",
-        type=zenoh_endpoint_arg,
-        action="append",
-        default=None,
-        metavar="EP",
-        help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_CONNECT})",
+    add_zenoh_arguments(
+        p,
+        listen_help="zenoh endpoint to listen on (default tcp/127.0.0.1:0)",
+        connect_help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_CONNECT})",
     )
-    p.add_argument(
-        "--zenoh-listen",
-        type=zenoh_endpoint_arg,
-        action="append",
-        default=None,
-        metavar="EP",
-        help="zenoh endpoint to listen on (default tcp/127.0.0.1:0)",
-    )
-    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
 
 
 def build_zenoh_options(args: argparse.Namespace) -> ZenohOptions:
-    return ZenohOptions(
-        mode="peer",
-        listen=tuple(args.zenoh_listen or ("tcp/127.0.0.1:0",)),
-        connect=tuple(args.zenoh_connect or (DEFAULT_ZENOH_CONNECT,)),
-        config_file=args.zenoh_config,
+    return zenoh_options_from_args(
+        args, ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(DEFAULT_ZENOH_CONNECT,))
     )
 
 

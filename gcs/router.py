@@ -35,6 +35,7 @@ from estimator.peer_bus import (
     PeerBus,
     ZenohOptions,
     config_value,
+    endpoint_argument,
     validate_endpoint,
 )
 
@@ -383,13 +384,6 @@ def resolve(
 # -- the command ------------------------------------------------------------------------------
 
 
-def _endpoint(text: str) -> str:
-    try:
-        return validate_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def register(subparsers: Any) -> None:
     """Add ``router`` to ``hullwatch-gcs``'s subparsers (``func(args) -> exit code``)."""
     p = subparsers.add_parser(
@@ -406,7 +400,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--listen",
         action="append",
-        type=_endpoint,
+        type=endpoint_argument,
         default=None,
         metavar="ENDPOINT",
         help="endpoint to listen on, e.g. tls/0.0.0.0:7447 (repeatable; default: the config "
@@ -415,7 +409,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--connect",
         action="append",
-        type=_endpoint,
+        type=endpoint_argument,
         default=None,
         metavar="ENDPOINT",
         help="another router to connect to (repeatable)",

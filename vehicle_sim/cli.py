@@ -17,7 +17,13 @@ from pathlib import Path
 from types import FrameType
 
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
-from estimator.peer_bus import BusError, ZenohOptions, to_zenoh_config, validate_endpoint
+from estimator.peer_bus import (
+    BusError,
+    ZenohOptions,
+    add_zenoh_arguments,
+    to_zenoh_config,
+    zenoh_options_from_args,
+)
 from vehicle_sim.core.world import home_line_ned_m
 from vehicle_sim.mavlink_endpoint import EndpointConfig
 from vehicle_sim.runtime import SimOptions, Simulator, TargetsOnly
@@ -104,13 +110,6 @@ def _home(text: str) -> tuple[float, float, float]:
     return lat, lon, alt
 
 
-def _endpoint(text: str) -> str:
-    try:
-        return validate_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command line (every address and port is an option)."""
     p = _Parser(
@@ -194,19 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tcp-port", type=_port, default=5760, help="TCP base port (--link tcp)")
     z = p.add_argument_group("zenoh")
     z.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no ranges, no lockstep)")
-    z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
-    z.add_argument(
-        "--zenoh-listen",
-        type=_endpoint,
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="default tcp/127.0.0.1:7448",
-    )
-    z.add_argument(
-        "--zenoh-connect", type=_endpoint, action="append", default=None, metavar="ENDPOINT"
-    )
-    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config")
+    add_zenoh_arguments(z, listen_help="default tcp/127.0.0.1:7448", connect_help="none by default")
     p.add_argument(
         "--targets-only",
         action="store_true",
@@ -288,11 +275,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         zenoh = None
         if not args.no_zenoh:
-            zenoh = ZenohOptions(
-                mode=args.zenoh_mode,
-                listen=tuple(args.zenoh_listen or ("tcp/127.0.0.1:7448",)),
-                connect=tuple(args.zenoh_connect or ()),
-                config_file=args.zenoh_config,
+            zenoh = zenoh_options_from_args(
+                args, ZenohOptions(listen=("tcp/127.0.0.1:7448",), connect=())
             )
         options = SimOptions(
             scenario=scenario,
