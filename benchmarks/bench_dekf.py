@@ -2,7 +2,8 @@
 
 One DEKF step per (tracker, target) is Algorithm 1 for one filter step with a range every step:
 ``dekf.correct`` (lines 6–11) → ``dekf.fuse`` with the tracker's Metropolis weights over a
-complete graph (lines 15–16) → ``dekf.state_form`` (line 17) → ``dekf.predict`` (lines 19–21).
+complete graph (lines 15–16) → ``dekf.state_form`` (line 17) → ``dekf.predict_constant_velocity``
+(lines 19–21, the block form the tracker step uses; equal to ``dekf.predict`` to 1e-12).
 Only the public functions of :mod:`estimator.core.dekf` are called, so the figures follow the
 core as it is optimised.
 
@@ -178,7 +179,7 @@ def dekf_step(
     t2 = time.perf_counter()
     posterior_mean, posterior_cov = dekf.state_form(z, omega)
     t3 = time.perf_counter()
-    mean_next, cov_next = dekf.predict(posterior_mean, posterior_cov, F, Q)
+    mean_next, cov_next = dekf.predict_constant_velocity(posterior_mean, posterior_cov, DT_S, 3, Q)
     if phase_s is not None:
         phase_s[:] = (t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3)
     return posterior_mean, mean_next, cov_next
