@@ -9,13 +9,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import math
 import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
+from estimator.core import cli_values
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from estimator.mavlink_link import LinkError
 from estimator.peer_bus import (
@@ -42,50 +42,11 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def _number(text: str, *, positive: bool = False, non_negative: bool = False) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text!r} must be finite")
-    if positive and value <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    if non_negative and value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return value
-
-
-def _positive(text: str) -> float:
-    return _number(text, positive=True)
-
-
-def _non_negative(text: str) -> float:
-    return _number(text, non_negative=True)
-
-
-def _finite(text: str) -> float:
-    return _number(text)
-
-
-def _sysid(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= value <= 250:
-        raise argparse.ArgumentTypeError(f"sysid {value} must be in [1, 250]")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= value <= 250:
-        raise argparse.ArgumentTypeError(f"{value} must be in [1, 250]")
-    return value
+_positive = cli_values.positive_float
+_non_negative = cli_values.non_negative_float
+_finite = cli_values.finite_float
+_sysid = cli_values.integer_in(1, 250, what="sysid")
+_count = cli_values.integer_in(1, 250)
 
 
 def _baud(text: str) -> int:

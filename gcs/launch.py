@@ -29,7 +29,6 @@ import contextlib
 import dataclasses
 import errno
 import json
-import math
 import os
 import shutil
 import signal
@@ -44,6 +43,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any
 
+from estimator.core import cli_values
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from gcs.records import RecordError
 from gcs.report import MANIFEST_FILE, RunSettings, summary, write_report
@@ -114,44 +114,10 @@ def port_conflict(ports: Ports, vehicles: int, *, monitor: bool) -> str | None:
     return None
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= value <= 250:
-        raise argparse.ArgumentTypeError(f"{value} must be in [1, 250]")
-    return value
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port {value} must be in [1, 65535]")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed {value} must be >= 0")
-    return value
+_positive = cli_values.positive_float
+_count = cli_values.integer_in(1, 250)
+_port = cli_values.integer_in(1, 65535, what="port")
+_seed = cli_values.integer_in(0, what="seed")
 
 
 def register(subparsers: Any) -> None:

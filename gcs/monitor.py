@@ -31,6 +31,7 @@ from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
+from estimator.core import cli_values
 from estimator.peer_bus import BusError, PeerBus, to_zenoh_config
 from estimator.wire import (
     StatusMessage,
@@ -59,24 +60,8 @@ _PROG = "hullwatch-gcs monitor"
 _STATUS_STALE_S = 3.0
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return value
-
-
-def _rate(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= value <= 50:
-        raise argparse.ArgumentTypeError(f"{value} must be in [0, 50] Hz")
-    return value
+_positive = cli_values.positive_float
+_rate = cli_values.integer_in(0, 50, unit=" Hz")
 
 
 def register(subparsers: Any) -> None:

@@ -24,6 +24,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from estimator.core import cli_values
 from estimator.peer_bus import BusError, PeerBus
 from estimator.wire import StatusMessage, WireError, decode_sample, key_all
 from gcs.commands import (
@@ -44,24 +45,8 @@ STATUS_FILE = "status.jsonl"
 _PROG = "hullwatch-gcs record"
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return value
-
-
-def _rate(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= value <= 50:
-        raise argparse.ArgumentTypeError(f"{value} must be in [0, 50] Hz")
-    return value
+_positive = cli_values.positive_float
+_rate = cli_values.integer_in(0, 50, unit=" Hz")
 
 
 def register(subparsers: Any) -> None:

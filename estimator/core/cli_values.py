@@ -1,0 +1,65 @@
+"""Command-line value parsers shared by hullwatch-sim, hullwatch-companion and hullwatch-gcs.
+
+Pure text → value functions for argparse's ``type=``: a bad value raises
+:class:`argparse.ArgumentTypeError` with a short reason, which every program prints as one line
+and exit code 2. (In the core so that vehicle_sim, which may import only estimator's core and
+protocol, shares them too.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+
+def real(text: str, *, minimum: float | None = None, strict: bool = False) -> float:
+    """A finite number, ``> minimum`` (``strict``) or ``>= minimum``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number")
+    if minimum is not None and (value <= minimum if strict else value < minimum):
+        relation = ">" if strict else ">="
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number {relation} {minimum:g}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    return real(text, minimum=0.0, strict=True)
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0."""
+    return real(text, minimum=0.0)
+
+
+def finite_float(text: str) -> float:
+    """Any finite number."""
+    return real(text)
+
+
+def integer_in(
+    low: int, high: int | None = None, *, what: str = "", unit: str = ""
+) -> Callable[[str], int]:
+    """A parser of integers in [low, high] (no upper bound when ``high`` is None)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low or (high is not None and value > high):
+            bounds = f"in [{low}, {high}]" if high is not None else f">= {low}"
+            label = f"{what} " if what else ""
+            raise argparse.ArgumentTypeError(f"{label}{value} must be {bounds}{unit}")
+        return value
+
+    return parse
+
+
+#: A UDP/TCP port number, 0 (any) to 65535.
+port = integer_in(0, 65535, what="port")

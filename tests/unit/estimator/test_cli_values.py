@@ -1,0 +1,46 @@
+"""The shared command-line value parsers: good values pass, bad ones give one short reason."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from estimator.core import cli_values
+
+
+@pytest.mark.parametrize(
+    ("parser", "text", "value"),
+    [
+        (cli_values.positive_float, "2.5", 2.5),
+        (cli_values.non_negative_float, "0", 0.0),
+        (cli_values.finite_float, "-3", -3.0),
+        (cli_values.integer_in(1, 250), "250", 250),
+        (cli_values.integer_in(0), "0", 0),
+        (cli_values.port, "65535", 65535),
+    ],
+)
+def test_good_values(parser, text: str, value: float) -> None:  # type: ignore[no-untyped-def]
+    assert parser(text) == value
+
+
+@pytest.mark.parametrize(
+    ("parser", "text", "reason"),
+    [
+        (cli_values.positive_float, "0", "> 0"),
+        (cli_values.positive_float, "nan", "finite"),
+        (cli_values.positive_float, "inf", "finite"),
+        (cli_values.positive_float, "ten", "not a number"),
+        (cli_values.non_negative_float, "-0.1", ">= 0"),
+        (cli_values.integer_in(1, 250, what="sysid"), "251", "sysid 251 must be in [1, 250]"),
+        (cli_values.integer_in(1, 250), "2.5", "not an integer"),
+        (cli_values.integer_in(0, 50, unit=" Hz"), "51", "[0, 50] Hz"),
+        (cli_values.integer_in(0, what="seed"), "-1", "seed -1 must be >= 0"),
+        (cli_values.port, "70000", "port 70000"),
+    ],
+)
+def test_bad_values_give_one_short_reason(parser, text: str, reason: str) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(argparse.ArgumentTypeError) as exc:
+        parser(text)
+    message = str(exc.value)
+    assert reason in message and "\n" not in message
