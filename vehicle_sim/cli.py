@@ -171,16 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _read_key(path: Path) -> bytes:
-    data = path.read_bytes()
-    if len(data) == 32:
-        return data
-    text = data.decode("ascii", errors="replace").strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    raise ValueError(f"{path}: a signing key must be 32 raw bytes or 64 hex characters")
+    return cli_values.signing_key(path.read_bytes(), str(path))
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:

@@ -63,3 +63,16 @@ def integer_in(
 
 #: A UDP/TCP port number, 0 (any) to 65535.
 port = integer_in(0, 65535, what="port")
+
+
+def signing_key(data: bytes, source: str) -> bytes:
+    """A MAVLink 2 signing key from a key file's bytes: 32 raw bytes or 64 hex characters."""
+    if len(data) == 32:
+        return data
+    text = data.decode("ascii", errors="replace").strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    raise ValueError(f"{source}: a signing key must be 32 raw bytes or 64 hex characters")

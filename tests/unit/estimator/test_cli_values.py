@@ -44,3 +44,12 @@ def test_bad_values_give_one_short_reason(parser, text: str, reason: str) -> Non
         parser(text)
     message = str(exc.value)
     assert reason in message and "\n" not in message
+
+
+def test_signing_key_raw_hex_and_bad() -> None:
+    raw = bytes(range(32))
+    assert cli_values.signing_key(raw, "k") == raw
+    assert cli_values.signing_key((raw.hex() + "\n").encode(), "k") == raw
+    for bad in (b"short", b"z" * 64, bytes(33)):
+        with pytest.raises(ValueError, match="k: a signing key must be"):
+            cli_values.signing_key(bad, "k")
