@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "integration"))
 sys.path.insert(0, str(REPO))
@@ -40,6 +42,22 @@ def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     ticks = os.sysconf("SC_CLK_TCK")
     return (int(fields[11]) + int(fields[12])) / ticks  # utime + stime
+
+
+def _window(directory: Path, sysid: int, k0: int, k1: int) -> list[dict[str, Any]]:
+    lines = (directory / f"companion-{sysid}.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if k0 <= r["k"] < k1]
+
+
+def _window_latency_ms(directory: Path, sysid: int, k0: int, k1: int) -> list[float]:
+    rows = _window(directory, sysid, k0, k1)
+    return [1e3 * r["latency_s"] for r in rows if r.get("latency_s") is not None]
+
+
+def _partial_steps(directory: Path, sysid: int, k0: int, k1: int) -> int:
+    """Steps fused without every neighbour (a fusion deadline hit)."""
+    rows = _window(directory, sysid, k0, k1)
+    return sum(len(r["fused"]) < 1 + len(r["neighbours"]) for r in rows)
 
 
 def real_time(seconds: float, directory: Path) -> dict[str, Any]:
@@ -71,6 +89,8 @@ def real_time(seconds: float, directory: Path) -> dict[str, Any]:
         wait_for(streaming, 30, "streaming")
         time.sleep(2.0)  # settle
         pids = {s: p.popen.pid for s, p in fleet.companions.items()}
+        with lock:
+            k0 = max(int(status[s]["k"]) for s in status)
         cpu0 = {s: _cpu_s(pid) for s, pid in pids.items()}
         t0 = time.monotonic()
         time.sleep(seconds)
@@ -78,10 +98,16 @@ def real_time(seconds: float, directory: Path) -> dict[str, Any]:
         cpu = {s: 100.0 * (_cpu_s(pid) - cpu0[s]) / wall for s, pid in pids.items()}
         with lock:
             loops = {s: status[s]["loop"] for s in status}
+            k1 = min(int(status[s]["k"]) for s in status)
+        fleet.stop_all()  # flushes the records
+        latency = {s: _window_latency_ms(directory, s, k0, k1) for s in pids}
         return {
+            "steps_measured": k1 - k0,
             "cpu_percent_of_one_core": cpu,
-            "latency_p50_ms": {s: 1e3 * loop["latency_p50_s"] for s, loop in loops.items()},
-            "latency_p99_ms": {s: 1e3 * loop["latency_p99_s"] for s, loop in loops.items()},
+            "latency_p50_ms": {s: float(np.median(v)) for s, v in latency.items()},
+            "latency_p99_ms": {s: float(np.percentile(v, 99)) for s, v in latency.items()},
+            "latency_max_ms": {s: float(np.max(v)) for s, v in latency.items()},
+            "fused_partial_steps": {s: _partial_steps(directory, s, k0, k1) for s in pids},
             "zenoh_bytes_per_step": {s: loop["zenoh_bytes_per_step"] for s, loop in loops.items()},
         }
     finally:
@@ -124,7 +150,9 @@ def main() -> int:
         print(
             f"companion {s}: CPU {rt['cpu_percent_of_one_core'][s]:5.1f} % of a core, "
             f"latency median {rt['latency_p50_ms'][s]:.2f} ms p99 {rt['latency_p99_ms'][s]:.2f} "
-            f"ms, Zenoh {rt['zenoh_bytes_per_step'][s]:.0f} B/step"
+            f"ms max {rt['latency_max_ms'][s]:.1f} ms, Zenoh {rt['zenoh_bytes_per_step'][s]:.0f} "
+            f"B/step, {rt['fused_partial_steps'][s]} of {rt['steps_measured']} steps fused "
+            "without every peer"
         )
     print(
         f"lockstep 3 x 3: {ls['fleet_s']:.0f} s of fleet time in {ls['wall_s']:.1f} s wall = "

@@ -187,6 +187,7 @@ class MavlinkLink:
         self.commands: dict[int, CommandState] = {}
         self.identity = _Identity()
         self._streams: _StreamRequest | None = None
+        self._backlog = False
         self._conn: Any = None
         self.last_message_s: float | None = None
         self._opened_s = clock()
@@ -271,16 +272,26 @@ class MavlinkLink:
             return int(fd)
         return None
 
-    def wait(self, timeout_s: float, also: tuple[int, ...] = ()) -> None:
-        """Block up to ``timeout_s`` until input may be available (here or on ``also``)."""
+    def wait(self, timeout_s: float, also: tuple[int, ...] = ()) -> tuple[bool, set[int]]:
+        """Block up to ``timeout_s`` until input may be available (here or on ``also``).
+
+        Returns (whether :meth:`poll` may find something, the ready descriptors of ``also``).
+        Without a descriptor to watch (closed, or a link ``select`` cannot take) the link always
+        counts as ready.
+        """
         timeout_s = max(0.0, timeout_s)
         fd = self.fileno()
         fds = [*also] if fd is None else [fd, *also]
         if not fds:
             time.sleep(timeout_s)
-            return
-        with contextlib.suppress(OSError, ValueError):
-            select.select(fds, [], [], timeout_s)
+            return True, set()
+        if self._backlog:
+            timeout_s = 0.0  # the last poll stopped at its cap: parse on at once
+        try:
+            ready = set(select.select(fds, [], [], timeout_s)[0])
+        except (OSError, ValueError):
+            return True, set(also)
+        return fd is None or self._backlog or fd in ready, ready - {fd}
 
     def next_seq(self) -> int:
         """The sequence number the next message sent will carry."""
@@ -292,6 +303,7 @@ class MavlinkLink:
         conn = self._conn
         if conn is None:
             return out
+        self._backlog = True  # until the parser runs dry below
         for _ in range(_MAX_MESSAGES_PER_POLL):
             try:
                 msg = conn.recv_match(blocking=False)
@@ -300,6 +312,7 @@ class MavlinkLink:
                 _LOG.debug("recv on %s: %s", self.url, exc)
                 break
             if msg is None:
+                self._backlog = False
                 break
             name = msg.get_type()
             if name == "BAD_DATA":

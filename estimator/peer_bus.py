@@ -29,7 +29,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Final, Literal, Protocol
+from typing import Any, Final, Literal, Protocol
 
 import zenoh
 
@@ -289,6 +289,19 @@ class Publisher(Declaration):
             raise BusError(f"zenoh put on {self.key}: {_one_line(exc)}") from None
 
 
+def _direct(callback: Callable[[zenoh.Sample], None]) -> Any:
+    """``callback`` run on zenoh's own receiving thread (``indirect=False``).
+
+    The default hands every sample to one Python thread per subscriber: a thread wake and
+    a GIL hand-off per sample, about half a percent of a core per companion and a few
+    hundred µs of latency. Older zenoh-python without the (unstable) flag gets the default.
+    """
+    try:
+        return zenoh.handlers.Callback(callback, indirect=False)
+    except (TypeError, AttributeError):
+        return callback
+
+
 def _undeclare_quietly(handle: _Undeclarable, key: str) -> None:
     try:
         handle.undeclare()
@@ -394,18 +407,28 @@ class PeerBus:
             raise BusError("zenoh session is closed")
 
     def publisher(
-        self, key: str, *, drop_if_congested: bool = True, express: bool = True
+        self,
+        key: str,
+        *,
+        drop_if_congested: bool = True,
+        express: bool = True,
+        remote_only: bool = False,
     ) -> Publisher:
         """Declare a publisher on ``key``.
 
         Telemetry defaults: express (no batching delay) and dropped under congestion rather
         than blocking the caller's loop. Use ``drop_if_congested=False`` for handshakes that
-        must arrive (lockstep clock).
+        must arrive (lockstep clock). ``remote_only`` skips this session's own subscribers
+        (a companion's ``…/dekf/*`` subscriber would otherwise decode its own messages).
         """
         self._check_open()
+        locality = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         try:
             handle = self._session.declare_publisher(
-                key, congestion_control=_congestion(drop_if_congested), express=express
+                key,
+                congestion_control=_congestion(drop_if_congested),
+                express=express,
+                allowed_destination=locality,
             )
         except zenoh.ZError as exc:
             raise BusError(f"zenoh publisher on {key}: {_one_line(exc)}") from None
@@ -431,6 +454,8 @@ class PeerBus:
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Declaration:
         """Call ``callback(key, payload)`` on a zenoh thread for every PUT matching ``key_expr``.
 
+        The callback runs on zenoh's receiving thread itself (no hand-off to a Python thread
+        per subscriber): it must be short and must not call back into the session.
         DELETE samples are ignored. Exceptions in ``callback`` are caught and counted.
         """
         self._check_open()
@@ -444,7 +469,7 @@ class PeerBus:
                 self._callback_failed(key, exc)
 
         try:
-            handle = self._session.declare_subscriber(key_expr, on_sample)
+            handle = self._session.declare_subscriber(key_expr, _direct(on_sample))
         except zenoh.ZError as exc:
             raise BusError(f"zenoh subscriber on {key_expr}: {_one_line(exc)}") from None
         declaration = Declaration(self, handle, key_expr)

@@ -17,7 +17,6 @@ is counted. Transport callbacks only fill the mailboxes; everything else happens
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import queue
@@ -27,12 +26,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from estimator.clock import FleetClock, RateLimiter, step_of
 from estimator.core.dekf import metropolis_row
+from estimator.core.fence import Geofence, cap_body_rates, cap_velocity
 from estimator.core.frames import geodetic_to_ned
 from estimator.core.reference_path import phase_slots, rank_among_live
 from estimator.core.rotation import (
@@ -59,6 +59,7 @@ from estimator.core.tracker import (
     predict_only,
 )
 from estimator.core.types import FloatArray
+from estimator.jsonl import JsonlWriter
 from estimator.mailbox import DropCounters, LatestMailbox, StepMailbox
 from estimator.mavlink_link import LinkMessage, MavlinkLink, Stack
 from estimator.peer_bus import PeerBus, Publisher, ZenohOptions
@@ -103,8 +104,10 @@ _CMD_NAV_TAKEOFF = 22
 _CMD_DO_SET_MODE = 176
 _CMD_ARM = 400
 _RESULT_ACCEPTED = 0
+# What the loop reads, no more: every MAVLink message parsed costs ~40 µs of the companion's CPU.
 _STREAM_RATES_HZ = {
-    "SYSTEM_TIME": 10.0,
+    "SYSTEM_TIME": 2.0,  # the boot→Unix offset only: it is constant while the autopilot runs
+    "GPS_RAW_INT": 0.0,  # off on this link (unused; the GCS link keeps its own rate)
     "ATTITUDE": 10.0,
     "LOCAL_POSITION_NED": 10.0,
     "GLOBAL_POSITION_INT": 10.0,
@@ -115,6 +118,9 @@ _POSE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL
 _STEP_WINDOW = 50
 _MAX_RANGE_M = 100_000.0  # messages further than this from the current step are invalid ("window")
 _KEEP_STEPS = 8
+_EPOCH_LISTEN_S = 1.5  # "auto": listen this long for a fleet epoch before announcing our own
+_EPOCH_REPEAT_S = 1.0  # "auto": the epoch in use is announced on …/clock at this period
+_IDLE_TICK_S = 0.05  # longest sleep of the loop with nothing to do (timers are coarser)
 
 
 class Engagement:
@@ -262,6 +268,11 @@ class Companion:
         self._target_index = {int(t): j for j, t in enumerate(self.target_ids)}
         prior_mean, prior_cov = target_priors(sc)
         self.n_state = int(prior_mean.shape[-1])
+        self._fence = Geofence(
+            options.fence_radius_m, options.fence_min_height_m, options.fence_max_height_m
+        )
+        self._triu = np.triu_indices(self.n_state)
+        self._slot_of: tuple[tuple[int, ...], float] | None = None
         index = options.sysid - 1
         positions, _att, gammas = initial_tracker_states(
             sc if sc.trackers > index else _with_trackers(sc, index + 1), "paper_safe"
@@ -292,6 +303,10 @@ class Companion:
         self.stack: Stack | None = None
         self.fleet_clock: FleetClock | None = None
         self._clock_epoch_heard: float | None = None
+        self._auto_epoch = False  # --epoch auto with a stack other than the Hullwatch simulator
+        self._epoch_listen_until_s = 0.0
+        self._epoch_limiter = RateLimiter(_EPOCH_REPEAT_S, clock)
+        self._epoch_conflict_warned = False
         self._last_system_time: tuple[int, int] | None = None
         self._mode: int | None = None
         self._armed = False
@@ -321,13 +336,9 @@ class Companion:
         self.latency_s: list[float] = []
         self._tick_started_s = clock()
         self.zenoh_bytes = 0
-        self._record: IO[str] | None = None
-        self._records_pending = 0
+        self._record: JsonlWriter | None = None
         if options.record_dir is not None:
-            options.record_dir.mkdir(parents=True, exist_ok=True)
-            self._record = (options.record_dir / f"companion-{self.sysid}.jsonl").open(
-                "w", encoding="utf-8"
-            )
+            self._record = JsonlWriter(options.record_dir / f"companion-{self.sysid}.jsonl")
         self.link = MavlinkLink(
             options.mavlink_url,
             sysid=options.sysid,
@@ -354,9 +365,14 @@ class Companion:
 
     def _declare(self) -> None:
         bus, fleet, me = self.bus, self.fleet, self.sysid
-        self._pub_dekf: Publisher = bus.publisher(key_dekf(fleet, me), drop_if_congested=False)
-        self._pub_gamma: Publisher = bus.publisher(key_gamma(fleet, me), drop_if_congested=False)
-        self._pub_pose: Publisher = bus.publisher(key_pose(fleet, me))
+        # remote_only: our own subscribers to …/dekf/* etc. would only decode and drop them.
+        self._pub_dekf: Publisher = bus.publisher(
+            key_dekf(fleet, me), drop_if_congested=False, remote_only=True
+        )
+        self._pub_gamma: Publisher = bus.publisher(
+            key_gamma(fleet, me), drop_if_congested=False, remote_only=True
+        )
+        self._pub_pose: Publisher = bus.publisher(key_pose(fleet, me), remote_only=True)
         self._pub_status: Publisher = bus.publisher(key_status(fleet, me))
         self._pub_clock: Publisher = bus.publisher(key_clock(fleet), drop_if_congested=False)
         bus.subscribe(key_all(fleet, "dekf"), self._on_dekf)
@@ -371,6 +387,14 @@ class Companion:
     def _wake(self) -> None:
         with contextlib.suppress(OSError):  # buffer full: the loop is awake anyway
             self._wake_w.send(b"w")
+
+    def _wake_if_fusable(self, k: int) -> None:
+        # Only the message that completes the pending step's set wakes the loop (one wake per
+        # step, not one per message). The loop sets _pending before it checks the mailboxes,
+        # and a callback stores before it reads _pending, so no completion is missed.
+        pending = self._pending
+        if pending is not None and pending.k == k and self._peers_in(pending):
+            self._wake()
 
     def _drain_wake(self) -> None:
         with contextlib.suppress(OSError):
@@ -405,7 +429,7 @@ class Companion:
             return
         if self._in_window("dekf", msg.k):
             self.dekf_box.put(msg.sender, msg.k, msg)
-            self._wake()
+            self._wake_if_fusable(msg.k)
 
     def _on_gamma(self, key: str, payload: bytes) -> None:
         try:
@@ -415,7 +439,7 @@ class Companion:
             return
         if msg.sender != self.sysid and self._in_window("gamma", msg.k):
             self.gamma_box.put(msg.sender, msg.k, msg)
-            self._wake()
+            self._wake_if_fusable(msg.k)
 
     def _on_pose(self, key: str, payload: bytes) -> None:
         try:
@@ -447,8 +471,12 @@ class Companion:
         if msg.kind is ClockKind.STEP:
             self._steps.put(msg)
             self._wake()
-        elif msg.kind is ClockKind.EPOCH and self._clock_epoch_heard is None:
-            self._clock_epoch_heard = msg.epoch_unix_s
+        elif msg.kind is ClockKind.EPOCH and msg.sender != self.sysid:
+            heard = self._clock_epoch_heard
+            # The fleet's epoch is the earliest one announced (design §2 "auto"): every process
+            # converges on it whatever order they start in.
+            if heard is None or msg.epoch_unix_s < heard:
+                self._clock_epoch_heard = msg.epoch_unix_s
 
     def _on_alive(self, key: str, alive: bool) -> None:
         sysid = sysid_from_key(key)
@@ -461,6 +489,7 @@ class Companion:
                 self._live.discard(sysid)
         if not alive:
             self.poses.discard(sysid)
+            self._wake()  # a lockstep step may have been waiting for it
 
     def _on_cmd(self, payload: bytes) -> bytes:
         try:
@@ -750,6 +779,8 @@ class Companion:
             clock = FleetClock(self.scenario.epoch_unix_s)
         else:
             clock = FleetClock(self._clock_epoch_heard)
+            self._auto_epoch = True
+            self._epoch_listen_until_s = self._clock() + _EPOCH_LISTEN_S
         self.fleet_clock = clock
         if self._last_system_time is not None:
             clock.on_system_time(*self._last_system_time)
@@ -900,7 +931,11 @@ class Companion:
             _LOG.debug("publish failed: %s", exc)
 
     def _slot(self, live: tuple[int, ...]) -> float:
-        return float(phase_slots(rank_among_live(self.sysid, live), len(live)))
+        cached = self._slot_of
+        if cached is None or cached[0] != live:
+            cached = (live, float(phase_slots(rank_among_live(self.sysid, live), len(live))))
+            self._slot_of = cached
+        return cached[1]
 
     def _peers_in(self, p: _Pending) -> bool:
         dekf, gamma = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
@@ -1000,12 +1035,17 @@ class Companion:
             )
             self._put(self._pub_clock, encode(ack, self.fleet))
         setpoint, seq = self._send_setpoint(u, law_rotation)
+        latency: float | None = None
         if seq is not None:  # input read at the tick that began the step → setpoint sent
-            self.latency_s.append(self._clock() - p.input_s)
+            latency = self._clock() - p.input_s
+            self.latency_s.append(latency)
             if len(self.latency_s) > 100_000:
                 del self.latency_s[:50_000]
         self._publish_pose(p)
-        self._write_record(p, state_k, diag, u, setpoint, dekf, present, gammas, g_peers, slot)
+        self._write_record(
+            p, state_k, diag, u, setpoint, dekf, present, gammas, g_peers, slot,
+            position_law, law_rotation, latency,
+        )  # fmt: skip
         self._last_k = p.k
         self._count("steps")
         self._pending = None
@@ -1049,6 +1089,7 @@ class Companion:
             lo, hi = self.params.u_min[0], self.params.u_max[0]
             thrust = min(1.0, max(0.0, (v - lo) / (hi - lo))) if hi > lo else 0.0
             if commanding:
+                rates = self._fence_rates(v, rates, law_rotation)
                 setpoint = {"surge_mps": v, "body_rates_rad_s": list(rates), "thrust": thrust}
                 if can_send:
                     seq = self.link.send_rates(rates, thrust)
@@ -1067,21 +1108,27 @@ class Companion:
         pos = self._pose.position_ned_m
         if pos is None:
             return velocity
-        out = velocity.copy()
-        height = -float(pos[2])
-        o = self.options
-        if height < o.fence_min_height_m and out[2] > 0.0:
-            out[2] = 0.0
-        if height > o.fence_max_height_m and out[2] < 0.0:
-            out[2] = 0.0
-        horizontal = pos[:2]
-        distance = float(np.hypot(*horizontal))
-        if distance > o.fence_radius_m:
-            radial = horizontal / distance
-            outward = float(out[:2] @ radial)
-            if outward > 0.0:
-                out[:2] -= outward * radial
-        return out
+        capped = cap_velocity(self._fence, pos, velocity)
+        if not np.array_equal(capped, velocity):
+            self._count("fence_caps")
+        return capped
+
+    def _fence_rates(
+        self, surge_mps: float, rates: tuple[float, float, float], rotation: FloatArray
+    ) -> tuple[float, float, float]:
+        """Cap the rates profile's body rates at the geofence (no turn further outside)."""
+        pos = self._pose.position_ned_m
+        if pos is None:
+            return rates
+        law = np.asarray(rates)
+        capped = cap_body_rates(
+            self._fence, pos, rotation, surge_mps, law, self.params.dt_s,
+            self.params.u_min[1:], self.params.u_max[1:],
+        )  # fmt: skip
+        if np.array_equal(capped, law):
+            return rates
+        self._count("fence_caps")
+        return (float(capped[0]), float(capped[1]), float(capped[2]))
 
     # ------------------------------------------------------------------ outputs
 
@@ -1130,70 +1177,62 @@ class Companion:
         gammas: dict[int, GammaMessage],
         g_peers: list[int],
         slot: float,
+        position_law: FloatArray,
+        law_rotation: FloatArray,
+        latency_s: float | None,
     ) -> None:
         if self._record is None:
             return
-        n = self.n_state
-        rows, cols = np.triu_indices(n)
+        rows, cols = self._triu
+        own = p.own
         fused = [
-            {
-                "sysid": self.sysid,
-                "k": p.k,
-                "degree": len(p.neighbours),
-                "targets": [
-                    {
-                        "id": int(tid),
-                        "information_vector": p.own.information_vector[j].tolist(),
-                        "information_matrix_upper": p.own.information_matrix[j][
-                            rows, cols
-                        ].tolist(),
-                    }
-                    for j, tid in enumerate(self.target_ids)
-                ],
-            }
+            _fused_entry(
+                self.sysid,
+                p.k,
+                len(p.neighbours),
+                self.target_ids,
+                own.information_vector,
+                own.information_matrix[:, rows, cols],
+            )
         ]
         for s in present:
             m = dekf[s]
-            fused.append(
-                {
-                    "sysid": s,
-                    "k": m.k,
-                    "degree": m.degree,
-                    "targets": [
-                        {
-                            "id": int(tid),
-                            "information_vector": m.information_vector[j].tolist(),
-                            "information_matrix_upper": m.information_matrix[j][
-                                rows, cols
-                            ].tolist(),
-                        }
-                        for j, tid in enumerate(m.target_ids)
-                    ],
-                }
-            )
+            fused.append(_fused_entry(s, m.k, m.degree, m.target_ids, m.information_vector,
+                                      m.information_matrix[:, rows, cols]))  # fmt: skip
         record = {
             "t_s": p.t_s,
             "k": p.k,
             "sysid": self.sysid,
-            "position_ned_m": p.position_ned_m.tolist(),
-            "attitude_rad": p.attitude_rad.tolist(),
+            "position_ned_m": p.position_ned_m,
+            "attitude_rad": p.attitude_rad,
+            # What the law was given (eqs. 15–16): the position with the height offset, and the
+            # attitude (measured for `rates`, the virtual one for `velocity`), so that a replay
+            # recomputes γ and u for either profile.
+            "law_position_ned_m": position_law,
+            "law_rotation": law_rotation,
             "gamma_rad": float(state_k.gamma_rad),
             "gamma_rate_rad_s": float(state_k.gamma_rate_rad_s),
             "slot_rad": slot,
             "radius_m": float(diag.radius_m),
-            "centre_ned_m": diag.centre_ned_m.tolist(),
-            "reference_point_ned_m": diag.reference_point_ned_m.tolist(),
-            "u": u.tolist(),
+            "centre_ned_m": diag.centre_ned_m,
+            "reference_point_ned_m": diag.reference_point_ned_m,
+            "u": u,
             "setpoint": setpoint,
             "engagement": self.engagement,
             "estimates": [
                 {
-                    "id": int(tid),
-                    "position_ned_m": diag.estimate_position_ned_m[j].tolist(),
-                    "velocity_ned_mps": diag.estimate_velocity_ned_mps[j].tolist(),
-                    "sigma_position_m": float(diag.sigma_position_m[j]),
+                    "id": tid,
+                    "position_ned_m": position,
+                    "velocity_ned_mps": velocity,
+                    "sigma_position_m": sigma,
                 }
-                for j, tid in enumerate(self.target_ids)
+                for tid, position, velocity, sigma in zip(
+                    self.target_ids.tolist(),
+                    diag.estimate_position_ned_m.tolist(),
+                    diag.estimate_velocity_ned_mps.tolist(),
+                    diag.sigma_position_m.tolist(),
+                    strict=True,
+                )
             ],
             "ranges": p.ranges,
             "fused": fused,
@@ -1211,12 +1250,10 @@ class Companion:
             "neighbours": list(p.neighbours),
             "min_separation_m": self._min_separation_m,
             "dropped": self.dropped(),
+            # Input read → setpoint sent [s] (None without a setpoint): benchmarks/ reads it.
+            "latency_s": latency_s,
         }
-        self._record.write(json.dumps(record, separators=(",", ":")) + "\n")
-        self._records_pending += 1
-        if self._records_pending >= 10:  # readable while running, cheap enough at 10 Hz
-            self._record.flush()
-            self._records_pending = 0
+        self._record.write(record)
 
     def status_body(self) -> dict[str, Any]:
         """The status object published at ≥ 2 Hz (and printed by the GCS)."""
@@ -1276,10 +1313,46 @@ class Companion:
 
     # ------------------------------------------------------------------ loop
 
+    def _auto_epoch_tick(self) -> None:
+        """``--epoch auto``: adopt the earliest fleet epoch heard, announce the one in use.
+
+        Before its first step a companion adopts any earlier epoch it hears (and waits
+        :data:`_EPOCH_LISTEN_S` for one); once stepping it keeps its epoch — a later, different
+        one is counted and warned about once (k would jump).
+        """
+        clock = self.fleet_clock
+        if not self._auto_epoch or clock is None:
+            return
+        heard = self._clock_epoch_heard
+        if heard is not None and heard != clock.epoch_unix_s:
+            if self._last_k is None and (clock.epoch_unix_s is None or heard < clock.epoch_unix_s):
+                clock.set_epoch(heard)
+                _LOG.info("sysid %d: fleet epoch %.0f (heard on the clock)", self.sysid, heard)
+            elif clock.epoch_unix_s is not None and heard < clock.epoch_unix_s:
+                self._count("epoch_conflicts")
+                if not self._epoch_conflict_warned:
+                    _LOG.warning("sysid %d: another fleet epoch %.0f heard while flying on %.0f",
+                                 self.sysid, heard, clock.epoch_unix_s)  # fmt: skip
+                    self._epoch_conflict_warned = True
+        if clock.epoch_unix_s is not None and self._epoch_limiter.due():
+            k = self._last_k or 0
+            msg = ClockMessage(
+                kind=ClockKind.EPOCH, sender=self.sysid, k=k, t_s=k * self.params.dt_s,
+                epoch_unix_s=float(clock.epoch_unix_s),
+            )  # fmt: skip
+            self._put(self._pub_clock, encode(msg, self.fleet))
+
     def _next_step(self) -> tuple[int, float] | None:
         """The step to start now, if any (lockstep: the simulator's STEP; else fleet time)."""
         if self.fleet_clock is None:
             return None
+        if (
+            self._auto_epoch
+            and self._last_k is None
+            and self._clock_epoch_heard is None
+            and self._clock() < self._epoch_listen_until_s
+        ):
+            return None  # an earlier process may announce the fleet's epoch
         dt = self.params.dt_s
         if self.options.lockstep:
             while True:
@@ -1314,13 +1387,17 @@ class Companion:
             return None
         return k, k * dt
 
-    def tick(self) -> None:
-        """One loop iteration: input, periodic work, the step's phases."""
+    def tick(self, link_ready: bool = True) -> None:
+        """One loop iteration: input, periodic work, the step's phases.
+
+        ``link_ready`` False (``select`` saw nothing on the MAVLink descriptor) skips the poll.
+        """
         started = self._clock()
-        messages = self.link.poll()
         self._tick_started_s = started
-        if messages:
-            self._on_telemetry(messages)
+        if link_ready:
+            messages = self.link.poll()
+            if messages:
+                self._on_telemetry(messages)
         self._identify()
         if self._heartbeat.due():
             self.link.send_heartbeat()
@@ -1342,6 +1419,7 @@ class Companion:
             self.link.request_message(0)  # HEARTBEAT now rather than in up to 1 s
             self._heartbeat_asked_s = started
         self._engage_tick()
+        self._auto_epoch_tick()
         if self._pending is None:
             ready_identity = self.stack is not None or (started - self._started_s > 3.0)
             nxt = self._next_step() if ready_identity else None
@@ -1362,22 +1440,27 @@ class Companion:
             del self._loop_busy_s[:5_000]
 
     def run(self) -> int:
-        """Loop until :attr:`stop_event` is set; returns 0."""
-        wake = (self._wake_r.fileno(),)
+        """Loop until :attr:`stop_event` is set; returns 0.
+
+        Event driven: a tick runs when MAVLink input arrives, when a Zenoh callback completes
+        what the pending step waits for (or a STEP / a peer leaving), at the fusion deadline,
+        and at least every :data:`_IDLE_TICK_S` for the timers (heartbeat, status, engagement).
+        """
+        wake_fd = self._wake_r.fileno()
+        link_ready = True
         while not self.stop_event.is_set():
-            self.tick()
-            timeout = 0.01
+            self.tick(link_ready)
+            timeout = _IDLE_TICK_S
             if self._pending is not None and not self.options.lockstep:
                 timeout = max(0.0, min(timeout, self._pending.deadline_s - self._clock()))
-            self.link.wait(timeout, also=wake)
-            self._drain_wake()
+            link_ready, ready = self.link.wait(timeout, also=(wake_fd,))
+            if wake_fd in ready:
+                self._drain_wake()
         return 0
 
     def _close_record(self) -> None:
         if self._record is not None:
-            self._record.flush()
             self._record.close()
-            self._record = None
 
     def close(self) -> None:
         """Flush records, close the Zenoh session and the MAVLink link (idempotent)."""
@@ -1391,6 +1474,21 @@ class Companion:
         self.link.close()
         for sock in (self._wake_r, self._wake_w):
             sock.close()
+
+
+def _fused_entry(
+    sysid: int, k: int, degree: int, ids: Any, vectors: FloatArray, uppers: FloatArray
+) -> dict[str, Any]:
+    """One fused message of a record (design §6): Ω̃ as its upper triangle, row-major."""
+    return {
+        "sysid": sysid,
+        "k": k,
+        "degree": degree,
+        "targets": [
+            {"id": tid, "information_vector": z, "information_matrix_upper": w}
+            for tid, z, w in zip(ids.tolist(), vectors.tolist(), uppers.tolist(), strict=True)
+        ],
+    }
 
 
 def _check_finite(*arrays: FloatArray) -> None:

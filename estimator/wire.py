@@ -246,6 +246,17 @@ def _frozen(array: npt.NDArray[Any]) -> npt.NDArray[Any]:
     return array
 
 
+def _frozen_index(array: npt.NDArray[Any]) -> IntArray:
+    return _frozen(np.asarray(array, dtype=np.intp))
+
+
+_TRIU: Final[dict[int, tuple[IntArray, IntArray]]] = {
+    n: (_frozen_index(rows), _frozen_index(cols))
+    for n, (rows, cols) in ((n, np.triu_indices(n)) for n in _STATE_SIZES)
+}
+_M = TypeVar("_M")
+
+
 def _float_array(name: str, value: object, shape: tuple[int | None, ...]) -> FloatArray:
     try:
         array = np.array(value, dtype=np.float64)
@@ -273,38 +284,69 @@ def _id_array(name: str, value: object, hi: int, *, max_count: int) -> IntArray:
         raise WireError("shape", f"{name} has {array.shape[0]} entries, at most {max_count}")
     if array.size and (int(array.min()) < 0 or int(array.max()) > hi):
         raise WireError("value", f"{name} outside [0, {hi}]")
-    result = array.astype(np.int64)  # copy
-    if np.unique(result).size != result.size:
-        raise WireError("duplicate", f"{name} has duplicate entries")
-    return _frozen(result)
+    return _frozen(_unique_ids(name, array.astype(np.int64)))  # a copy
 
 
-def _check_information_matrix(information_matrix: FloatArray) -> FloatArray:
-    """Return Ω̃ made exactly symmetric from its upper triangle; raise unless PD."""
+def _triu(n: int) -> tuple[IntArray, IntArray]:
+    """Row and column indices of the upper triangle (``np.triu_indices(n)`` order)."""
+    return _TRIU[n]
+
+
+def _check_information_matrix(
+    information_matrix: FloatArray, *, symmetric: bool = False
+) -> FloatArray:
+    """Return Ω̃ made exactly symmetric from its upper triangle; raise unless PD.
+
+    ``symmetric=True`` (the decoder, which built Ω̃ from the upper triangle) skips the symmetry
+    check and the copy. The entries must already be finite and n in :data:`_STATE_SIZES`.
+    """
     if information_matrix.shape[0] == 0:
         return information_matrix
+    rows, cols = _triu(information_matrix.shape[-1])
+    upper = information_matrix[:, rows, cols]
     # Scale each target's Ω̃ into [-1, 1]: no overflow, eigenvalue ratios unchanged.
-    scale = np.max(np.abs(information_matrix), axis=(-2, -1), keepdims=True)
-    if np.any(scale == 0.0):
+    scale = np.abs(upper).max(axis=1)
+    if not scale.all():
         raise WireError("not_pd", "information_matrix is zero for a target")
-    scaled = information_matrix / scale
-    if np.any(np.abs(scaled - np.swapaxes(scaled, -1, -2)) > SYMMETRY_RELATIVE_TOLERANCE):
-        raise WireError("not_symmetric", "information_matrix is not symmetric")
-    n = information_matrix.shape[-1]
-    upper = np.triu(np.ones((n, n), dtype=bool))
-    symmetric = np.where(upper, information_matrix, np.swapaxes(information_matrix, -1, -2))
-    scaled = np.where(upper, scaled, np.swapaxes(scaled, -1, -2))
+    if symmetric:
+        matrix = information_matrix
+    else:
+        lower = information_matrix[:, cols, rows]
+        if (np.abs(upper - lower) > SYMMETRY_RELATIVE_TOLERANCE * scale[:, None]).any():
+            raise WireError("not_symmetric", "information_matrix is not symmetric")
+        matrix = np.empty_like(information_matrix)
+        matrix[:, rows, cols] = upper
+        matrix[:, cols, rows] = upper
     try:
-        eigenvalues = np.linalg.eigvalsh(scaled)
+        eigenvalues = np.linalg.eigvalsh(matrix / scale[:, None, None])
     except np.linalg.LinAlgError as exc:
         raise WireError("not_pd", "information_matrix eigen decomposition failed") from exc
-    smallest = eigenvalues[..., 0]
-    largest = eigenvalues[..., -1]
-    if not np.all(np.isfinite(eigenvalues)) or np.any(
-        smallest <= PD_RELATIVE_TOLERANCE * np.abs(largest)
+    if (
+        not np.isfinite(eigenvalues).all()
+        or (eigenvalues[:, 0] <= PD_RELATIVE_TOLERANCE * np.abs(eigenvalues[:, -1])).any()
     ):
         raise WireError("not_pd", "information_matrix is not positive definite")
-    return _frozen(np.ascontiguousarray(symmetric))
+    return _frozen(matrix)
+
+
+def _unique_ids(name: str, ids: IntArray) -> IntArray:
+    if len(set(ids.tolist())) != ids.shape[0]:
+        raise WireError("duplicate", f"{name} has duplicate entries")
+    return ids
+
+
+def _assembled(cls: type[_M], **fields: object) -> _M:
+    """An instance of a frozen message class from fields the decoder has already validated.
+
+    The decoder checks what its wire layout cannot guarantee (finite values, unique ids, Ω̃
+    positive definite) and skips ``__post_init__``, which re-checks types and ranges the layout
+    fixes (u16 sender, u32 ids …). ``tests/property`` checks that every decoded message passes
+    the constructor's checks too.
+    """
+    obj = object.__new__(cls)
+    for name, value in fields.items():
+        object.__setattr__(obj, name, value)
+    return obj
 
 
 _FLEET_RE: Final = re.compile(r"[A-Za-z0-9_-]{1,32}")
@@ -591,7 +633,7 @@ def encode(message: Message, fleet: str) -> bytes:
     """
     if isinstance(message, DekfMessage):
         m, n = message.information_vector.shape
-        rows, cols = np.triu_indices(n)
+        rows, cols = _triu(n)
         body = b"".join(
             (
                 _DEKF_COUNTS.pack(message.degree, m, n),
@@ -751,32 +793,44 @@ def _decode_body(data: bytes, header: Header) -> Message:
             raise WireError("shape", f"DEKF with M={m}, n={n}")
         upper = n * (n + 1) // 2
         _expect_length(data, reader.offset + m * (4 + 8 * n + 8 * upper))
-        ids = reader.array(_U4, m)
-        vector = reader.array(_F8, m * n).reshape(m, n)
-        packed = reader.array(_F8, m * upper).reshape(m, upper)
-        matrix = np.zeros((m, n, n))
-        rows, cols = np.triu_indices(n)
+        ids = _unique_ids("target_ids", reader.array(_U4, m).astype(np.int64))
+        floats = reader.array(_F8, m * (n + upper))
+        if not np.isfinite(floats).all():
+            raise WireError("nonfinite", "information vector or matrix contains NaN or Inf")
+        vector = floats[: m * n].reshape(m, n).copy()
+        packed = floats[m * n :].reshape(m, upper)
+        matrix = np.empty((m, n, n))
+        rows, cols = _triu(n)
         matrix[:, rows, cols] = packed
         matrix[:, cols, rows] = packed
-        return DekfMessage(
+        return _assembled(
+            DekfMessage,
             **common,
             degree=degree,
-            target_ids=ids,
-            information_vector=vector,
-            information_matrix=matrix,
+            target_ids=_frozen(ids),
+            information_vector=_frozen(vector),
+            information_matrix=_check_information_matrix(matrix, symmetric=True),
         )
     if kind is MessageType.GAMMA:
         _expect_length(data, _HEADER.size + _GAMMA_BODY.size)
         gamma, rate, slot = reader.unpack(_GAMMA_BODY)
-        return GammaMessage(**common, gamma_rad=gamma, gamma_rate_rad_s=rate, slot_rad=slot)
+        if not (math.isfinite(gamma) and math.isfinite(rate) and math.isfinite(slot)):
+            raise WireError("nonfinite", "gamma message contains NaN or Inf")
+        return _assembled(
+            GammaMessage, **common, gamma_rad=gamma, gamma_rate_rad_s=rate, slot_rad=slot
+        )
     if kind is MessageType.POSE:
         _expect_length(data, _HEADER.size + _POSE_BODY.size)
         values = reader.array(_F8, 9)
-        return PoseMessage(
+        if not np.isfinite(values).all():
+            raise WireError("nonfinite", "pose contains NaN or Inf")
+        values = values.copy()
+        return _assembled(
+            PoseMessage,
             **common,
-            position_ned_m=values[0:3],
-            velocity_ned_mps=values[3:6],
-            attitude_rad=values[6:9],
+            position_ned_m=_frozen(values[0:3]),
+            velocity_ned_mps=_frozen(values[3:6]),
+            attitude_rad=_frozen(values[6:9]),
         )
     if kind is MessageType.RANGES:
         _need(data, _HEADER.size + _U16.size)

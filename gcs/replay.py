@@ -10,7 +10,9 @@ compared with the recorded ones; the exit code is non-zero if any deviation exce
 tolerance (1e-9 by default). A late joiner's adoption of a neighbour's message is replayed too.
 
 Also reported, for information: the largest relative deviation of the replayed own DEKF message
-and, with the ``rates`` profile (whose law uses the measured attitude), of γ.
+and of γ. The law's inputs are read from each record's ``law_position_ned_m`` and
+``law_rotation`` (the measured attitude with ``rates``, the virtual one with ``velocity``);
+records written before those fields existed give γ for the ``rates`` profile only.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class ReplayResult:
     max_estimate_deviation: float  # max |replayed − recorded| over estimates and σ [m, m/s]
     worst_k: int | None  # the step of that maximum
     max_message_deviation: float  # max relative deviation of the own DEKF message
-    max_gamma_deviation_rad: float | None  # rates profile only
+    max_gamma_deviation_rad: float | None  # None: records without the law inputs, velocity
     joined_at_k: int | None
 
 
@@ -132,7 +134,7 @@ def replay_companion(
     joined_at: int | None = None
     worst, worst_k = 0.0, None
     worst_message = 0.0
-    worst_gamma: float | None = 0.0 if profile == "rates" else None
+    worst_gamma: float | None = None
     steps = 0
     for number, line in enumerate(records.lines, start=1):
         where = f"{records.path}: record {number}"
@@ -183,8 +185,10 @@ def replay_companion(
             _relative(own.information_vector, z_rec),
             _relative(own.information_matrix, om_rec),
         )
-        if worst_gamma is not None:
-            worst_gamma = max(worst_gamma, abs(float(state.gamma_rad) - float(line["gamma_rad"])))
+        position_law, rotation, law_known = _law_inputs(line, position, attitude, height_offset_m)
+        if law_known or profile == "rates":
+            gap = abs(float(state.gamma_rad) - float(line["gamma_rad"]))
+            worst_gamma = gap if worst_gamma is None else max(worst_gamma, gap)
         neighbours = line.get("neighbours", [])
         missing = len(neighbours) - len(peers)
         weights = metropolis_row(
@@ -207,8 +211,8 @@ def replay_companion(
                 gr,
                 np.ones(len(gn)),
                 np.asarray(float(line["slot_rad"])),
-                position + np.array([0.0, 0.0, height_offset_m]),
-                euler_to_rotation(attitude),
+                position_law,
+                rotation,
                 float(line["t_s"]),
             )
         replayed = np.concatenate(
@@ -235,6 +239,20 @@ def replay_companion(
         max_gamma_deviation_rad=worst_gamma,
         joined_at_k=joined_at,
     )
+
+
+def _law_inputs(
+    line: Mapping[str, Any], position: FloatArray, attitude: FloatArray, height_offset_m: float
+) -> tuple[FloatArray, FloatArray, bool]:
+    """The position and attitude (a rotation) the law was given, and whether they were recorded."""
+    law_position, law_rotation = line.get("law_position_ned_m"), line.get("law_rotation")
+    if law_position is not None and law_rotation is not None:
+        return (
+            np.asarray(law_position, dtype=np.float64).reshape(3),
+            np.asarray(law_rotation, dtype=np.float64).reshape(3, 3),
+            True,
+        )
+    return position + np.array([0.0, 0.0, height_offset_m]), euler_to_rotation(attitude), False
 
 
 def replay_run(directory: Path, settings: RunSettings) -> list[ReplayResult]:
@@ -312,7 +330,7 @@ def run(args: argparse.Namespace) -> int:
         ok = r.max_estimate_deviation <= args.tolerance
         failed |= not ok
         gamma = (
-            "n/a (velocity profile)"
+            "n/a (velocity profile, records without law inputs)"
             if r.max_gamma_deviation_rad is None
             else f"{r.max_gamma_deviation_rad:.3g} rad"
         )

@@ -179,6 +179,11 @@ def decode_or_wire_error(payload: bytes) -> wire.Message | None:
     if not isinstance(message, StatusMessage):
         # Every accepted binary payload is canonical: re-encoding gives the same bytes.
         assert wire.encode(message, FLEET) == payload
+    # The decoder's own checks (it skips __post_init__) admit nothing the constructor rejects.
+    rebuilt = type(message)(
+        **{name: getattr(message, name) for name in message.__dataclass_fields__}  # type: ignore[union-attr]
+    )
+    assert fields_equal(rebuilt, message)
     return message
 
 

@@ -57,3 +57,25 @@ def test_velocity_profile_follows_the_batch_multirotor(velocity_run: Fleet) -> N
         assert error.max() < 2.0, error.max()  # measured < 0.6 m over 60 s
         sp = recs[ks[-1]]["setpoint"]
         assert set(sp) >= {"velocity_ned_mps", "yaw_rate_rad_s"} and not sp["hold"]
+
+
+def test_replay_reproduces_the_velocity_profile_gamma(velocity_run: Fleet) -> None:
+    """The records carry the law's inputs (virtual attitude, height-offset position), so a
+    replay recomputes γ for the velocity profile too, not only the estimates."""
+    from gcs.replay import replay_run
+    from gcs.report import RunSettings
+
+    scenario = paper_scenario("spread", 3, initial_state="paper_safe", duration_s=DURATION_S)
+    results = replay_run(
+        velocity_run.directory,
+        RunSettings(scenario=scenario, vehicle_model="multirotor", profile="velocity"),
+    )
+    assert [r.sysid for r in results] == [1, 2, 3]
+    for r in results:
+        assert r.steps >= round(DURATION_S / 0.1) - 1
+        assert r.max_estimate_deviation <= 1e-9, r
+        assert r.max_gamma_deviation_rad is not None and r.max_gamma_deviation_rad <= 1e-9, r
+    first = read_jsonl(velocity_run.directory / "companion-1.jsonl")[5]
+    rotation = np.asarray(first["law_rotation"])
+    assert rotation.shape == (3, 3)
+    assert np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-12)

@@ -1,0 +1,88 @@
+"""``--epoch auto`` with autopilots other than the simulator (DESIGN.md §2 "Fleet time"): the
+first companion announces its epoch on ``…/clock``, a later one adopts it, so both number their
+filter steps alike and fuse each other's messages of the same k. Without the announcement the
+second companion's epoch would be its own first Unix second, seconds later: its k would lag by
+tens of steps and no message would ever fuse."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from autopilot_double import AutopilotDouble
+from companion_testkit import Fleet, read_jsonl, wait_for
+
+from estimator.peer_bus import PeerBus, ZenohOptions
+from estimator.wire import (
+    ClockKind,
+    ClockMessage,
+    StatusMessage,
+    WireError,
+    decode,
+    key_all,
+    key_clock,
+)
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def test_a_late_companion_adopts_the_fleet_epoch(tmp_path: Path) -> None:
+    fleet = Fleet.allocate(tmp_path, 2)
+    lock = threading.Lock()
+    status: dict[int, list[tuple[float, int]]] = {1: [], 2: []}
+    epochs: dict[int, set[float]] = {1: set(), 2: set()}
+    bus = PeerBus(ZenohOptions(listen=(fleet.hub(),)))  # the rendezvous the companions dial
+
+    def on_status(key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload, fleet="default", expected_type=StatusMessage)
+        except WireError:
+            return
+        if msg.body.get("k") is not None:
+            with lock:
+                status[msg.sender].append((time.monotonic(), int(msg.body["k"])))
+
+    def on_clock(key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload, fleet="default", expected_type=ClockMessage)
+        except WireError:
+            return
+        if msg.kind is ClockKind.EPOCH:
+            with lock:
+                epochs[msg.sender].add(msg.epoch_unix_s)
+
+    bus.subscribe(key_all("default", "status"), on_status)
+    bus.subscribe(key_clock("default"), on_clock)
+
+    def stepping(sysid: int) -> bool:
+        with lock:
+            return len(status[sysid]) >= 2
+
+    try:
+        with AutopilotDouble(fleet.companion_base, 1):
+            fleet.start_companion(1)
+            wait_for(lambda: stepping(1), 30, "companion 1 stepping")
+            time.sleep(3.0)  # companion 2's own first Unix second would be ≥ 3 s later
+            with AutopilotDouble(fleet.companion_base + 1, 2):
+                fleet.start_companion(2)
+                wait_for(lambda: stepping(2), 30, "companion 2 stepping")
+                time.sleep(4.0)
+                with lock:
+                    s1, s2 = list(status[1]), list(status[2])
+                fleet.stop_all()
+    finally:
+        fleet.stop_all()
+        bus.close()
+
+    # Steps at the same wall instant: k1 − k2 from the status pairs nearest in time.
+    offsets = []
+    for t2, k2 in s2[-5:]:
+        t1, k1 = min(s1, key=lambda tk: abs(tk[0] - t2))
+        offsets.append(k1 - k2 - round((t1 - t2) / 0.1))
+    assert max(abs(o) for o in offsets) <= 5, (offsets, fleet.logs())
+    assert len(epochs[1]) == 1 and epochs[2] == epochs[1], epochs  # one epoch, announced by both
+    # Same k → each fuses the other's messages (the point of a common epoch).
+    tail = read_jsonl(tmp_path / "companion-2.jsonl")[-20:]
+    assert sum(len(r["fused"]) == 2 for r in tail) >= 15, [len(r["fused"]) for r in tail]
