@@ -470,12 +470,13 @@ class Endpoint:
         socks.extend(c.sock for clients in self._tcp_clients for c in clients)
         return socks
 
-    def wait(self, timeout_s: float) -> bool:
-        """Block up to ``timeout_s`` (wall) until a socket is readable; True if one is."""
+    def wait(self, timeout_s: float, also: tuple[int, ...] = ()) -> bool:
+        """Block up to ``timeout_s`` (wall) until a socket (or a descriptor of ``also``) is
+        readable; True if one is."""
         if self._closed:
             return False
         try:
-            readable, _, _ = select.select(self._sockets(), [], [], max(timeout_s, 0.0))
+            readable, _, _ = select.select([*self._sockets(), *also], [], [], max(timeout_s, 0.0))
         except (OSError, ValueError):
             return False
         return bool(readable)

@@ -861,7 +861,11 @@ class Simulator:
             self._pump(0.005)
 
     def _pump(self, timeout_s: float) -> None:
-        self.endpoint.wait(timeout_s)
+        if self.zenoh is None:
+            self.endpoint.wait(timeout_s)
+        else:
+            self.endpoint.wait(timeout_s, also=(self.zenoh.wake_fileno(),))
+            self.zenoh.drain_wake()
         self.handle(self.endpoint.poll())
 
     # ------------------------------------------------------------------ loop

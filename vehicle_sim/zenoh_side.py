@@ -14,8 +14,10 @@ the runtime reads them from its loop.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import socket
 import threading
 from pathlib import Path
 from typing import IO, Any
@@ -103,6 +105,11 @@ class ZenohSide:
         self._live: set[int] = set()
         self._acks: dict[int, dict[int, int]] = {}  # k -> sysid -> setpoint seq
         self._poses: dict[int, list[PoseMessage]] = {}
+        # An ACK (or a companion leaving) wakes the lockstep loop's select at once: the ACK is
+        # sent just before the setpoint, but Zenoh is slower than the setpoint's UDP datagram.
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
         self.bus = PeerBus(options)
         try:
             self._ranges: dict[int, Publisher] = {
@@ -133,6 +140,8 @@ class ZenohSide:
                 self._live.add(sysid)
             else:
                 self._live.discard(sysid)
+        if not alive:
+            self._wake()
 
     def _on_clock(self, key: str, payload: bytes) -> None:
         try:
@@ -145,6 +154,11 @@ class ZenohSide:
             return
         with self._lock:
             self._acks.setdefault(message.k, {})[message.sender] = message.setpoint_sequence
+        self._wake()
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):  # buffer full: the loop is awake anyway
+            self._wake_w.send(b"w")
 
     def _on_pose(self, key: str, payload: bytes) -> None:
         try:
@@ -240,6 +254,18 @@ class ZenohSide:
         )
         self._clock.put(encode(message, self.fleet))
 
+    def wake_fileno(self) -> int:
+        """Readable when an ACK arrived or a companion left (see :meth:`drain_wake`)."""
+        return self._wake_r.fileno()
+
+    def drain_wake(self) -> None:
+        """Consume the wake bytes (after ``select`` reported :meth:`wake_fileno`)."""
+        with contextlib.suppress(OSError):
+            while self._wake_r.recv(4096):
+                pass
+
     def close(self) -> None:
         """Close the session (declarations are undeclared by PeerBus.close)."""
         self.bus.close()
+        for sock in (self._wake_r, self._wake_w):
+            sock.close()

@@ -137,17 +137,17 @@ def correct(
     covariance = as_finite("covariance", covariance)
     tracker_position_ned_m = as_finite("tracker_position_ned_m", tracker_position_ned_m)
     ranges_m = np.asarray(ranges_m, dtype=np.float64)
-    if np.any(np.isinf(ranges_m)):
+    if np.isinf(ranges_m).any():
         raise ValueError("ranges_m contains Inf (use NaN for a missing range)")
     if not (np.isfinite(range_sigma_m) and range_sigma_m > 0):
         raise ValueError("range_sigma_m must be finite and > 0")
     z, omega = information_form(mean, covariance)
     present = np.isfinite(ranges_m)
-    if not np.any(present):
+    if not present.any():
         return z, omega
     predicted, C = model.range_and_jacobian(mean, tracker_position_ned_m[..., None, :])
     # line 8: ỹ = y − d(x̂) + C x̂ ; missing ranges contribute nothing (line 11)
-    y_tilde = np.where(present, ranges_m, 0.0) - predicted + np.sum(C * mean, axis=-1)
+    y_tilde = np.where(present, ranges_m, 0.0) - predicted + (C * mean).sum(axis=-1)
     weight = np.where(present, 1.0 / range_sigma_m**2, 0.0)
     z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
     omega_tilde = omega + weight[..., None, None] * (C[..., :, None] * C[..., None, :])  # line 10

@@ -322,7 +322,7 @@ def centre_and_radius(
         raise ValueError(f"method must be one of {_CENTRE_METHODS}, got {method!r}")
 
     if method == "mean":
-        centre = q.mean(axis=-2)
+        centre = q.sum(axis=-2) / q.shape[-2]  # = mean(); its wrapper costs more than the sum
     else:
         batch_shape = q.shape[:-2]
         flat = q.reshape((-1, *q.shape[-2:]))

@@ -47,7 +47,7 @@ def consensus_speed(
     """
     mask = np.asarray(neighbour_mask, dtype=np.float64)
     diff = np.asarray(gamma_rad)[..., None] - neighbour_gamma_rad
-    return np.asarray(-k_c * np.sum(mask * diff, axis=-1))
+    return np.asarray(-k_c * (mask * diff).sum(axis=-1))
 
 
 def pursuit_error(
@@ -95,9 +95,9 @@ def gamma_acceleration(
     k_γ r² e_γ²) and keeps the loop stable at a 10 Hz control rate.
     """
     tangent_body = np.einsum("...ba,...b->...a", rotation, path_tangent_ned)
-    coupling = np.sum(pursuit_error_body_m * tangent_body, axis=-1)
+    coupling = (pursuit_error_body_m * tangent_body).sum(axis=-1)
     if normalised:
-        norm2 = np.sum(path_tangent_ned * path_tangent_ned, axis=-1)
+        norm2 = (path_tangent_ned * path_tangent_ned).sum(axis=-1)
         coupling = coupling / np.maximum(norm2, 1e-9)
     return np.asarray(-k_gamma * gamma_error_rad_s + coupling + consensus_speed_rate)
 

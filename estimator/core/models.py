@@ -100,7 +100,7 @@ class TargetModel:
         range_m (...,), jacobian (..., n)
         """
         diff = self.positions(state) - tracker_position_ned_m
-        range_m = np.sqrt(np.sum(diff * diff, axis=-1))
+        range_m = np.sqrt((diff * diff).sum(axis=-1))
         unit = diff / np.maximum(range_m, _MIN_RANGE_M)[..., None]
         jac = np.zeros((*range_m.shape, self.dim))
         jac[..., : self.axes] = unit[..., : self.axes]
@@ -115,7 +115,7 @@ class TargetModel:
         """
         mean_ned = as_finite("prior mean", mean_ned)
         variance_ned = as_finite("prior variance", variance_ned)
-        if np.any(variance_ned <= 0):
+        if (variance_ned <= 0).any():
             raise ValueError("prior variances must be > 0")
         keep = [0, 1, 2, 3, 4, 5] if self.axes == 3 else [0, 1, 3, 4]
         mean = mean_ned[..., keep]

@@ -37,7 +37,7 @@ __all__ = [
 
 def _radius(radius_m: npt.ArrayLike) -> FloatArray:
     radius = as_finite("radius_m", radius_m)
-    if np.any(radius < 0.0):
+    if (radius < 0.0).any():
         raise ValueError("radius_m must be >= 0")
     return radius
 

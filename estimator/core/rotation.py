@@ -89,9 +89,9 @@ def so3_exp(rotvec: ArrayLike) -> FloatArray:
 
 def _so3_exp_unchecked(v: FloatArray) -> FloatArray:
     """Rodrigues on validated input, written as ``cos θ I + a S(v) + b v vᵀ`` (S² = vvᵀ − θ²I)."""
-    theta2 = np.sum(v * v, axis=-1)
+    theta2 = (v * v).sum(axis=-1)
     small = theta2 < _SMALL_ANGLE_RAD * _SMALL_ANGLE_RAD
-    if np.any(small):
+    if small.any():
         theta = np.sqrt(np.where(small, 1.0, theta2))
         a = np.where(small, 1.0 - theta2 / 6.0 + theta2 * theta2 / 120.0, np.sin(theta) / theta)
         b = np.where(

@@ -273,10 +273,12 @@ def fuse_predict_control(
 
     # Centre and radius (eq. 7–8); hold the last trusted circle until every σ is small.
     centre_now, radius_now = centre_and_radius(positions, params.alpha_m, params.centre_method)
-    converged = np.all(sigma <= params.convergence_sigma_m, axis=-1)
+    converged = (sigma <= params.convergence_sigma_m).all(axis=-1)
     centre = np.where(converged[..., None], centre_now, state.held_centre_ned_m)
     radius = np.where(converged, radius_now, state.held_radius_m)
-    centre_velocity = np.where(converged[..., None], velocities.mean(axis=-2), 0.0)
+    centre_velocity = np.where(
+        converged[..., None], velocities.sum(axis=-2) / velocities.shape[-2], 0.0
+    )
 
     # Consensus on γ (eq. 11–13)
     gamma = state.gamma_rad

@@ -17,6 +17,10 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 IntArray = npt.NDArray[np.int64]
 
+# The ufunc reduction itself: np.sum's Python wrapper costs more than the sum of a small array,
+# and the cores check every input (about 20 arrays per companion step).
+_sum_all = np.add.reduce
+
 
 class NonFiniteInputError(ValueError):
     """A core function received NaN or Inf where a finite number is required."""
@@ -27,6 +31,6 @@ def as_finite(name: str, value: Any) -> FloatArray:
     array = np.asarray(value, dtype=np.float64)
     # One pass: any NaN/Inf makes the sum non-finite; a non-finite sum of finite values
     # (overflow) is then told apart by the exact element-wise check.
-    if not math.isfinite(float(np.sum(array))) and not np.all(np.isfinite(array)):
+    if not math.isfinite(_sum_all(array, axis=None)) and not np.isfinite(array).all():
         raise NonFiniteInputError(f"{name} contains NaN or Inf")
     return array
