@@ -99,6 +99,8 @@ Profile = Literal["rates", "velocity"]
 # ArduCopter custom modes; PX4 main mode OFFBOARD in custom_mode bits 16–23.
 _COPTER_GUIDED = 4
 _PX4_OFFBOARD_MAIN = 6
+_PX4_AUTO_MAIN, _PX4_AUTO_TAKEOFF, _PX4_AUTO_LOITER = 4, 2, 3
+_PX4_OFFBOARD_AFTER_S = 1.2  # PX4 wants > 2 Hz setpoints for ≥ 1 s before OFFBOARD (+ margin)
 _FLAG_ARMED = 128
 _CMD_NAV_TAKEOFF = 22
 _CMD_DO_SET_MODE = 176
@@ -327,6 +329,7 @@ class Companion:
         self._takeoff_sent_s: float | None = None
         self._armed_at_s: float | None = None
         self._offboard_stream_since_s: float | None = None
+        self._px4_stream_mode: int | None = None  # PX4: streaming, not yet in OFFBOARD
         self._last_setpoint: dict[str, Any] = {}
         self._last_diag: StepDiagnostics | None = None
         self._min_separation_m: float | None = None
@@ -599,16 +602,17 @@ class Companion:
                 return
             self._set_engagement(Engagement.ENGAGING, "autostart")
         if self.engagement == Engagement.STREAMING:
-            if not self._in_offboard_mode() and not self._px4_waiting_offboard():
-                self._set_engagement(Engagement.PILOT, "autopilot left GUIDED/OFFBOARD")
-                _LOG.warning(
-                    "sysid %d: autopilot left GUIDED/OFFBOARD (mode %s): stopped commanding",
-                    self.sysid,
-                    self._mode,
-                )
-                self.requested = False
-            elif self.stack is Stack.PX4 and not self._in_offboard_mode():
-                self._px4_offboard(now)
+            if self._px4_waiting_offboard():
+                if self._in_offboard_mode():
+                    self._offboard_stream_since_s = None
+                    self._px4_stream_mode = None
+                    self._set_engagement(Engagement.STREAMING, "in OFFBOARD")
+                elif not _px4_same_hold(self._px4_stream_mode, self._mode):
+                    self._pilot_took_over("the pilot chose another mode before OFFBOARD")
+                else:
+                    self._px4_offboard(now)
+            elif not self._in_offboard_mode():
+                self._pilot_took_over("autopilot left GUIDED/OFFBOARD")
             return
         if self.engagement != Engagement.ENGAGING:
             return
@@ -627,6 +631,14 @@ class Companion:
             self._engage_px4(now)
         else:
             self._engage_copter(now)
+
+    def _pilot_took_over(self, reason: str) -> None:
+        """Stop commanding at once and for good (issue 4 §3: never fight the pilot)."""
+        self._set_engagement(Engagement.PILOT, reason)
+        _LOG.warning("sysid %d: %s (mode %s): stopped commanding", self.sysid, reason, self._mode)
+        self.requested = False
+        self._px4_stream_mode = None
+        self._offboard_stream_since_s = None
 
     def _airborne(self) -> bool:
         return self._armed and self._pose.relative_height_m > 1.0
@@ -673,8 +685,11 @@ class Companion:
             self._start_streaming("in OFFBOARD")
             return
         if self._airborne() and self._pose.relative_height_m >= height - 1.0:
+            # PX4 accepts OFFBOARD only after setpoints have been arriving for a while: stream
+            # first (the clock starts at the first setpoint sent), in the mode we found.
+            self._px4_stream_mode = self._mode
+            self._offboard_stream_since_s = None
             self._start_streaming("airborne: streaming before OFFBOARD")
-            self._offboard_stream_since_s = now
             return
         if not self._armed:
             link.command(_CMD_ARM, 1)
@@ -693,15 +708,17 @@ class Companion:
             self.engagement_reason = f"takeoff to {height:.1f} m"
 
     def _px4_waiting_offboard(self) -> bool:
-        return self.stack is Stack.PX4 and self._offboard_stream_since_s is not None
+        return self.stack is Stack.PX4 and self._px4_stream_mode is not None
 
     def _px4_offboard(self, now: float) -> None:
-        since = self._offboard_stream_since_s
-        if since is not None and now - since >= 1.0 and now >= self._engage_next_s:
+        since = self._offboard_stream_since_s  # the first setpoint sent while waiting
+        if (
+            since is not None
+            and now - since >= _PX4_OFFBOARD_AFTER_S
+            and now >= self._engage_next_s
+        ):
             self.link.command(_CMD_DO_SET_MODE, 1, _PX4_OFFBOARD_MAIN, 0)
             self._engage_next_s = now + 1.0
-        if self._in_offboard_mode():
-            self._offboard_stream_since_s = None
 
     def _start_streaming(self, reason: str) -> None:
         self._virtual_rotation = None  # level at the measured yaw, from now
@@ -786,7 +803,14 @@ class Companion:
             clock.on_system_time(*self._last_system_time)
         self._on_telemetry([self._last_raw[n] for n in _POSE_MESSAGES if n in self._last_raw])
         if not self._streams_requested:
-            self.link.request_streams(_STREAM_RATES_HZ)
+            rates = dict(_STREAM_RATES_HZ)
+            if stack is not Stack.HULLWATCH:
+                # A real autopilot's 10 Hz stream is not aligned with our steps: at 10 Hz a
+                # jittered sample near a half-step boundary skips a step (seen against a PX4-like
+                # autopilot). Twice the step rate gives every step a fresh pose.
+                for name in ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
+                    rates[name] = 2.0 / self.params.dt_s
+            self.link.request_streams(rates)
             self._streams_requested = True
 
     # ------------------------------------------------------------------ the step
@@ -1100,6 +1124,12 @@ class Companion:
             setpoint["mavlink_seq"] = seq
             setpoint["hold"] = not commanding
             self._count("setpoints")
+            if (
+                commanding
+                and self._px4_waiting_offboard()
+                and self._offboard_stream_since_s is None
+            ):
+                self._offboard_stream_since_s = self._clock()
         self._last_setpoint = setpoint
         return setpoint, seq
 
@@ -1474,6 +1504,17 @@ class Companion:
         self.link.close()
         for sock in (self._wake_r, self._wake_w):
             sock.close()
+
+
+def _px4_same_hold(started: int | None, now: int | None) -> bool:
+    """PX4 modes in which streaming before OFFBOARD may go on: the one it began in, or PX4's own
+    AUTO.TAKEOFF → AUTO.LOITER hand-over (main mode in bits 16–23, sub mode in bits 24–31)."""
+    if started is None or now is None or started == now:
+        return started == now
+    main_a, sub_a = (started >> 16) & 0xFF, (started >> 24) & 0xFF
+    main_b, sub_b = (now >> 16) & 0xFF, (now >> 24) & 0xFF
+    auto = {_PX4_AUTO_TAKEOFF, _PX4_AUTO_LOITER}
+    return main_a == main_b == _PX4_AUTO_MAIN and sub_a in auto and sub_b in auto
 
 
 def _fused_entry(

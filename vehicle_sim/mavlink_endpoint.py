@@ -476,7 +476,8 @@ class Endpoint:
         if self._closed:
             return False
         try:
-            readable, _, _ = select.select([*self._sockets(), *also], [], [], max(timeout_s, 0.0))
+            fds = [s.fileno() for s in self._sockets()] + list(also)
+            readable, _, _ = select.select(fds, [], [], max(timeout_s, 0.0))
         except (OSError, ValueError):
             return False
         return bool(readable)

@@ -23,7 +23,7 @@ from estimator.core import dekf, guidance
 from estimator.core.geometry import centre_and_radius
 from estimator.core.models import TargetModel
 from estimator.core.reference_path import path_tangent, reference_point
-from estimator.core.types import FloatArray, as_finite
+from estimator.core.types import BoolArray, FloatArray, as_finite
 
 GammaDynamics = Literal["normalised", "literal"]
 CentreMethod = Literal["mean", "hull_centroid", "min_circle"]
@@ -159,7 +159,7 @@ class StepDiagnostics:
     estimate_position_ned_m: FloatArray  # (..., M, 3)
     estimate_velocity_ned_mps: FloatArray
     sigma_position_m: FloatArray  # (..., M)
-    converged: FloatArray  # (...) bool: every target's σ below the threshold
+    converged: BoolArray  # (...): every target's σ below the threshold
     centre_ned_m: FloatArray  # circle flown (held while not converged)
     centre_velocity_ned_mps: FloatArray
     radius_m: FloatArray
@@ -273,7 +273,7 @@ def fuse_predict_control(
 
     # Centre and radius (eq. 7–8); hold the last trusted circle until every σ is small.
     centre_now, radius_now = centre_and_radius(positions, params.alpha_m, params.centre_method)
-    converged = (sigma <= params.convergence_sigma_m).all(axis=-1)
+    converged: BoolArray = np.asarray((sigma <= params.convergence_sigma_m).all(axis=-1))
     centre = np.where(converged[..., None], centre_now, state.held_centre_ned_m)
     radius = np.where(converged, radius_now, state.held_radius_m)
     centre_velocity = np.where(
