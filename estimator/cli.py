@@ -196,6 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
+    # pymavlink logs "sig mismatch" at INFO for every badly signed packet (10+ a second); the
+    # link counts them and refusal() says what to check instead.
+    logging.getLogger("pymavlink").setLevel(logging.WARNING)
     try:
         options = options_from_args(args)
     except (ScenarioError, ValueError, OSError) as exc:

@@ -536,6 +536,12 @@ class Companion:
     def refusal(self) -> str:
         """Why ``track start`` cannot be accepted now ("" if it can)."""
         if self.stack is None:
+            bad = self.link.counters.get("bad_signature", 0)
+            if bad:
+                return (
+                    f"autopilot not identified: {bad} badly signed MAVLink messages "
+                    "(check --signing-key against the autopilot's key)"
+                )
             return "autopilot not identified yet (no HEARTBEAT)"
         if self.options.profile == "rates" and self.stack is not Stack.HULLWATCH:
             return (
