@@ -30,7 +30,7 @@ import logging
 import select
 import socket
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -57,6 +57,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 #: AUTOPILOT_VERSION vendor/product ids naming the Hullwatch simulator ("HW", "SI").
+_MAX_DATAGRAM_BYTES = 1400  # a batch is split before it would not fit one Ethernet frame
 HULLWATCH_VENDOR_ID = 0x4857
 HULLWATCH_PRODUCT_ID = 0x5349
 
@@ -317,6 +318,7 @@ class Endpoint:
         self._tcp_servers: list[socket.socket] = []
         self._tcp_clients: list[list[_TcpClient]] = []
         self._closed = False
+        self._batch: dict[LinkId, list[bytes]] | None = None
         link_id = 0
         try:
             for i in range(config.vehicles):
@@ -435,8 +437,39 @@ class Endpoint:
         data = msg.pack(mav)
         mav.seq = (mav.seq + 1) % 256
         mav.total_packets_sent += 1
-        self._transmit(link, data)
         self._count("sent")
+        if self._batch is not None:
+            self._batch.setdefault(link, []).append(data)
+        else:
+            self._transmit(link, data)
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Messages sent inside go out together: one datagram (or TCP write) per link.
+
+        Like ArduPilot's streams: a receiver wakes once for a vehicle's step telemetry instead
+        of once per message (MAVLink parsers take several packets per datagram). A datagram
+        holds at most :data:`_MAX_DATAGRAM_BYTES` (under an Ethernet MTU).
+        """
+        if self._batch is not None:  # nested: the outer batch sends
+            yield
+            return
+        self._batch = {}
+        try:
+            yield
+        finally:
+            pending, self._batch = self._batch, None
+            for link, packets in pending.items():
+                chunk: list[bytes] = []
+                size = 0
+                for data in packets:
+                    if chunk and size + len(data) > _MAX_DATAGRAM_BYTES:
+                        self._transmit(link, b"".join(chunk))
+                        chunk, size = [], 0
+                    chunk.append(data)
+                    size += len(data)
+                if chunk:
+                    self._transmit(link, b"".join(chunk))
 
     def _transmit(self, link: LinkId, data: bytes) -> None:
         if link.kind == "tcp":

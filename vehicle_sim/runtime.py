@@ -471,11 +471,12 @@ class Simulator:
     def _send_telemetry(self) -> None:
         t = self.world.t_s
         for vehicle in self.vehicles:
-            for kind, schedule in vehicle.schedules.items():
-                for name in schedule.due(t):
-                    fields = self._fields(vehicle.index, name)
-                    if fields is not None:
-                        self.endpoint.send(LinkId(vehicle.index, kind), name, **fields)
+            with self.endpoint.batch():  # one datagram per link and step, like ArduPilot
+                for kind, schedule in vehicle.schedules.items():
+                    for name in schedule.due(t):
+                        fields = self._fields(vehicle.index, name)
+                        if fields is not None:
+                            self.endpoint.send(LinkId(vehicle.index, kind), name, **fields)
 
     # ------------------------------------------------------------------ incoming
 
