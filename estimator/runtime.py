@@ -296,6 +296,8 @@ class Companion:
         self._steps: queue.SimpleQueue[ClockMessage] = queue.SimpleQueue()
         self._live_lock = threading.Lock()
         self._live: set[int] = set()
+        self._heard: set[int] = set()  # peers that sent a DEKF message since they joined
+        self._founders: frozenset[int] | None = None  # live peers at our first step
         self._cmd_lock = threading.Lock()
         self._commands: list[str] = []
         self.counters: dict[str, int] = {}
@@ -431,6 +433,7 @@ class Companion:
             self._invalid("dekf", "targets")
             return
         if self._in_window("dekf", msg.k):
+            self._heard.add(msg.sender)
             self.dekf_box.put(msg.sender, msg.k, msg)
             self._wake_if_fusable(msg.k)
 
@@ -490,6 +493,9 @@ class Companion:
                 self._live.add(sysid)
             else:
                 self._live.discard(sysid)
+                self._heard.discard(sysid)  # back later = a new joiner
+                if self._founders is not None:
+                    self._founders = self._founders - {sysid}
         if not alive:
             self.poses.discard(sysid)
             self._wake()  # a lockstep step may have been waiting for it
@@ -917,6 +923,8 @@ class Companion:
             )
         self.state = corrected
         live = self.live()
+        if self._founders is None:
+            self._founders = frozenset(live) - {self.sysid}
         neighbours = self.neighbours(live)
         dekf = DekfMessage(
             sender=self.sysid,
@@ -967,9 +975,24 @@ class Companion:
             self._slot_of = cached
         return cached[1]
 
+    def _awaited(self, p: _Pending) -> tuple[int, ...]:
+        """The neighbours whose step-k messages the fusion waits for.
+
+        Free running: all (the deadline bounds the wait). Lockstep: the live ones that were
+        there at our first step or have sent a DEKF message since they joined — a companion
+        whose token just appeared cannot send before the simulator's next step, which waits
+        for us (waiting for it would stall the fleet until a timeout).
+        """
+        if not self.options.lockstep:
+            return p.neighbours
+        live = set(self.live())
+        founders = self._founders or frozenset()
+        heard = self._heard
+        return tuple(s for s in p.neighbours if s in live and (s in founders or s in heard))
+
     def _peers_in(self, p: _Pending) -> bool:
         dekf, gamma = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
-        return all(s in dekf and s in gamma for s in p.neighbours)
+        return all(s in dekf and s in gamma for s in self._awaited(p))
 
     def _fusion_due(self, p: _Pending) -> bool:
         if self._peers_in(p):
@@ -978,11 +1001,6 @@ class Companion:
         if self._last_k is None and p.k > 0:
             return True  # a late start: peers' messages of k may predate our subscriptions
         if self.options.lockstep:
-            # Peers that left meanwhile are not waited for.
-            live = set(self.live())
-            dekf, gamma = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
-            if all(s in dekf and s in gamma for s in p.neighbours if s in live):
-                return True
             return now - p.started_s > self.options.lockstep_peer_wait_s
         return now >= p.deadline_s
 

@@ -835,16 +835,19 @@ class Simulator:
         expected = set(self.config.sysids)
         while not self.stop_event.is_set() and self._clock() < deadline:
             if expected <= self.zenoh.live_sysids():
+                self.zenoh.await_companions(expected)
                 return
             self._pump(0.02)
-        live = sorted(self.zenoh.live_sysids() & expected)
-        logger.warning("lockstep: starting with companions %s of %s", live, sorted(expected))
+        live = self.zenoh.live_sysids() & expected
+        self.zenoh.await_companions(live)
+        logger.warning("lockstep: starting with companions %s of %s", sorted(live),
+                       sorted(expected))  # fmt: skip
 
     def _wait_acks(self, k: int) -> None:
         assert self.zenoh is not None
         deadline = self._clock() + self.options.lockstep_step_timeout_s
         while not self.stop_event.is_set():
-            live = self.zenoh.live_sysids() & set(self.config.sysids)
+            live = self.zenoh.awaited_sysids() & set(self.config.sysids)
             acks = self.zenoh.acks(k)
             missing = [
                 s

@@ -104,6 +104,9 @@ class ZenohSide:
         self._lock = threading.Lock()
         self._live: set[int] = set()
         self._acks: dict[int, dict[int, int]] = {}  # k -> sysid -> setpoint seq
+        # Companions lockstep waits for: those present at the start, and joiners once they have
+        # acknowledged a step (a joiner cannot before the step it first sees telemetry of).
+        self._awaited: set[int] = set()
         self._poses: dict[int, list[PoseMessage]] = {}
         # An ACK (or a companion leaving) wakes the lockstep loop's select at once: the ACK is
         # sent just before the setpoint, but Zenoh is slower than the setpoint's UDP datagram.
@@ -140,6 +143,7 @@ class ZenohSide:
                 self._live.add(sysid)
             else:
                 self._live.discard(sysid)
+                self._awaited.discard(sysid)
         if not alive:
             self._wake()
 
@@ -154,6 +158,8 @@ class ZenohSide:
             return
         with self._lock:
             self._acks.setdefault(message.k, {})[message.sender] = message.setpoint_sequence
+            if message.sender in self._live:
+                self._awaited.add(message.sender)
         self._wake()
 
     def _wake(self) -> None:
@@ -177,6 +183,16 @@ class ZenohSide:
                 del history[:32]
 
     # ------------------------------------------------------------------ runtime side
+
+    def await_companions(self, sysids: set[int]) -> None:
+        """Wait for these companions' ACKs from now on (the ones present at the start)."""
+        with self._lock:
+            self._awaited |= sysids & self._live
+
+    def awaited_sysids(self) -> set[int]:
+        """Live companions whose ACK each lockstep step waits for."""
+        with self._lock:
+            return self._awaited & self._live
 
     def live_sysids(self) -> set[int]:
         """Sysids whose liveliness token is present."""
