@@ -49,9 +49,11 @@ def _window(directory: Path, sysid: int, k0: int, k1: int) -> list[dict[str, Any
     return [r for r in map(json.loads, lines) if k0 <= r["k"] < k1]
 
 
-def _window_latency_ms(directory: Path, sysid: int, k0: int, k1: int) -> list[float]:
+def _window_latency_ms(
+    directory: Path, sysid: int, k0: int, k1: int, field: str = "latency_s"
+) -> list[float]:
     rows = _window(directory, sysid, k0, k1)
-    return [1e3 * r["latency_s"] for r in rows if r.get("latency_s") is not None]
+    return [1e3 * r[field] for r in rows if r.get(field) is not None]
 
 
 def _partial_steps(directory: Path, sysid: int, k0: int, k1: int) -> int:
@@ -101,12 +103,15 @@ def real_time(seconds: float, directory: Path) -> dict[str, Any]:
             k1 = min(int(status[s]["k"]) for s in status)
         fleet.stop_all()  # flushes the records
         latency = {s: _window_latency_ms(directory, s, k0, k1) for s in pids}
+        own = {s: _window_latency_ms(directory, s, k0, k1, "processing_s") for s in pids}
         return {
             "steps_measured": k1 - k0,
             "cpu_percent_of_one_core": cpu,
             "latency_p50_ms": {s: float(np.median(v)) for s, v in latency.items()},
             "latency_p99_ms": {s: float(np.percentile(v, 99)) for s, v in latency.items()},
             "latency_max_ms": {s: float(np.max(v)) for s, v in latency.items()},
+            "processing_p50_ms": {s: float(np.median(v)) for s, v in own.items()},
+            "processing_p99_ms": {s: float(np.percentile(v, 99)) for s, v in own.items()},
             "fused_partial_steps": {s: _partial_steps(directory, s, k0, k1) for s in pids},
             "zenoh_bytes_per_step": {s: loop["zenoh_bytes_per_step"] for s, loop in loops.items()},
         }
@@ -150,9 +155,10 @@ def main() -> int:
         print(
             f"companion {s}: CPU {rt['cpu_percent_of_one_core'][s]:5.1f} % of a core, "
             f"latency median {rt['latency_p50_ms'][s]:.2f} ms p99 {rt['latency_p99_ms'][s]:.2f} "
-            f"ms max {rt['latency_max_ms'][s]:.1f} ms, Zenoh {rt['zenoh_bytes_per_step'][s]:.0f} "
-            f"B/step, {rt['fused_partial_steps'][s]} of {rt['steps_measured']} steps fused "
-            "without every peer"
+            f"ms max {rt['latency_max_ms'][s]:.1f} ms (own processing median "
+            f"{rt['processing_p50_ms'][s]:.2f} p99 {rt['processing_p99_ms'][s]:.2f} ms), Zenoh "
+            f"{rt['zenoh_bytes_per_step'][s]:.0f} B/step, {rt['fused_partial_steps'][s]} of "
+            f"{rt['steps_measured']} steps fused without every peer"
         )
     print(
         f"lockstep 3 x 3: {ls['fleet_s']:.0f} s of fleet time in {ls['wall_s']:.1f} s wall = "

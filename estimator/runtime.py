@@ -244,6 +244,7 @@ class _Pending:
     neighbours: tuple[int, ...]
     live: tuple[int, ...]
     input_s: float
+    published_s: float  # own DEKF and γ messages out (phase A's processing ends)
 
 
 class Companion:
@@ -958,6 +959,7 @@ class Companion:
             neighbours=neighbours,
             live=live,
             input_s=self._tick_started_s,
+            published_s=self._clock(),
         )
 
     def _put(self, publisher: Publisher, payload: bytes) -> None:
@@ -1006,6 +1008,7 @@ class Companion:
 
     def _finish_step(self, p: _Pending) -> None:
         """Phase B: fuse, law, setpoint, ACK, records."""
+        fusing_s = self._clock()
         if self._joining:
             self._join_from_peers(p)
         dekf, gammas = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
@@ -1084,15 +1087,20 @@ class Companion:
             self._put(self._pub_clock, encode(ack, self.fleet))
         setpoint, seq = self._send_setpoint(u, law_rotation)
         latency: float | None = None
+        processing: float | None = None
         if seq is not None:  # input read at the tick that began the step → setpoint sent
-            latency = self._clock() - p.input_s
+            sent_s = self._clock()
+            latency = sent_s - p.input_s
+            # Our own work on that path: phase A up to publishing, phase B up to the setpoint
+            # (the rest is waiting for the neighbours' messages of step k).
+            processing = (p.published_s - p.input_s) + (sent_s - fusing_s)
             self.latency_s.append(latency)
             if len(self.latency_s) > 100_000:
                 del self.latency_s[:50_000]
         self._publish_pose(p)
         self._write_record(
             p, state_k, diag, u, setpoint, dekf, present, gammas, g_peers, slot,
-            position_law, law_rotation, latency,
+            position_law, law_rotation, latency, processing,
         )  # fmt: skip
         self._last_k = p.k
         self._count("steps")
@@ -1234,6 +1242,7 @@ class Companion:
         position_law: FloatArray,
         law_rotation: FloatArray,
         latency_s: float | None,
+        processing_s: float | None,
     ) -> None:
         if self._record is None:
             return
@@ -1304,8 +1313,10 @@ class Companion:
             "neighbours": list(p.neighbours),
             "min_separation_m": self._min_separation_m,
             "dropped": self.dropped(),
-            # Input read → setpoint sent [s] (None without a setpoint): benchmarks/ reads it.
+            # Input read → setpoint sent [s] (None without a setpoint), and the part of it that
+            # was this companion's own processing (not waiting for peers): benchmarks/ reads them.
             "latency_s": latency_s,
+            "processing_s": processing_s,
         }
         self._record.write(record)
 
@@ -1328,14 +1339,7 @@ class Companion:
             "counters": dict(self.counters),
             "link_counters": dict(self.link.counters),
             "min_separation_m": self._min_separation_m,
-            "loop": {
-                "step_wall_s": self._step_wall_s,
-                "latency_p50_s": _percentile(self.latency_s[-2000:], 50),
-                "latency_p99_s": _percentile(self.latency_s[-2000:], 99),
-                "zenoh_bytes_per_step": self.zenoh_bytes / max(1, self.counters.get("steps", 1)),
-                "busy_p50_s": _percentile(self._loop_busy_s, 50),
-                "busy_max_s": max(self._loop_busy_s, default=0.0),
-            },
+            "loop": self._loop_figures(),
             "setpoint": self._last_setpoint,
         }
         if diag is not None:
@@ -1354,6 +1358,20 @@ class Companion:
                 ],
             )
         return body
+
+    def _loop_figures(self) -> dict[str, float]:
+        # Over the last 2000 steps / ticks: one conversion each (status goes out at 2.5 Hz).
+        latency = np.asarray(self.latency_s[-2000:])
+        busy = np.asarray(self._loop_busy_s[-2000:])
+        lat50, lat99 = np.percentile(latency, (50, 99)) if latency.size else (0.0, 0.0)
+        return {
+            "step_wall_s": self._step_wall_s,
+            "latency_p50_s": float(lat50),
+            "latency_p99_s": float(lat99),
+            "zenoh_bytes_per_step": self.zenoh_bytes / max(1, self.counters.get("steps", 1)),
+            "busy_p50_s": float(np.median(busy)) if busy.size else 0.0,
+            "busy_max_s": float(busy.max()) if busy.size else 0.0,
+        }
 
     def _publish_status(self) -> None:
         k = self._last_k or 0
@@ -1560,10 +1578,6 @@ def _check_finite(*arrays: FloatArray) -> None:
     for a in arrays:
         if not np.all(np.isfinite(a)):
             raise ValueError("non-finite filter quantities")
-
-
-def _percentile(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else 0.0
 
 
 def _with_trackers(scenario: Scenario, trackers: int) -> Scenario:

@@ -470,13 +470,18 @@ class Simulator:
 
     def _send_telemetry(self) -> None:
         t = self.world.t_s
-        for vehicle in self.vehicles:
-            with self.endpoint.batch():  # one datagram per link and step, like ArduPilot
-                for kind, schedule in vehicle.schedules.items():
-                    for name in schedule.due(t):
-                        fields = self._fields(vehicle.index, name)
-                        if fields is not None:
-                            self.endpoint.send(LinkId(vehicle.index, kind), name, **fields)
+        # Companion links first, every vehicle, then the GCS links: the companions' step waits
+        # for this telemetry (and for each other), a ground station does not.
+        for kinds in (("companion", "tcp"), ("gcs",)):
+            for vehicle in self.vehicles:
+                with self.endpoint.batch():  # one datagram per link and step, like ArduPilot
+                    for kind, schedule in vehicle.schedules.items():
+                        if kind not in kinds:
+                            continue
+                        for name in schedule.due(t):
+                            fields = self._fields(vehicle.index, name)
+                            if fields is not None:
+                                self.endpoint.send(LinkId(vehicle.index, kind), name, **fields)
 
     # ------------------------------------------------------------------ incoming
 
