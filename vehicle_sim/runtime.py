@@ -117,6 +117,9 @@ _FTP_ERR_UNKNOWN_COMMAND = 7
 _FTP_OPEN_OPS = (4, 5, 6, 11, 13)  # OpenFileRO, ReadFile... , CreateFile, OpenFileWO, ...
 
 _EPOCH_REPEAT_S = 10.0
+_SETPOINT_WINDOW = (
+    0.5  # free running: fraction of a step the setpoints have before it is integrated
+)
 # Sim seconds between reports of dropped input (STATUSTEXT + log) when there were new drops.
 _DROP_REPORT_S = 5.0
 
@@ -869,6 +872,24 @@ class Simulator:
                 return
             self._pump(0.005)
 
+    def _setpoint_window(self, started: float, period_s: float) -> float:
+        """Free running: take setpoints for a part of the step before integrating it.
+
+        A real autopilot applies a setpoint when it arrives; integrating right after sending
+        the telemetry would apply the companions' answer to it only one step later. Waiting
+        :data:`_SETPOINT_WINDOW` of the period (the companions answer in a few ms) applies it
+        within the step, and keeps the simulator's own work out of the companions' busiest
+        moment. Returns the wall seconds spent waiting.
+        """
+        until = started + _SETPOINT_WINDOW * period_s
+        t0 = self._clock()
+        while not self.stop_event.is_set():
+            remaining = until - self._clock()
+            if remaining <= 0:
+                break
+            self._pump(min(remaining, 0.05))
+        return self._clock() - t0
+
     def _pump(self, timeout_s: float) -> None:
         if self.zenoh is None:
             self.endpoint.wait(timeout_s)
@@ -904,14 +925,17 @@ class Simulator:
             self.begin_step()
             if self.done():
                 break
+            waited = 0.0
             if lockstep:
                 assert self.zenoh is not None
                 self.zenoh.publish_step(k=self.world.k, t_s=self.world.t_s)
                 self._wait_acks(self.world.k)
+            elif limiter is not None:
+                waited = self._setpoint_window(started, limiter.period_s)
             self.end_step()
             if limiter is not None:
                 limiter.end_step()
-                busy = self._clock() - started
+                busy = self._clock() - started - waited
                 self._busy_fraction = 0.9 * self._busy_fraction + 0.1 * busy / limiter.period_s
         return 0
 
