@@ -3,8 +3,10 @@ the real-time factor of the 3 × 3 stack (3 UAVs, 3 vessels, 3 companions) on th
 
 1. Real time (speedup 1), 3 companions with 3 targets and 2 peers each at 10 Hz for
    ``--seconds`` wall s: CPU per companion from /proc (% of one core); latency from the tick
-   that read the step's telemetry to the setpoint sent (median, p99, from each companion's
-   status); Zenoh bytes published per step.
+   that read the step's telemetry to the setpoint sent (median, p99, from the records of the
+   steps inside the window), and the part of it that was the companion's own processing (the
+   rest is waiting for the neighbours' step-k messages); steps fused without every neighbour;
+   Zenoh bytes published per step.
 2. Lockstep (the highest rate the stack sustains, each step waiting for every companion):
    ``--lockstep-seconds`` of fleet time; real-time factor = fleet s / wall s.
 

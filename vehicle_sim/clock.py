@@ -72,9 +72,10 @@ class RateLimiter:
         else:
             self.next_deadline_s += self.period_s
 
-    def end_step(self) -> None:
-        """Mark the end of a step's work (for the busy-time statistic)."""
-        self._busy = self._clock() - self._tick_start_s
+    def end_step(self, waited_s: float = 0.0) -> None:
+        """Mark the end of a step's work (for the busy-time statistic, less ``waited_s`` spent
+        waiting inside the step)."""
+        self._busy = self._clock() - self._tick_start_s - waited_s
 
     def _tick_start_busy(self) -> float:
         return getattr(self, "_busy", 0.0)

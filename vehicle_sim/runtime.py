@@ -117,9 +117,9 @@ _FTP_ERR_UNKNOWN_COMMAND = 7
 _FTP_OPEN_OPS = (4, 5, 6, 11, 13)  # OpenFileRO, ReadFile... , CreateFile, OpenFileWO, ...
 
 _EPOCH_REPEAT_S = 10.0
-_SETPOINT_WINDOW = (
-    0.5  # free running: fraction of a step the setpoints have before it is integrated
-)
+# Free running: the fraction of a step that setpoints have before the step is integrated.
+_SETPOINT_WINDOW = 0.5
+_MIN_SETPOINT_WINDOW_S = 0.005  # a companion answers in ~3 ms: no window at speedups above 10
 # Sim seconds between reports of dropped input (STATUSTEXT + log) when there were new drops.
 _DROP_REPORT_S = 5.0
 
@@ -881,7 +881,10 @@ class Simulator:
         within the step, and keeps the simulator's own work out of the companions' busiest
         moment. Returns the wall seconds spent waiting.
         """
-        until = started + _SETPOINT_WINDOW * period_s
+        window = _SETPOINT_WINDOW * period_s
+        if window < _MIN_SETPOINT_WINDOW_S:
+            return 0.0  # too fast for companions to answer within the step anyway
+        until = started + window
         t0 = self._clock()
         while not self.stop_event.is_set():
             remaining = until - self._clock()
@@ -934,7 +937,7 @@ class Simulator:
                 waited = self._setpoint_window(started, limiter.period_s)
             self.end_step()
             if limiter is not None:
-                limiter.end_step()
+                limiter.end_step(waited_s=waited)
                 busy = self._clock() - started - waited
                 self._busy_fraction = 0.9 * self._busy_fraction + 0.1 * busy / limiter.period_s
         return 0
