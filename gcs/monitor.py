@@ -600,6 +600,8 @@ def _loop(
                 client, args.request_streams, asked, min(time.monotonic() + args.interval, end)
             )
             live.update(render(_snap(args, client, feed)), refresh=True)
+    if not console.is_terminal:
+        console.line()  # rich leaves a piped last frame unterminated: end it
     return EXIT_OK
 
 
