@@ -317,8 +317,18 @@ def _check_information_matrix(
         matrix = np.empty_like(information_matrix)
         matrix[:, rows, cols] = upper
         matrix[:, cols, rows] = upper
+    scaled = matrix / scale[:, None, None]
+    # Fast sufficient test: entries in [-1, 1] give λ_max ≤ n, so a Cholesky factor of
+    # scaled − n·tol·I proves λ_min > tol·λ_max. Only if it fails are the eigenvalues needed.
+    n = matrix.shape[-1]
     try:
-        eigenvalues = np.linalg.eigvalsh(matrix / scale[:, None, None])
+        np.linalg.cholesky(scaled - (n * PD_RELATIVE_TOLERANCE) * np.eye(n))
+    except np.linalg.LinAlgError:
+        pass
+    else:
+        return _frozen(matrix)
+    try:
+        eigenvalues = np.linalg.eigvalsh(scaled)
     except np.linalg.LinAlgError as exc:
         raise WireError("not_pd", "information_matrix eigen decomposition failed") from exc
     if (
