@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +26,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from sim_testkit import free_port_block, free_ports  # noqa: E402
 
 from estimator.core.scenario import Scenario  # noqa: E402
+from estimator.peer_bus import PeerBus, ZenohOptions  # noqa: E402
+from estimator.wire import (  # noqa: E402
+    StatusMessage,
+    WireError,
+    decode,
+    decode_reply,
+    encode_command,
+    key_all,
+    key_cmd,
+)
 from gcs.metrics import RunData  # noqa: E402
 
 
@@ -249,3 +260,56 @@ def run_data_from_records(directory: Path, scenario: Scenario, sysids: Sequence[
 
 def _scalar(ks: list[int], companions: list[dict[int, dict[str, Any]]], key: str) -> np.ndarray:
     return np.array([[c[k][key] for c in companions] for k in ks], dtype=np.float64)[None]
+
+
+class StatusWatcher:
+    """The test's own Zenoh peer: every companion's status history, and ``…/cmd`` queries.
+
+    ``hub=True`` makes it the rendezvous the companions dial (a test without a simulator);
+    ``sysid`` is the companion that :meth:`latest`, :meth:`history` and :meth:`command` mean
+    when they are not told.
+    """
+
+    def __init__(
+        self, fleet: Fleet, *, hub: bool = False, sysid: int = 1, fleet_name: str = "default"
+    ) -> None:
+        if hub:
+            options = ZenohOptions(listen=(fleet.hub(),))
+        else:
+            options = ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(fleet.hub(),))
+        self.bus = PeerBus(options)
+        self.sysid = sysid
+        self.fleet_name = fleet_name
+        self.lock = threading.Lock()
+        self._history: dict[int, list[tuple[float, dict[str, Any]]]] = {}
+        self.bus.subscribe(key_all(fleet_name, "status"), self._on_status)
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload, fleet=self.fleet_name, expected_type=StatusMessage)
+        except WireError:
+            return
+        with self.lock:
+            self._history.setdefault(msg.sender, []).append((time.monotonic(), dict(msg.body)))
+
+    def history(self, sysid: int | None = None) -> list[tuple[float, dict[str, Any]]]:
+        """(monotonic receive time, status body) of every status received, oldest first."""
+        with self.lock:
+            return list(self._history.get(self.sysid if sysid is None else sysid, []))
+
+    def latest(self, sysid: int | None = None) -> dict[str, Any]:
+        """The newest status body ({} before the first)."""
+        with self.lock:
+            items = self._history.get(self.sysid if sysid is None else sysid)
+            return dict(items[-1][1]) if items else {}
+
+    def command(self, text: str, sysid: int | None = None) -> tuple[bool, str]:
+        """Send ``text`` to the companion's queryable; (accepted, reason)."""
+        key = key_cmd(self.fleet_name, self.sysid if sysid is None else sysid)
+        replies = self.bus.query(key, encode_command(text), timeout_s=5.0)
+        assert replies, f"no reply to {text!r}"
+        reply = decode_reply(replies[0])
+        return reply.accepted, reply.reason
+
+    def close(self) -> None:
+        self.bus.close()

@@ -7,15 +7,13 @@ from __future__ import annotations
 import random
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
-from companion_testkit import REPO, Fleet, read_jsonl, wait_for
+from companion_testkit import REPO, Fleet, StatusWatcher, read_jsonl, wait_for
 from pymavlink import mavutil
 
 from estimator.peer_bus import PeerBus, ZenohOptions
@@ -23,19 +21,12 @@ from estimator.wire import (
     DekfMessage,
     GammaMessage,
     RangesMessage,
-    StatusMessage,
-    WireError,
-    decode,
-    decode_reply,
     encode,
-    encode_command,
     key_clock,
-    key_cmd,
     key_dekf,
     key_gamma,
     key_pose,
     key_ranges,
-    key_status,
 )
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -74,55 +65,26 @@ def test_bad_flags_exit_2_with_one_line(args: list[str], needle: str) -> None:
     assert needle.lower() in lines[0].lower()
 
 
-class Watcher:
-    """The test's own Zenoh peer: status messages of sysid 1, commands, fuzzing."""
-
-    def __init__(self, fleet: Fleet) -> None:
-        self.bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(fleet.hub(),)))
-        self.lock = threading.Lock()
-        self.status: list[tuple[float, dict[str, Any]]] = []
-        self.bus.subscribe(key_status(FLEET, 1), self._on_status)
-
-    def _on_status(self, key: str, payload: bytes) -> None:
-        try:
-            msg = decode(payload, fleet=FLEET, expected_type=StatusMessage)
-        except WireError:
-            return
-        with self.lock:
-            self.status.append((time.monotonic(), dict(msg.body)))
-
-    def latest(self) -> dict[str, Any]:
-        with self.lock:
-            return self.status[-1][1] if self.status else {}
-
-    def command(self, text: str) -> tuple[bool, str]:
-        replies = self.bus.query(key_cmd(FLEET, 1), encode_command(text), timeout_s=5.0)
-        assert replies, f"no reply to {text!r}"
-        reply = decode_reply(replies[0])
-        return reply.accepted, reply.reason
-
-
 @pytest.fixture(scope="module")
-def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Fleet, Watcher]]:
+def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Fleet, StatusWatcher]]:
     fleet = Fleet.allocate(tmp_path_factory.mktemp("commands"), 1)
     watcher = None
     try:
         fleet.start_sim(["--start", "airborne", "--speedup", "4"])
         fleet.start_companion(1, ["--trackers", "1"])
-        watcher = Watcher(fleet)
+        watcher = StatusWatcher(fleet)
         wait_for(lambda: watcher.latest().get("stack") == "hullwatch", 20, "identification")
         yield fleet, watcher
     finally:
         if watcher is not None:
-            watcher.bus.close()
+            watcher.close()
         fleet.stop_all()
 
 
-def test_status_at_2_hz_idle_until_track_start(running: tuple[Fleet, Watcher]) -> None:
+def test_status_at_2_hz_idle_until_track_start(running: tuple[Fleet, StatusWatcher]) -> None:
     fleet, watcher = running
     time.sleep(1.6)
-    with watcher.lock:
-        stamps = [t for t, _ in watcher.status]
+    stamps = [t for t, _ in watcher.history()]
     recent = [t for t in stamps if t > stamps[-1] - 1.5]
     assert len(recent) >= 3  # ≥ 2 Hz
     status = watcher.latest()
@@ -132,7 +94,7 @@ def test_status_at_2_hz_idle_until_track_start(running: tuple[Fleet, Watcher]) -
     assert records and all("mavlink_seq" not in r["setpoint"] for r in records)
 
 
-def test_track_start_streams_and_track_stop_holds(running: tuple[Fleet, Watcher]) -> None:
+def test_track_start_streams_and_track_stop_holds(running: tuple[Fleet, StatusWatcher]) -> None:
     _fleet, watcher = running
     accepted, reason = watcher.command("track start")
     assert accepted, reason
@@ -177,7 +139,7 @@ def _valid_payloads() -> list[bytes]:
     ]
 
 
-def test_malformed_payloads_are_dropped_and_counted(running: tuple[Fleet, Watcher]) -> None:
+def test_malformed_payloads_are_dropped_and_counted(running: tuple[Fleet, StatusWatcher]) -> None:
     fleet, watcher = running
     rng = random.Random(1234)
     keys = [key_dekf(FLEET, 2), key_gamma(FLEET, 2), key_ranges(FLEET, 1), key_clock(FLEET),
@@ -215,7 +177,7 @@ def test_malformed_payloads_are_dropped_and_counted(running: tuple[Fleet, Watche
     assert "Traceback" not in fleet.companions[1].output()
 
 
-def test_a_pilot_taking_over_stops_the_companion(running: tuple[Fleet, Watcher]) -> None:
+def test_a_pilot_taking_over_stops_the_companion(running: tuple[Fleet, StatusWatcher]) -> None:
     fleet, watcher = running
     wait_for(lambda: watcher.latest().get("engagement") == "streaming", 10, "streaming")
     assert fleet.gcs_bind is not None
@@ -246,14 +208,14 @@ def test_track_start_is_denied_without_an_autopilot(tmp_path: Path) -> None:
         hub = PeerBus(ZenohOptions(listen=(fleet.hub(),)))
         try:
             fleet.start_companion(1)
-            watcher = Watcher(fleet)
+            watcher = StatusWatcher(fleet)
             wait_for(lambda: bool(watcher.latest()), 20, "status")
             accepted, reason = watcher.command("track start")
             assert not accepted
             assert "not identified" in reason
         finally:
             if watcher is not None:
-                watcher.bus.close()
+                watcher.close()
             hub.close()
     finally:
         fleet.stop_all()

@@ -12,16 +12,13 @@ from pathlib import Path
 
 import pytest
 from autopilot_double import AutopilotDouble
-from companion_testkit import Fleet, read_jsonl, wait_for
+from companion_testkit import Fleet, StatusWatcher, read_jsonl, wait_for
 
-from estimator.peer_bus import PeerBus, ZenohOptions
 from estimator.wire import (
     ClockKind,
     ClockMessage,
-    StatusMessage,
     WireError,
     decode,
-    key_all,
     key_clock,
 )
 
@@ -31,18 +28,8 @@ pytestmark = pytest.mark.timeout(90)
 def test_a_late_companion_adopts_the_fleet_epoch(tmp_path: Path) -> None:
     fleet = Fleet.allocate(tmp_path, 2)
     lock = threading.Lock()
-    status: dict[int, list[tuple[float, int]]] = {1: [], 2: []}
     epochs: dict[int, set[float]] = {1: set(), 2: set()}
-    bus = PeerBus(ZenohOptions(listen=(fleet.hub(),)))  # the rendezvous the companions dial
-
-    def on_status(key: str, payload: bytes) -> None:
-        try:
-            msg = decode(payload, fleet="default", expected_type=StatusMessage)
-        except WireError:
-            return
-        if msg.body.get("k") is not None:
-            with lock:
-                status[msg.sender].append((time.monotonic(), int(msg.body["k"])))
+    watcher = StatusWatcher(fleet, hub=True)  # the rendezvous the companions dial
 
     def on_clock(key: str, payload: bytes) -> None:
         try:
@@ -53,28 +40,25 @@ def test_a_late_companion_adopts_the_fleet_epoch(tmp_path: Path) -> None:
             with lock:
                 epochs[msg.sender].add(msg.epoch_unix_s)
 
-    bus.subscribe(key_all("default", "status"), on_status)
-    bus.subscribe(key_clock("default"), on_clock)
+    watcher.bus.subscribe(key_clock("default"), on_clock)
 
-    def stepping(sysid: int) -> bool:
-        with lock:
-            return len(status[sysid]) >= 2
+    def steps(sysid: int) -> list[tuple[float, int]]:
+        return [(t, int(b["k"])) for t, b in watcher.history(sysid) if b.get("k") is not None]
 
     try:
         with AutopilotDouble(fleet.companion_base, 1):
             fleet.start_companion(1)
-            wait_for(lambda: stepping(1), 30, "companion 1 stepping")
+            wait_for(lambda: len(steps(1)) >= 2, 30, "companion 1 stepping")
             time.sleep(3.0)  # companion 2's own first Unix second would be ≥ 3 s later
             with AutopilotDouble(fleet.companion_base + 1, 2):
                 fleet.start_companion(2)
-                wait_for(lambda: stepping(2), 30, "companion 2 stepping")
+                wait_for(lambda: len(steps(2)) >= 2, 30, "companion 2 stepping")
                 time.sleep(4.0)
-                with lock:
-                    s1, s2 = list(status[1]), list(status[2])
+                s1, s2 = steps(1), steps(2)
                 fleet.stop_all()
     finally:
         fleet.stop_all()
-        bus.close()
+        watcher.close()
 
     # Steps at the same wall instant: k1 − k2 from the status pairs nearest in time.
     offsets = []

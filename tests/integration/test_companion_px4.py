@@ -16,28 +16,16 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
-from companion_testkit import Fleet, read_jsonl, wait_for
+from companion_testkit import Fleet, StatusWatcher, read_jsonl, wait_for
 from px4_double import OFFBOARD, POSCTL, Command, Px4Double
 
 from estimator.core.frames import DEFAULT_ORIGIN
 from estimator.core.scenario import initial_tracker_states, paper_scenario
-from estimator.peer_bus import PeerBus, ZenohOptions
-from estimator.wire import (
-    StatusMessage,
-    WireError,
-    decode,
-    decode_reply,
-    encode_command,
-    key_cmd,
-    key_status,
-)
 
 pytestmark = [pytest.mark.integration]
 
@@ -60,38 +48,12 @@ def _takeoff_height_m(sysid: int) -> float:
     return max(float(-positions[sysid - 1, 2]), 10.0) + 0.0
 
 
-class Watcher:
-    """The Zenoh hub the companion dials: its status history and ``…/cmd`` queries."""
-
-    def __init__(self, fleet: Fleet) -> None:
-        self.bus = PeerBus(ZenohOptions(listen=(fleet.hub(),)))
-        self.lock = threading.Lock()
-        self.status: list[tuple[float, dict[str, Any]]] = []
-        self.bus.subscribe(key_status(FLEET, SYSID), self._on_status)
-
-    def _on_status(self, key: str, payload: bytes) -> None:
-        try:
-            msg = decode(payload, fleet=FLEET, expected_type=StatusMessage)
-        except WireError:
-            return
-        with self.lock:
-            self.status.append((time.monotonic(), dict(msg.body)))
-
-    def latest(self) -> dict[str, Any]:
-        with self.lock:
-            return self.status[-1][1] if self.status else {}
-
-    def command(self, text: str) -> tuple[bool, str]:
-        replies = self.bus.query(key_cmd(FLEET, SYSID), encode_command(text), timeout_s=5.0)
-        assert replies, f"no reply to {text!r}"
-        reply = decode_reply(replies[0])
-        return reply.accepted, reply.reason
-
-
 @contextlib.contextmanager
-def _companion_on_px4(tmp_path: Path, profile: str) -> Iterator[tuple[Fleet, Watcher, Px4Double]]:
+def _companion_on_px4(
+    tmp_path: Path, profile: str
+) -> Iterator[tuple[Fleet, StatusWatcher, Px4Double]]:
     fleet = Fleet.allocate(tmp_path, SYSID)
-    watcher = Watcher(fleet)
+    watcher = StatusWatcher(fleet, hub=True, sysid=SYSID)
     try:
         with Px4Double(fleet.companion_base + SYSID - 1, SYSID, **HOME) as px4:
             fleet.start_companion(SYSID, ["--profile", profile, "--autostart"])
@@ -102,7 +64,7 @@ def _companion_on_px4(tmp_path: Path, profile: str) -> Iterator[tuple[Fleet, Wat
                 fleet.stop_all()
     finally:
         fleet.stop_all()
-        watcher.bus.close()
+        watcher.close()
 
 
 def _wait_offboard(fleet: Fleet, px4: Px4Double) -> float:

@@ -25,20 +25,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-from companion_testkit import Fleet, read_jsonl, wait_for
+from companion_testkit import Fleet, StatusWatcher, read_jsonl, wait_for
 from pymavlink import mavutil
 
 from estimator.core.frames import DEFAULT_ORIGIN
-from estimator.peer_bus import PeerBus, ZenohOptions
-from estimator.wire import (
-    StatusMessage,
-    WireError,
-    decode,
-    decode_reply,
-    encode_command,
-    key_all,
-    key_cmd,
-)
 
 pytestmark = [pytest.mark.integration]
 
@@ -46,43 +36,6 @@ FLEET = "default"
 M: Any = mavutil.mavlink
 KEY = bytes(range(32))
 WRONG_KEY = bytes(range(100, 132))
-
-
-class Watcher:
-    """The test's own Zenoh peer: every companion's latest status, and ``…/cmd`` queries.
-
-    ``hub`` makes it the hub the companions connect to (no simulator in the test)."""
-
-    def __init__(self, fleet: Fleet, *, hub: bool = False) -> None:
-        if hub:
-            options = ZenohOptions(listen=(fleet.hub(),))
-        else:
-            options = ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(fleet.hub(),))
-        self.bus = PeerBus(options)
-        self.lock = threading.Lock()
-        self.status: dict[int, dict[str, Any]] = {}
-        self.bus.subscribe(key_all(FLEET, "status"), self._on_status)
-
-    def _on_status(self, key: str, payload: bytes) -> None:
-        try:
-            msg = decode(payload, fleet=FLEET, expected_type=StatusMessage)
-        except WireError:
-            return
-        with self.lock:
-            self.status[msg.sender] = dict(msg.body)
-
-    def latest(self, sysid: int) -> dict[str, Any]:
-        with self.lock:
-            return dict(self.status.get(sysid, {}))
-
-    def command(self, sysid: int, text: str) -> tuple[bool, str]:
-        replies = self.bus.query(key_cmd(FLEET, sysid), encode_command(text), timeout_s=5.0)
-        assert replies, f"no reply to {text!r}"
-        reply = decode_reply(replies[0])
-        return reply.accepted, reply.reason
-
-    def close(self) -> None:
-        self.bus.close()
 
 
 def _write_key(path: Path, key: bytes, *, hex_text: bool = False) -> Path:
@@ -125,7 +78,7 @@ def test_signing_same_key_streams_and_wrong_key_never_does(tmp_path: Path) -> No
         fleet.start_sim(["--start", "airborne", "--speedup", "4", "--signing-key", str(right)])
         fleet.start_companion(1, ["--trackers", "2", "--autostart", "--signing-key", str(right)])
         fleet.start_companion(2, ["--trackers", "2", "--autostart", "--signing-key", str(wrong)])
-        watcher = Watcher(fleet)
+        watcher = StatusWatcher(fleet)
         good = fleet.directory / "companion-1.jsonl"
         wait_for(lambda: len(_streamed(_records(good))) >= 20, 30, "signed setpoints streamed")
         # The badly keyed companion has been up as long; give the simulator's drop report
@@ -284,7 +237,7 @@ _ENGAGE_COMMANDS = (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE, M.MAV
 @pytest.mark.timeout(60)
 def test_no_unix_time_refuses_to_engage_with_one_line(tmp_path: Path) -> None:
     fleet = Fleet.allocate(tmp_path, 1)
-    watcher = Watcher(fleet, hub=True)  # no simulator: the test's peer is the Zenoh hub
+    watcher = StatusWatcher(fleet, hub=True)  # no simulator: the test's peer is the Zenoh hub
     autopilot = None
     try:
         autopilot = NoClockAutopilot(fleet.companion_base)
@@ -293,12 +246,12 @@ def test_no_unix_time_refuses_to_engage_with_one_line(tmp_path: Path) -> None:
         companion = fleet.start_companion(1, ["--profile", "velocity", "--autostart"])
         wait_for(lambda: watcher.latest(1).get("stack") == "ardupilot", 20, "identification")
         wait_for(lambda: "HEARTBEAT" in autopilot.names(), 10, "companion's HEARTBEAT")
-        accepted, reason = watcher.command(1, "track start")
+        accepted, reason = watcher.command("track start", 1)
         assert not accepted, reason
         assert "\n" not in reason and reason.strip() == reason
         assert "unix time" in reason.lower() and "SYSTEM_TIME" in reason, reason
         time.sleep(3.0)  # the vehicle is airborne in GUIDED: an engaged companion would stream
-        accepted_again, reason_again = watcher.command(1, "track start")
+        accepted_again, reason_again = watcher.command("track start", 1)
         status = watcher.latest(1)
         log = companion.output()
         names, commands = autopilot.names(), autopilot.commands()
@@ -359,7 +312,7 @@ def test_min_separation_in_status_and_records_with_one_warning_on_crossing(
 
     try:
         fleet.start_sim(["--start", "airborne", "--speedup", "4"])
-        watcher = Watcher(fleet)
+        watcher = StatusWatcher(fleet)
         fleet.start_companion(1, ["--trackers", "2", "--min-separation", str(THRESHOLD_M)])
         fleet.start_companion(2, ["--trackers", "2"])
         # Idle (the vehicles hold still) until each companion has the other's pose …
@@ -373,7 +326,7 @@ def test_min_separation_in_status_and_records_with_one_warning_on_crossing(
         )
         assert watcher.latest(1)["min_separation_m"] > THRESHOLD_M  # not crossed yet
         for sysid in (1, 2):  # … then both track and the vehicles close in
-            accepted, reason = watcher.command(sysid, "track start")
+            accepted, reason = watcher.command("track start", sysid)
             assert accepted, reason
         wait_for(lambda: below() >= BELOW_STEPS, 30, f"{BELOW_STEPS} steps closer than 80 m")
         status1, status2 = watcher.latest(1), watcher.latest(2)
