@@ -226,6 +226,7 @@ class Simulator:
         self.counters: dict[str, int] = {}
         self.stop_event = threading.Event()
         self._busy_fraction = 0.0
+        self._truth_due = False
         self.epoch_unix_s = scenario.epoch_unix_s
         self._home_geodetic = ned_to_geodetic(self.config.home_ned_m, self.config.origin)
         self._cache: dict[tuple[int, str], dict[str, Any]] = {}
@@ -786,7 +787,6 @@ class Simulator:
     def _sense(self, k: int, t: float) -> None:
         sensors = [self._sensor(v) for v in self.vehicles]
         measuring = np.array([is_measurement_step(k, self.dt_s, s.interval_s) for s in sensors])
-        attitude = self.world.attitude_rad
         if measuring.any():
             n, m = self.config.vehicles, len(self.config.vessel_ids)
             noise, uniform = draw_sensor_epoch(self._sensor_rngs, n, m)
@@ -801,6 +801,15 @@ class Simulator:
                         range_m=ranges[i],
                     )
             self._count("range_epochs")
+        self._truth_due = True  # sent at the start of end_step: off the companions' busy moment
+
+    def _emit_truth(self) -> None:
+        """Truth of step k (world still at t_k): published and recorded once per step."""
+        if not self._truth_due:
+            return
+        self._truth_due = False
+        k, t = self.world.k, self.world.t_s
+        attitude = self.world.attitude_rad
         if self.zenoh is not None:
             self.zenoh.publish_truth(
                 k=k,
@@ -816,6 +825,7 @@ class Simulator:
 
     def end_step(self) -> None:
         """Phase B: apply every vehicle's demand over Δt (world k → k+1)."""
+        self._emit_truth()
         demands = [
             ap.demand(
                 v.state,
@@ -927,6 +937,7 @@ class Simulator:
             started = self._clock()
             self.begin_step()
             if self.done():
+                self._emit_truth()
                 break
             waited = 0.0
             if lockstep:
