@@ -23,7 +23,6 @@ import os
 import platform
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -34,10 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "integration"))
 sys.path.insert(0, str(REPO))
 
-from companion_testkit import Fleet, wait_for  # noqa: E402
-
-from estimator.peer_bus import PeerBus, ZenohOptions  # noqa: E402
-from estimator.wire import StatusMessage, WireError, decode, key_all  # noqa: E402
+from companion_testkit import Fleet, StatusWatcher, wait_for  # noqa: E402
 
 
 def _cpu_s(pid: int) -> float:
@@ -51,61 +47,43 @@ def _window(directory: Path, sysid: int, k0: int, k1: int) -> list[dict[str, Any
     return [r for r in map(json.loads, lines) if k0 <= r["k"] < k1]
 
 
-def _window_latency_ms(
-    directory: Path, sysid: int, k0: int, k1: int, field: str = "latency_s"
-) -> list[float]:
-    rows = _window(directory, sysid, k0, k1)
+def _ms(rows: list[dict[str, Any]], field: str) -> list[float]:
     return [1e3 * r[field] for r in rows if r.get(field) is not None]
 
 
-def _partial_steps(directory: Path, sysid: int, k0: int, k1: int) -> int:
+def _partial_steps(rows: list[dict[str, Any]]) -> int:
     """Steps fused without every neighbour (a fusion deadline hit)."""
-    rows = _window(directory, sysid, k0, k1)
     return sum(len(r["fused"]) < 1 + len(r["neighbours"]) for r in rows)
 
 
 def real_time(seconds: float, directory: Path) -> dict[str, Any]:
     fleet = Fleet.allocate(directory, 3)
-    status: dict[int, dict[str, Any]] = {}
-    lock = threading.Lock()
-    bus = None
+    watcher = None
     try:
         for sysid in (1, 2, 3):
             fleet.start_companion(sysid, ["--autostart"])
         fleet.start_sim(["--speedup", "1", "--start", "airborne", "--case", "spread"])
-        bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(fleet.hub(),)))
-
-        def on_status(key: str, payload: bytes) -> None:
-            try:
-                msg = decode(payload, fleet="default", expected_type=StatusMessage)
-            except WireError:
-                return
-            with lock:
-                status[msg.sender] = dict(msg.body)
-
-        bus.subscribe(key_all("default", "status"), on_status)
+        watcher = StatusWatcher(fleet)
+        sysids = (1, 2, 3)
 
         def streaming() -> bool:
-            with lock:
-                states = [s.get("engagement") for s in status.values()]
-            return len(states) == 3 and all(e == "streaming" for e in states)
+            return all(watcher.latest(s).get("engagement") == "streaming" for s in sysids)
 
         wait_for(streaming, 30, "streaming")
         time.sleep(2.0)  # settle
         pids = {s: p.popen.pid for s, p in fleet.companions.items()}
-        with lock:
-            k0 = max(int(status[s]["k"]) for s in status)
+        k0 = max(int(watcher.latest(s)["k"]) for s in sysids)
         cpu0 = {s: _cpu_s(pid) for s, pid in pids.items()}
         t0 = time.monotonic()
         time.sleep(seconds)
         wall = time.monotonic() - t0
         cpu = {s: 100.0 * (_cpu_s(pid) - cpu0[s]) / wall for s, pid in pids.items()}
-        with lock:
-            loops = {s: status[s]["loop"] for s in status}
-            k1 = min(int(status[s]["k"]) for s in status)
+        last = {s: watcher.latest(s) for s in sysids}
+        k1 = min(int(body["k"]) for body in last.values())
         fleet.stop_all()  # flushes the records
-        latency = {s: _window_latency_ms(directory, s, k0, k1) for s in pids}
-        own = {s: _window_latency_ms(directory, s, k0, k1, "processing_s") for s in pids}
+        rows = {s: _window(directory, s, k0, k1) for s in pids}
+        latency = {s: _ms(r, "latency_s") for s, r in rows.items()}
+        own = {s: _ms(r, "processing_s") for s, r in rows.items()}
         return {
             "steps_measured": k1 - k0,
             "cpu_percent_of_one_core": cpu,
@@ -114,12 +92,14 @@ def real_time(seconds: float, directory: Path) -> dict[str, Any]:
             "latency_max_ms": {s: float(np.max(v)) for s, v in latency.items()},
             "processing_p50_ms": {s: float(np.median(v)) for s, v in own.items()},
             "processing_p99_ms": {s: float(np.percentile(v, 99)) for s, v in own.items()},
-            "fused_partial_steps": {s: _partial_steps(directory, s, k0, k1) for s in pids},
-            "zenoh_bytes_per_step": {s: loop["zenoh_bytes_per_step"] for s, loop in loops.items()},
+            "fused_partial_steps": {s: _partial_steps(r) for s, r in rows.items()},
+            "zenoh_bytes_per_step": {
+                s: body["loop"]["zenoh_bytes_per_step"] for s, body in last.items()
+            },
         }
     finally:
-        if bus is not None:
-            bus.close()
+        if watcher is not None:
+            watcher.close()
         fleet.stop_all()
 
 

@@ -22,9 +22,11 @@ raised by a callback is caught, logged once per key and counted in
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import re
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,6 +42,7 @@ __all__ = [
     "Declaration",
     "PeerBus",
     "Publisher",
+    "Waker",
     "ZenohOptions",
     "config_value",
     "default_endpoints",
@@ -252,6 +255,39 @@ def config_value(options: ZenohOptions, key: str) -> object:
 
 class _Undeclarable(Protocol):
     def undeclare(self) -> None: ...
+
+
+class Waker:
+    """Wakes a ``select`` loop from zenoh callbacks: a non-blocking socket pair.
+
+    A callback calls :meth:`wake`; the loop selects on :meth:`fileno` and calls :meth:`drain`
+    when it was readable. Wakes coalesce (a full buffer means the loop is awake anyway).
+    """
+
+    def __init__(self) -> None:
+        self._r, self._w = socket.socketpair()
+        self._r.setblocking(False)
+        self._w.setblocking(False)
+
+    def fileno(self) -> int:
+        """The descriptor that becomes readable on :meth:`wake`."""
+        return self._r.fileno()
+
+    def wake(self) -> None:
+        """Make :meth:`fileno` readable (any thread)."""
+        with contextlib.suppress(OSError):
+            self._w.send(b"w")
+
+    def drain(self) -> None:
+        """Consume the pending wakes."""
+        with contextlib.suppress(OSError):
+            while self._r.recv(4096):
+                pass
+
+    def close(self) -> None:
+        """Close both ends (idempotent)."""
+        self._r.close()
+        self._w.close()
 
 
 class Declaration:

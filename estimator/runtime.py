@@ -16,11 +16,9 @@ is counted. Transport callbacks only fill the mailboxes; everything else happens
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import queue
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -62,7 +60,7 @@ from estimator.core.types import FloatArray
 from estimator.jsonl import JsonlWriter
 from estimator.mailbox import DropCounters, LatestMailbox, StepMailbox
 from estimator.mavlink_link import LinkMessage, MavlinkLink, Stack
-from estimator.peer_bus import PeerBus, Publisher, ZenohOptions
+from estimator.peer_bus import PeerBus, Publisher, Waker, ZenohOptions
 from estimator.wire import (
     ClockKind,
     ClockMessage,
@@ -285,10 +283,7 @@ class Companion:
             self.params, prior_mean, prior_cov, np.asarray(gammas[index])
         )
         self.stop_event = threading.Event()
-        # Zenoh callbacks wake the loop's select through this pair (no polling latency).
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
+        self._waker = Waker()  # Zenoh callbacks wake the loop's select (no polling latency)
         self.drops = DropCounters()
         self.dekf_box: StepMailbox[DekfMessage] = StepMailbox(_KEEP_STEPS, self.drops)
         self.gamma_box: StepMailbox[GammaMessage] = StepMailbox(_KEEP_STEPS, self.drops)
@@ -390,22 +385,13 @@ class Companion:
         bus.watch_liveliness(key_alive_all(fleet), self._on_alive)
         bus.declare_token(key_alive(fleet, me))  # last: the simulator waits for it
 
-    def _wake(self) -> None:
-        with contextlib.suppress(OSError):  # buffer full: the loop is awake anyway
-            self._wake_w.send(b"w")
-
     def _wake_if_fusable(self, k: int) -> None:
         # Only the message that completes the pending step's set wakes the loop (one wake per
         # step, not one per message). The loop sets _pending before it checks the mailboxes,
         # and a callback stores before it reads _pending, so no completion is missed.
         pending = self._pending
         if pending is not None and pending.k == k and self._peers_in(pending):
-            self._wake()
-
-    def _drain_wake(self) -> None:
-        with contextlib.suppress(OSError):
-            while self._wake_r.recv(4096):
-                pass
+            self._waker.wake()
 
     def _invalid(self, kind: str, reason: str) -> None:
         self.drops.add("invalid")
@@ -477,7 +463,7 @@ class Companion:
             return
         if msg.kind is ClockKind.STEP:
             self._steps.put(msg)
-            self._wake()
+            self._waker.wake()
         elif msg.kind is ClockKind.EPOCH and msg.sender != self.sysid:
             heard = self._clock_epoch_heard
             # The fleet's epoch is the earliest one announced (design §2 "auto"): every process
@@ -499,7 +485,7 @@ class Companion:
                     self._founders = self._founders - {sysid}
         if not alive:
             self.poses.discard(sysid)
-            self._wake()  # a lockstep step may have been waiting for it
+            self._waker.wake()  # a lockstep step may have been waiting for it
 
     def _on_cmd(self, payload: bytes) -> bytes:
         try:
@@ -1518,7 +1504,7 @@ class Companion:
         what the pending step waits for (or a STEP / a peer leaving), at the fusion deadline,
         and at least every :data:`_IDLE_TICK_S` for the timers (heartbeat, status, engagement).
         """
-        wake_fd = self._wake_r.fileno()
+        wake_fd = self._waker.fileno()
         link_ready = True
         while not self.stop_event.is_set():
             self.tick(link_ready)
@@ -1527,7 +1513,7 @@ class Companion:
                 timeout = max(0.0, min(timeout, self._pending.deadline_s - self._clock()))
             link_ready, ready = self.link.wait(timeout, also=(wake_fd,))
             if wake_fd in ready:
-                self._drain_wake()
+                self._waker.drain()
         return 0
 
     def _close_record(self) -> None:
@@ -1544,8 +1530,7 @@ class Companion:
             except Exception as exc:  # closing must not mask why we stop
                 _LOG.warning("zenoh close: %s", exc)
         self.link.close()
-        for sock in (self._wake_r, self._wake_w):
-            sock.close()
+        self._waker.close()
 
 
 def _px4_same_hold(started: int | None, now: int | None) -> bool:

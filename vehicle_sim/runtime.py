@@ -907,8 +907,8 @@ class Simulator:
         if self.zenoh is None:
             self.endpoint.wait(timeout_s)
         else:
-            self.endpoint.wait(timeout_s, also=(self.zenoh.wake_fileno(),))
-            self.zenoh.drain_wake()
+            self.endpoint.wait(timeout_s, also=(self.zenoh.waker.fileno(),))
+            self.zenoh.waker.drain()
         self.handle(self.endpoint.poll())
 
     # ------------------------------------------------------------------ loop

@@ -14,10 +14,8 @@ the runtime reads them from its loop.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import socket
 import threading
 from pathlib import Path
 from typing import IO, Any
@@ -25,7 +23,7 @@ from typing import IO, Any
 import numpy as np
 
 from estimator.core.types import FloatArray
-from estimator.peer_bus import PeerBus, Publisher, ZenohOptions
+from estimator.peer_bus import PeerBus, Publisher, Waker, ZenohOptions
 from estimator.wire import (
     ClockKind,
     ClockMessage,
@@ -110,9 +108,7 @@ class ZenohSide:
         self._poses: dict[int, list[PoseMessage]] = {}
         # An ACK (or a companion leaving) wakes the lockstep loop's select at once: the ACK is
         # sent just before the setpoint, but Zenoh is slower than the setpoint's UDP datagram.
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._wake_w.setblocking(False)
+        self.waker = Waker()
         self.bus = PeerBus(options)
         try:
             self._ranges: dict[int, Publisher] = {
@@ -145,7 +141,7 @@ class ZenohSide:
                 self._live.discard(sysid)
                 self._awaited.discard(sysid)
         if not alive:
-            self._wake()
+            self.waker.wake()
 
     def _on_clock(self, key: str, payload: bytes) -> None:
         try:
@@ -160,11 +156,7 @@ class ZenohSide:
             self._acks.setdefault(message.k, {})[message.sender] = message.setpoint_sequence
             if message.sender in self._live:
                 self._awaited.add(message.sender)
-        self._wake()
-
-    def _wake(self) -> None:
-        with contextlib.suppress(OSError):  # buffer full: the loop is awake anyway
-            self._wake_w.send(b"w")
+        self.waker.wake()
 
     def _on_pose(self, key: str, payload: bytes) -> None:
         try:
@@ -270,18 +262,7 @@ class ZenohSide:
         )
         self._clock.put(encode(message, self.fleet))
 
-    def wake_fileno(self) -> int:
-        """Readable when an ACK arrived or a companion left (see :meth:`drain_wake`)."""
-        return self._wake_r.fileno()
-
-    def drain_wake(self) -> None:
-        """Consume the wake bytes (after ``select`` reported :meth:`wake_fileno`)."""
-        with contextlib.suppress(OSError):
-            while self._wake_r.recv(4096):
-                pass
-
     def close(self) -> None:
         """Close the session (declarations are undeclared by PeerBus.close)."""
         self.bus.close()
-        for sock in (self._wake_r, self._wake_w):
-            sock.close()
+        self.waker.close()

@@ -351,3 +351,21 @@ def test_peer_started_before_its_hub_connects_when_it_appears() -> None:
             publisher.put(b"x")
     finally:
         early.close()
+
+
+def test_waker_wakes_a_select_once_drained() -> None:
+    import select
+
+    from estimator.peer_bus import Waker
+
+    waker = Waker()
+    try:
+        assert select.select([waker.fileno()], [], [], 0.0)[0] == []
+        for _ in range(10_000):  # far more than the buffer holds: wakes coalesce, never raise
+            waker.wake()
+        assert select.select([waker.fileno()], [], [], 1.0)[0] == [waker.fileno()]
+        waker.drain()
+        assert select.select([waker.fileno()], [], [], 0.0)[0] == []
+    finally:
+        waker.close()
+    waker.close()  # idempotent
