@@ -68,5 +68,7 @@ def test_a_late_companion_adopts_the_fleet_epoch(tmp_path: Path) -> None:
     assert max(abs(o) for o in offsets) <= 5, (offsets, fleet.logs())
     assert len(epochs[1]) == 1 and epochs[2] == epochs[1], epochs  # one epoch, announced by both
     # Same k → each fuses the other's messages (the point of a common epoch).
-    tail = read_jsonl(tmp_path / "companion-2.jsonl")[-20:]
+    # (Steps while both ran: after the status sample the companions stop one by one.)
+    both_up = max(k for _t, k in s2)
+    tail = [r for r in read_jsonl(tmp_path / "companion-2.jsonl") if r["k"] <= both_up][-20:]
     assert sum(len(r["fused"]) == 2 for r in tail) >= 15, [len(r["fused"]) for r in tail]
