@@ -117,6 +117,7 @@ _FTP_ERR_UNKNOWN_COMMAND = 7
 _FTP_OPEN_OPS = (4, 5, 6, 11, 13)  # OpenFileRO, ReadFile... , CreateFile, OpenFileWO, ...
 
 _EPOCH_REPEAT_S = 10.0
+_LOCKSTEP_SETTLE_S = 0.5  # wall s between "every companion is live" and step 0
 # Free running: the fraction of a step that setpoints have before the step is integrated.
 _SETPOINT_WINDOW = 0.5
 _MIN_SETPOINT_WINDOW_S = 0.005  # a companion answers in ~3 ms: no window at speedups above 10
@@ -854,12 +855,24 @@ class Simulator:
         while not self.stop_event.is_set() and self._clock() < deadline:
             if expected <= self.zenoh.live_sysids():
                 self.zenoh.await_companions(expected)
+                self._settle()
                 return
             self._pump(0.02)
         live = self.zenoh.live_sysids() & expected
         self.zenoh.await_companions(live)
         logger.warning("lockstep: starting with companions %s of %s", sorted(live),
                        sorted(expected))  # fmt: skip
+
+    def _settle(self) -> None:
+        """Let Zenoh declarations spread before step 0.
+
+        A companion's token can reach us before its peers have learnt of its subscribers; a
+        step-0 message published then is routed to nobody, and lockstep would wait for it until
+        a timeout (seen on a slow machine).
+        """
+        until = self._clock() + _LOCKSTEP_SETTLE_S
+        while not self.stop_event.is_set() and self._clock() < until:
+            self._pump(min(0.02, max(0.0, until - self._clock())))
 
     def _wait_acks(self, k: int) -> None:
         assert self.zenoh is not None
