@@ -10,7 +10,9 @@ been arriving above 2 Hz (no gap over 0.5 s) for the last second, else TEMPORARI
 PX4's STATUSTEXT (what PX4's commander answers). In OFFBOARD the commanded NED velocity and yaw
 rate move the vehicle; setpoints stopping for over 0.5 s fail it safe to AUTO.LOITER. Disarms 10 s
 after arming without a takeoff (COM_DISARM_PRFLT). REQUEST_MESSAGE and SET_MESSAGE_INTERVAL are
-acked (streams stay at 10 Hz); AUTOPILOT_VERSION looks like PX4 v1.14 SITL (vendor/product 0).
+acked; SET_MESSAGE_INTERVAL sets the pose streams' rate (ATTITUDE, LOCAL_POSITION_NED,
+GLOBAL_POSITION_INT; 10 Hz until asked, 1–50 Hz), the others stay fixed; AUTOPILOT_VERSION
+looks like PX4 v1.14 SITL (vendor/product 0).
 
 Recorded for assertions (under ``lock``; times are ``time.monotonic()``): ``commands`` (each
 COMMAND_LONG with its params and MAV_RESULT), ``setpoints`` (t, frame, type_mask, vx, vy, vz, yaw
@@ -77,6 +79,8 @@ class Px4Double:
         self._stream_since: float | None = None  # first setpoint of the current > 2 Hz stream
         self._last_sp: float | None = None
         self._boot = time.monotonic()
+        self.pose_period_s = 0.1  # the pose streams' period (SET_MESSAGE_INTERVAL)
+        self._slow_due = {"heartbeat": 0.0, "origin": 0.0, "time": 0.0}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -113,14 +117,15 @@ class Px4Double:
         self.conn.mav.statustext_send(severity, text.encode()[:50])
 
     def _run(self) -> None:
-        next_tx, n = time.monotonic(), 0
+        next_tx = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= next_tx:
                 with self.lock:
-                    self._physics(now, 0.1)
-                    self._telemetry(n)
-                n, next_tx = n + 1, max(next_tx + 0.1, now - 0.05)
+                    period = self.pose_period_s
+                    self._physics(now, period)
+                    self._telemetry(now)
+                next_tx = max(next_tx + period, now - period / 2)
             select.select([self.conn.fd], [], [], max(0.0, next_tx - time.monotonic()))
             while (msg := self.conn.recv_match(blocking=False)) is not None:
                 with self.lock:
@@ -145,13 +150,20 @@ class Px4Double:
             self.armed = False  # COM_DISARM_PRFLT
             self._text("Disarmed by auto preflight disarming", M.MAV_SEVERITY_INFO)
 
-    def _telemetry(self, n: int) -> None:
-        mav, boot_ms = self.conn.mav, int((time.monotonic() - self._boot) * 1000)
-        if n % 10 == 0:
+    def _due(self, name: str, now: float, period_s: float) -> bool:
+        if now < self._slow_due[name]:
+            return False
+        self._slow_due[name] = now + period_s
+        return True
+
+    def _telemetry(self, now: float) -> None:
+        mav, boot_ms = self.conn.mav, int((now - self._boot) * 1000)
+        if self._due("heartbeat", now, 1.0):
             self._heartbeat()
+        if self._due("origin", now, 1.0):
             lat_e7, lon_e7 = round(self.lat0 * 1e7), round(self.lon0 * 1e7)
             mav.gps_global_origin_send(lat_e7, lon_e7, round(self.home_amsl_m * 1000))
-        if n % 5 == 0:
+        if self._due("time", now, 0.5):
             mav.system_time_send(int(time.time() * 1e6), boot_ms)
         north, east, down = self.ned
         mav.attitude_send(boot_ms, 0.0, 0.0, self.yaw, 0.0, 0.0, self.yaw_rate)
@@ -236,5 +248,12 @@ class Px4Double:
                 )  # fmt: skip
             return M.MAV_RESULT_ACCEPTED
         if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            return M.MAV_RESULT_ACCEPTED  # the rates are not honoured: fixed streams
+            pose_ids = (
+                M.MAVLINK_MSG_ID_ATTITUDE,
+                M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+            )
+            if int(p[0]) in pose_ids and p[1] > 0:
+                self.pose_period_s = min(1.0, max(0.02, p[1] * 1e-6))
+            return M.MAV_RESULT_ACCEPTED
         return M.MAV_RESULT_UNSUPPORTED
