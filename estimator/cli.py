@@ -105,9 +105,44 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
     p.add_argument("--trackers", type=_count, default=None, help="fleet size N of a paper case")
     p.add_argument("--fleet", type=_fleet, default=None, help="fleet name (default: scenario's)")
-    p.add_argument("--profile", choices=("rates", "velocity"), default="rates")
+    p.add_argument(
+        "--profile",
+        choices=("auto", "rates", "velocity"),
+        default="auto",
+        help="setpoints: body rates (the Hullwatch unicycle) or NED velocity + yaw rate; auto "
+        "(default): rates on the Hullwatch simulator's unicycle, velocity on anything else",
+    )
+    p.add_argument(
+        "--target-model",
+        choices=("auto", "paper", "surface"),
+        default="auto",
+        help="vessel model of the filter; auto (default): the scenario's on the Hullwatch "
+        "simulator, surface (vessels on the sea) on ArduPilot, PX4 and others",
+    )
+    p.add_argument(
+        "--origin",
+        type=cli_values.origin,
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
+    )
     p.add_argument("--autostart", action="store_true", help="engage without `track start`")
     p.add_argument("--lockstep", action="store_true", help="answer the simulator's clock")
+    p.add_argument(
+        "--clock",
+        choices=("auto", "host", "autopilot"),
+        default="auto",
+        help="fleet time from this computer's clock (host) or the autopilot's SYSTEM_TIME; "
+        "auto (default): autopilot on the Hullwatch simulator, host on anything else",
+    )
+    p.add_argument(
+        "--speedup",
+        type=_positive,
+        default=1.0,
+        metavar="X",
+        help="--clock host: fleet seconds per wall second, as the SITL autopilots' --speedup "
+        "(default 1)",
+    )
     p.add_argument(
         "--epoch",
         type=_epoch,
@@ -157,6 +192,8 @@ def _scenario(args: argparse.Namespace) -> Scenario:
         scenario = paper_scenario(args.case or "spread", trackers=args.trackers or 3)
     if args.fleet is not None:
         scenario = dataclasses.replace(scenario, fleet=args.fleet)
+    if args.origin is not None:
+        scenario = dataclasses.replace(scenario, origin=args.origin)
     return scenario
 
 
@@ -173,6 +210,9 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
         scenario=scenario,
         zenoh=zenoh,
         profile=args.profile,
+        clock=args.clock,
+        speedup=args.speedup,
+        target_model=args.target_model,
         autostart=args.autostart,
         lockstep=args.lockstep,
         epoch=args.epoch,

@@ -1,9 +1,12 @@
-"""Fleet time and loop pacing for a companion (DESIGN.md §2).
+"""Fleet time and loop pacing for a companion (design: "Fleet time").
 
-- :class:`FleetClock` turns the autopilot's SYSTEM_TIME (Unix time and its boot time) into
-  fleet time t = Unix − epoch, and stamps each telemetry message by its ``time_boot_ms``
-  (boot clocks only order one vehicle's own telemetry). Without a Unix time it has no fleet
-  time, and the companion refuses to engage.
+- :class:`FleetClock` (``--clock autopilot``, the default on the Hullwatch simulator) turns the
+  autopilot's SYSTEM_TIME (Unix time and its boot time) into fleet time t = Unix − epoch, and
+  stamps each telemetry message by its ``time_boot_ms`` (boot clocks only order one vehicle's
+  own telemetry). Without a Unix time it has no fleet time, and the companion refuses to engage.
+- :class:`HostClock` (``--clock host``, the default on ArduPilot and PX4) takes fleet time from
+  this computer's clock, t = speedup · (Unix − epoch), stamps telemetry on reception and
+  measures the autopilot's drift against it (:class:`estimator.core.fleet_time.ClockSkew`).
 - :class:`RateLimiter` is a deadline-based limiter on a monotonic clock that counts overruns
   (late by more than a period: re-phased, no burst).
 """
@@ -14,7 +17,9 @@ import math
 import time
 from collections.abc import Callable
 
-__all__ = ["FleetClock", "RateLimiter", "step_of"]
+from estimator.core.fleet_time import ClockSkew, host_fleet_time, observe_skew
+
+__all__ = ["FleetClock", "HostClock", "RateLimiter", "step_of"]
 
 #: Unix times before 2001-09-09 are taken as "no clock" (an autopilot without GPS time).
 _MIN_UNIX_S = 1_000_000_000.0
@@ -82,6 +87,82 @@ class FleetClock:
         """Forget the boot offset (after a reconnect the autopilot may have rebooted)."""
         self._boot_offset_s = None
         self.latest_t_s = None
+
+
+class HostClock:
+    """Fleet time from this computer's clock: t = speedup · (Unix − epoch).
+
+    The interface of :class:`FleetClock`, so the companion's loop uses either. Telemetry is
+    stamped with the fleet time of its reception; each stamp also feeds the autopilot's
+    :class:`ClockSkew` (its ``time_boot_ms`` against fleet time).
+
+    Parameters
+    ----------
+    epoch_unix_s : float or None
+        The fleet epoch; None: ⌊Unix now⌋ at the first use (unless :meth:`set_epoch` first).
+    speedup : float
+        Fleet seconds per wall second (a SITL fleet at ``--speedup``); 1 on real vehicles.
+    wall : callable
+        Unix time now [s].
+    """
+
+    def __init__(
+        self,
+        epoch_unix_s: float | None = None,
+        *,
+        speedup: float = 1.0,
+        wall: Callable[[], float] = time.time,
+        skew_window_s: float = 30.0,
+    ) -> None:
+        if epoch_unix_s is not None and not (math.isfinite(epoch_unix_s) and epoch_unix_s >= 0):
+            raise ValueError("epoch_unix_s must be finite and >= 0")
+        if not (math.isfinite(speedup) and speedup > 0):
+            raise ValueError("speedup must be finite and > 0")
+        self.epoch_unix_s = epoch_unix_s
+        self.speedup = speedup
+        self._wall = wall
+        self.latest_t_s: float | None = None
+        self.jumps = 0
+        self.skew = ClockSkew(window_s=skew_window_s)
+
+    @property
+    def has_time(self) -> bool:
+        """Always: this computer's clock is the fleet clock."""
+        return True
+
+    def set_epoch(self, epoch_unix_s: float) -> None:
+        """Adopt the fleet's epoch (e.g. from ``…/clock``)."""
+        if not (math.isfinite(epoch_unix_s) and epoch_unix_s >= 0):
+            raise ValueError("epoch_unix_s must be finite and >= 0")
+        if self.epoch_unix_s != epoch_unix_s:
+            self.skew = ClockSkew(window_s=self.skew.window_s, reboots=self.skew.reboots)
+        self.epoch_unix_s = epoch_unix_s
+
+    def now_t_s(self) -> float:
+        """Fleet time now [s]."""
+        unix_s = self._wall()
+        if self.epoch_unix_s is None:
+            self.epoch_unix_s = float(math.floor(unix_s))
+        t = host_fleet_time(unix_s, self.epoch_unix_s, self.speedup)
+        if self.latest_t_s is not None and t < self.latest_t_s - 0.5:
+            self.jumps += 1  # the system clock was stepped back
+            self.latest_t_s = t
+        self.latest_t_s = t if self.latest_t_s is None else max(self.latest_t_s, t)
+        return t
+
+    def on_system_time(self, time_unix_usec: int, time_boot_ms: int) -> bool:
+        """The autopilot's Unix time is not used (its boot time is, through the stamps)."""
+        return True
+
+    def fleet_time_of_boot_ms(self, time_boot_ms: int) -> float | None:
+        """Fleet time of a telemetry message received now (its boot stamp feeds the skew)."""
+        t = self.now_t_s()
+        self.skew = observe_skew(self.skew, t, time_boot_ms * 1e-3)
+        return t
+
+    def reset(self) -> None:
+        """Forget the autopilot's clock (after a reconnect it may have rebooted)."""
+        self.skew = ClockSkew(window_s=self.skew.window_s, reboots=self.skew.reboots)
 
 
 class RateLimiter:

@@ -28,10 +28,11 @@ from typing import Any, Literal
 
 import numpy as np
 
-from estimator.clock import FleetClock, RateLimiter, step_of
+from estimator.clock import FleetClock, HostClock, RateLimiter, step_of
 from estimator.core.dekf import metropolis_row
-from estimator.core.fence import Geofence, cap_body_rates, cap_velocity
-from estimator.core.frames import geodetic_to_ned
+from estimator.core.fence import Geofence, cap_body_rates, cap_velocity, home_refusal
+from estimator.core.fleet_time import extrapolate_position, host_step
+from estimator.core.frames import GeodeticOrigin, geodetic_to_ned
 from estimator.core.reference_path import phase_slots, rank_among_live
 from estimator.core.rotation import (
     euler_rates,
@@ -88,11 +89,14 @@ from estimator.wire import (
     sysid_from_key,
 )
 
-__all__ = ["Companion", "CompanionOptions", "Engagement", "Profile"]
+__all__ = ["ClockChoice", "Companion", "CompanionOptions", "Engagement", "Profile", "ProfileChoice"]
 
 _LOG = logging.getLogger(__name__)
 
 Profile = Literal["rates", "velocity"]
+ProfileChoice = Literal["auto", "rates", "velocity"]
+ClockChoice = Literal["auto", "host", "autopilot"]
+TargetModelChoice = Literal["auto", "paper", "surface"]
 
 # ArduCopter custom modes; PX4 main mode OFFBOARD in custom_mode bits 16–23.
 _COPTER_GUIDED = 4
@@ -121,6 +125,9 @@ _KEEP_STEPS = 8
 _EPOCH_LISTEN_S = 1.5  # "auto": listen this long for a fleet epoch before announcing our own
 _EPOCH_REPEAT_S = 1.0  # "auto": the epoch in use is announced on …/clock at this period
 _IDLE_TICK_S = 0.05  # longest sleep of the loop with nothing to do (timers are coarser)
+_MAV_TYPE_FIXED_WING = 1  # what the Hullwatch simulator's unicycle says it is
+_HOST_POSE_MAX_AGE_S = 0.5  # host clock: a step needs a pose at most this old (fleet s)
+_PEER_OFFSET_WARN_STEPS = 2.0  # a peer whose messages run this many steps off: clocks disagree
 
 
 class Engagement:
@@ -146,7 +153,17 @@ class CompanionOptions:
     scenario : Scenario
         Filter, control, targets' priors, fleet name, epoch, origin.
     zenoh : ZenohOptions
-    profile : "rates" or "velocity"
+    profile : "auto", "rates" or "velocity"
+        "auto": ``rates`` on the Hullwatch simulator's unicycle, ``velocity`` on anything else.
+    clock : "auto", "host" or "autopilot"
+        Where fleet time comes from: the autopilot's SYSTEM_TIME, or this computer's clock
+        (t = speedup · (Unix − epoch)). "auto": the autopilot on the Hullwatch simulator (it is
+        the world's clock), the host on ArduPilot, PX4 and others (their clocks drift apart).
+    speedup : float
+        ``clock`` host: fleet seconds per wall second (a SITL fleet run faster than real time).
+    target_model : "auto", "paper" or "surface"
+        "auto": the scenario's on the Hullwatch simulator, ``surface`` (vessels on the sea) on
+        real autopilots.
     autostart : bool
         Engage without waiting for ``track start``.
     lockstep : bool
@@ -175,7 +192,10 @@ class CompanionOptions:
     scenario: Scenario
     zenoh: ZenohOptions
     baud: int = 115200
-    profile: Profile = "rates"
+    profile: ProfileChoice = "auto"
+    clock: ClockChoice = "auto"
+    speedup: float = 1.0
+    target_model: TargetModelChoice = "auto"
     autostart: bool = False
     lockstep: bool = False
     epoch: str | float = "auto"
@@ -193,8 +213,16 @@ class CompanionOptions:
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 250:
             raise ValueError(f"sysid {self.sysid} must be in [1, 250]")
-        if self.profile not in ("rates", "velocity"):
-            raise ValueError(f"profile {self.profile!r} must be rates or velocity")
+        if self.profile not in ("auto", "rates", "velocity"):
+            raise ValueError(f"profile {self.profile!r} must be auto, rates or velocity")
+        if self.clock not in ("auto", "host", "autopilot"):
+            raise ValueError(f"clock {self.clock!r} must be auto, host or autopilot")
+        if self.target_model not in ("auto", "paper", "surface"):
+            raise ValueError(f"target_model {self.target_model!r} must be auto, paper or surface")
+        if not (math.isfinite(self.speedup) and self.speedup > 0):
+            raise ValueError("speedup must be finite and > 0")
+        if self.lockstep and self.clock == "host":
+            raise ValueError("lockstep steps on the simulator's clock: drop --clock host")
         if not (0.0 < self.fusion_deadline_fraction <= 1.0):
             raise ValueError("fusion_deadline_fraction must be in (0, 1]")
         if not self.fence_min_height_m < self.fence_max_height_m:
@@ -220,6 +248,7 @@ class _Pose:
     attitude_t_s: float | None = None
     relative_height_m: float = 0.0
     local_origin_ned_m: FloatArray | None = None  # the autopilot's EKF origin, fleet frame
+    home_ned_m: FloatArray | None = None  # the ground below the vehicle's home, fleet frame
 
     def stamp(self) -> float | None:
         if self.position_t_s is None or self.attitude_t_s is None:
@@ -261,27 +290,20 @@ class Companion:
         self.options = options
         self._clock = clock
         sc = options.scenario
-        self.scenario = sc
+        if options.target_model in ("paper", "surface"):
+            sc = _with_target_model(sc, options.target_model)
         self.fleet = sc.fleet
         self.sysid = options.sysid
-        self.params = tracker_params(sc)
         self.target_ids = np.asarray([v.id for v in sc.vessels], dtype=np.int64)
         self._target_index = {int(t): j for j, t in enumerate(self.target_ids)}
-        prior_mean, prior_cov = target_priors(sc)
-        self.n_state = int(prior_mean.shape[-1])
         self._fence = Geofence(
             options.fence_radius_m, options.fence_min_height_m, options.fence_max_height_m
         )
-        self._triu = np.triu_indices(self.n_state)
         self._slot_of: tuple[tuple[int, ...], float] | None = None
-        index = options.sysid - 1
-        positions, _att, gammas = initial_tracker_states(
-            sc if sc.trackers > index else _with_trackers(sc, index + 1), "paper_safe"
-        )
-        self._start_height_m = float(-positions[index, 2])
-        self.state: TrackerState = initial_tracker_state(
-            self.params, prior_mean, prior_cov, np.asarray(gammas[index])
-        )
+        self._configure(sc)
+        # "auto" is resolved when the autopilot is identified: until then, the guess for the
+        # Hullwatch simulator (the only stack that answers as fast as a companion starts).
+        self.profile: Profile = "velocity" if options.profile == "velocity" else "rates"
         self.stop_event = threading.Event()
         self._waker = Waker()  # Zenoh callbacks wake the loop's select (no polling latency)
         self.drops = DropCounters()
@@ -301,7 +323,11 @@ class Companion:
         self.engagement_reason = "waiting for track start"
         self.requested = options.autostart
         self.stack: Stack | None = None
-        self.fleet_clock: FleetClock | None = None
+        self.fleet_clock: FleetClock | HostClock | None = None
+        self.clock_source: Literal["host", "autopilot", "lockstep"] | None = None
+        self._skew_warned = False
+        self._peer_offset: dict[int, float] = {}  # peer → EWMA of (its k − ours) on arrival
+        self._peer_offset_warned: set[int] = set()
         self._clock_epoch_heard: float | None = None
         self._auto_epoch = False  # --epoch auto with a stack other than the Hullwatch simulator
         self._epoch_listen_until_s = 0.0
@@ -312,6 +338,7 @@ class Companion:
         self._armed = False
         self._pose = _Pose()
         self._last_raw: dict[str, LinkMessage] = {}
+        self._statustext_seen: dict[str, float] = {}
         self._heartbeat_asked_s = -1.0
         self._virtual_rotation: FloatArray | None = None
         self._last_k: int | None = None
@@ -361,6 +388,22 @@ class Companion:
         self._heartbeat = RateLimiter(1.0, clock)
         self._status_limiter = RateLimiter(0.4, clock)
         self._streams_requested = False
+
+    def _configure(self, sc: Scenario) -> None:
+        """The filter, law and tracker state of scenario ``sc`` (before the first step only)."""
+        self.scenario = sc
+        self.params = tracker_params(sc)
+        prior_mean, prior_cov = target_priors(sc)
+        self.n_state = int(prior_mean.shape[-1])
+        self._triu = np.triu_indices(self.n_state)
+        index = self.sysid - 1
+        positions, _att, gammas = initial_tracker_states(
+            sc if sc.trackers > index else _with_trackers(sc, index + 1), "paper_safe"
+        )
+        self._start_height_m = float(-positions[index, 2])
+        self.state = initial_tracker_state(
+            self.params, prior_mean, prior_cov, np.asarray(gammas[index])
+        )
 
     # ------------------------------------------------------------------ zenoh
 
@@ -419,6 +462,11 @@ class Companion:
         if msg.state_size != self.n_state or not np.array_equal(msg.target_ids, self.target_ids):
             self._invalid("dekf", "targets")
             return
+        last = self._last_k
+        if last is not None and abs(msg.k - last) <= _STEP_WINDOW:
+            old = self._peer_offset.get(msg.sender)
+            offset = float(msg.k - last)
+            self._peer_offset[msg.sender] = offset if old is None else 0.9 * old + 0.1 * offset
         if self._in_window("dekf", msg.k):
             self._heard.add(msg.sender)
             self.dekf_box.put(msg.sender, msg.k, msg)
@@ -536,7 +584,7 @@ class Companion:
                     "(check --signing-key against the autopilot's key)"
                 )
             return "autopilot not identified yet (no HEARTBEAT)"
-        if self.options.profile == "rates" and self.stack is not Stack.HULLWATCH:
+        if self.profile == "rates" and self.stack is not Stack.HULLWATCH:
             return (
                 f"profile rates needs the Hullwatch simulator (this is {self.stack.value}); "
                 "use --profile velocity"
@@ -545,7 +593,10 @@ class Companion:
             return "no Unix time from the autopilot (SYSTEM_TIME): refusing to engage"
         if self._link_stale():
             return "autopilot link stale (no telemetry for 1 s)"
-        return ""
+        home = self._pose.home_ned_m
+        if home is None:
+            return "no position from the autopilot yet (GLOBAL_POSITION_INT)"
+        return home_refusal(self._fence, home)
 
     def _link_stale(self) -> bool:
         """No telemetry for 1 s — except in lockstep, where the simulator sets the pace and a
@@ -596,7 +647,7 @@ class Companion:
                 if self.engagement_reason != reason:
                     _LOG.warning("sysid %d: not engaging: %s", self.sysid, reason)
                 self.engagement_reason = reason
-                if self.options.profile == "rates" and self.stack not in (None, Stack.HULLWATCH):
+                if self.profile == "rates" and self.stack not in (None, Stack.HULLWATCH):
                     self.requested = False
                 return
             self._set_engagement(Engagement.ENGAGING, "autostart")
@@ -729,51 +780,71 @@ class Companion:
         pose = self._pose
         origin = self.scenario.origin
         for msg in messages:
-            f = msg.fields
-            name = msg.name
-            if name in _POSE_MESSAGES:
-                self._last_raw[name] = msg  # replayed once the fleet clock exists
-            if name == "HEARTBEAT":
-                self._mode = int(f["custom_mode"])
-                self._armed = bool(int(f["base_mode"]) & _FLAG_ARMED)
-            elif name == "SYSTEM_TIME":
-                self._last_system_time = (int(f["time_unix_usec"]), int(f["time_boot_ms"]))
-                if self.fleet_clock is not None:
-                    self.fleet_clock.on_system_time(*self._last_system_time)
-            elif name == "GPS_GLOBAL_ORIGIN":
-                pose.local_origin_ned_m = geodetic_to_ned(
-                    f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] * 1e-3, origin
+            try:
+                self._on_message(msg, pose, origin)
+            except (ValueError, TypeError, KeyError) as exc:
+                # A field out of its domain (a latitude of 214°, a NaN): dropped and counted.
+                self.drops.add("invalid")
+                self.drops.add("telemetry_value")
+                _LOG.debug("sysid %d: %s dropped: %s", self.sysid, msg.name, exc)
+
+    def _on_message(self, msg: LinkMessage, pose: _Pose, origin: GeodeticOrigin) -> None:
+        """One autopilot message into the pose, mode and clock (raises on a bad value)."""
+        f = msg.fields
+        name = msg.name
+        if name in _POSE_MESSAGES:
+            self._last_raw[name] = msg  # replayed once the fleet clock exists
+        if name == "HEARTBEAT":
+            self._mode = int(f["custom_mode"])
+            self._armed = bool(int(f["base_mode"]) & _FLAG_ARMED)
+        elif name == "SYSTEM_TIME":
+            self._last_system_time = (int(f["time_unix_usec"]), int(f["time_boot_ms"]))
+            if self.fleet_clock is not None:
+                self.fleet_clock.on_system_time(*self._last_system_time)
+        elif name == "GPS_GLOBAL_ORIGIN":
+            if f["latitude"] == 0 and f["longitude"] == 0:
+                return  # not set yet
+            pose.local_origin_ned_m = geodetic_to_ned(
+                f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] * 1e-3, origin
+            )
+        elif name == "ATTITUDE":
+            t = self._fleet_t(f["time_boot_ms"])
+            if t is not None:
+                pose.attitude_rad = np.array([f["roll"], f["pitch"], f["yaw"]], dtype=np.float64)
+                pose.attitude_t_s = t
+        elif name == "LOCAL_POSITION_NED":
+            t = self._fleet_t(f["time_boot_ms"])
+            pose.velocity_ned_mps = np.array([f["vx"], f["vy"], f["vz"]], dtype=np.float64)
+            if t is not None and pose.local_origin_ned_m is not None:
+                local = np.array([f["x"], f["y"], f["z"]], dtype=np.float64)
+                pose.position_ned_m = pose.local_origin_ned_m + local
+                pose.position_t_s = t
+        elif name == "GLOBAL_POSITION_INT":
+            if f["lat"] == 0 and f["lon"] == 0:
+                return  # no position fix yet (ArduPilot and PX4 send zeros until then)
+            pose.relative_height_m = f["relative_alt"] * 1e-3
+            pose.home_ned_m = geodetic_to_ned(
+                f["lat"] * 1e-7, f["lon"] * 1e-7, (f["alt"] - f["relative_alt"]) * 1e-3, origin
+            )
+            t = self._fleet_t(f["time_boot_ms"])
+            if t is not None and pose.local_origin_ned_m is None:
+                pose.position_ned_m = geodetic_to_ned(
+                    f["lat"] * 1e-7, f["lon"] * 1e-7, f["alt"] * 1e-3, origin
                 )
-            elif name == "ATTITUDE":
-                t = self._fleet_t(f["time_boot_ms"])
-                if t is not None:
-                    pose.attitude_rad = np.array(
-                        [f["roll"], f["pitch"], f["yaw"]], dtype=np.float64
-                    )
-                    pose.attitude_t_s = t
-            elif name == "LOCAL_POSITION_NED":
-                t = self._fleet_t(f["time_boot_ms"])
-                pose.velocity_ned_mps = np.array([f["vx"], f["vy"], f["vz"]], dtype=np.float64)
-                if t is not None and pose.local_origin_ned_m is not None:
-                    local = np.array([f["x"], f["y"], f["z"]], dtype=np.float64)
-                    pose.position_ned_m = pose.local_origin_ned_m + local
-                    pose.position_t_s = t
-            elif name == "GLOBAL_POSITION_INT":
-                pose.relative_height_m = f["relative_alt"] * 1e-3
-                t = self._fleet_t(f["time_boot_ms"])
-                if t is not None and pose.local_origin_ned_m is None:
-                    pose.position_ned_m = geodetic_to_ned(
-                        f["lat"] * 1e-7, f["lon"] * 1e-7, f["alt"] * 1e-3, origin
-                    )
-                    pose.velocity_ned_mps = (
-                        np.array([f["vx"], f["vy"], f["vz"]], dtype=np.float64) * 0.01
-                    )
-                    pose.position_t_s = t
-            elif name == "STATUSTEXT":
-                text = f["text"]
-                if isinstance(text, bytes):
-                    text = text.decode("utf-8", "replace")
-                _LOG.info("sysid %d autopilot: %s", self.sysid, str(text).rstrip("\x00"))
+                pose.velocity_ned_mps = (
+                    np.array([f["vx"], f["vy"], f["vz"]], dtype=np.float64) * 0.01
+                )
+                pose.position_t_s = t
+        elif name == "STATUSTEXT":
+            text = f["text"]
+            if isinstance(text, bytes):
+                text = text.decode("utf-8", "replace")
+            text = str(text).rstrip("\x00")
+            now = self._clock()
+            # An autopilot repeats its pre-arm failures at every arming attempt: once per 10 s.
+            if now - self._statustext_seen.get(text, -math.inf) >= 10.0:
+                _LOG.info("sysid %d autopilot: %s", self.sysid, text)
+                self._statustext_seen[text] = now
 
     def _fleet_t(self, time_boot_ms: int) -> float | None:
         if self.fleet_clock is None:
@@ -788,13 +859,22 @@ class Companion:
             return
         self.stack = stack
         _LOG.info("sysid %d: autopilot is %s", self.sysid, stack.value)
+        self._resolve_auto(stack)
         epoch = self.options.epoch
+        host = self.clock_source == "host"
+        clock: FleetClock | HostClock
         if isinstance(epoch, float | int):
-            clock = FleetClock(float(epoch))
-        elif epoch == "scenario" or stack is Stack.HULLWATCH:
-            clock = FleetClock(self.scenario.epoch_unix_s)
+            clock = (
+                HostClock(float(epoch), speedup=self.options.speedup)
+                if host
+                else FleetClock(float(epoch))
+            )
+        elif epoch == "scenario" or (stack is Stack.HULLWATCH and not host):
+            e = self.scenario.epoch_unix_s
+            clock = HostClock(e, speedup=self.options.speedup) if host else FleetClock(e)
         else:
-            clock = FleetClock(self._clock_epoch_heard)
+            heard = self._clock_epoch_heard
+            clock = HostClock(heard, speedup=self.options.speedup) if host else FleetClock(heard)
             self._auto_epoch = True
             self._epoch_listen_until_s = self._clock() + _EPOCH_LISTEN_S
         self.fleet_clock = clock
@@ -811,6 +891,31 @@ class Companion:
                     rates[name] = 2.0 / self.params.dt_s
             self.link.request_streams(rates)
             self._streams_requested = True
+
+    def _resolve_auto(self, stack: Stack) -> None:
+        """Resolve the "auto" profile, clock and target model for the identified stack."""
+        opts = self.options
+        hullwatch = stack is Stack.HULLWATCH
+        if opts.profile == "auto":
+            unicycle = hullwatch and self.link.identity.vehicle_type == _MAV_TYPE_FIXED_WING
+            self.profile = "rates" if unicycle else "velocity"
+        if opts.lockstep:
+            self.clock_source = "lockstep"
+        elif opts.clock == "auto":
+            self.clock_source = "autopilot" if hullwatch else "host"
+        else:
+            self.clock_source = opts.clock
+        if (
+            opts.target_model == "auto"
+            and not hullwatch
+            and self._last_k is None
+            and self.scenario.filter.target_model != "surface"
+        ):
+            self._configure(_with_target_model(self.scenario, "surface"))
+        _LOG.info("sysid %d: profile %s, clock %s%s, target model %s", self.sysid, self.profile,
+                  self.clock_source,
+                  f" x{opts.speedup:g}" if self.clock_source == "host" else "",
+                  self.scenario.filter.target_model)  # fmt: skip
 
     # ------------------------------------------------------------------ the step
 
@@ -894,6 +999,11 @@ class Companion:
         pose = self._pose
         assert pose.position_ned_m is not None and pose.attitude_rad is not None
         position = pose.position_ned_m.copy()
+        if isinstance(self.fleet_clock, HostClock) and pose.position_t_s is not None:
+            # Stamped on reception: carried to the step's time at the measured velocity.
+            position = extrapolate_position(
+                position, pose.velocity_ned_mps, pose.position_t_s, t_s, _HOST_POSE_MAX_AGE_S
+            )
         attitude = pose.attitude_rad.copy()
         ranges, used = self._take_ranges(k)
         try:
@@ -1018,7 +1128,7 @@ class Companion:
         slot = self._slot(p.live)
         position_law = p.position_ned_m + np.array([0.0, 0.0, self.options.height_offset_m])
         yaw = float(p.attitude_rad[2])
-        if self.options.profile == "velocity":
+        if self.profile == "velocity":
             if self._virtual_rotation is None or self.engagement != Engagement.STREAMING:
                 self._virtual_rotation = euler_to_rotation(np.array([0.0, 0.0, yaw]))
             law_rotation = self._virtual_rotation
@@ -1111,7 +1221,7 @@ class Companion:
         seq: int | None = None
         setpoint: dict[str, Any] = {}
         can_send = self.link.can_send() and (not stale or self.options.lockstep)
-        if self.options.profile == "velocity":
+        if self.profile == "velocity":
             # v_NED = R_virtual [v, 0, 0]ᵀ, yaw rate = ψ̇ of the virtual attitude (issue 4 §3).
             velocity = law_rotation[:, 0] * v
             yaw_rate = float(euler_rates(rotation_to_euler(law_rotation), np.asarray(rates))[2])
@@ -1314,7 +1424,7 @@ class Companion:
             "engagement": self.engagement,
             "reason": self.engagement_reason,
             "stack": None if self.stack is None else self.stack.value,
-            "profile": self.options.profile,
+            "profile": self.profile,
             "mode": self._mode,
             "armed": self._armed,
             "link_stale": self.link.stale,
@@ -1327,6 +1437,7 @@ class Companion:
             "min_separation_m": self._min_separation_m,
             "loop": self._loop_figures(),
             "setpoint": self._last_setpoint,
+            "clock": self.clock_figures(),
         }
         if diag is not None:
             body.update(
@@ -1344,6 +1455,57 @@ class Companion:
                 ],
             )
         return body
+
+    def clock_figures(self) -> dict[str, Any]:
+        """Where fleet time comes from and how far the autopilot's and the peers' clocks are off."""
+        clock = self.fleet_clock
+        out: dict[str, Any] = {
+            "source": self.clock_source,
+            "speedup": self.options.speedup if self.clock_source == "host" else None,
+            "jumps": 0 if clock is None else clock.jumps,
+            "autopilot_lag_s": None,
+            "autopilot_rate": None,
+            "peer_step_offset": {str(s): round(v, 2) for s, v in sorted(self._peer_offset.items())},
+        }
+        if isinstance(clock, HostClock) and clock.skew.span_s > 0:
+            out["autopilot_lag_s"] = round(clock.skew.lag_s, 3)
+            out["autopilot_rate"] = round(clock.skew.rate, 4)
+        return out
+
+    def _check_clocks(self) -> None:
+        """One warning line (each) when the autopilot's clock or a peer's steps disagree with
+        the fleet clock by more than a step, with the figure and the remedy."""
+        dt = self.params.dt_s
+        clock = self.fleet_clock
+        if isinstance(clock, HostClock) and not self._skew_warned:
+            skew = clock.skew
+            if abs(skew.lag_s) > dt and skew.span_s > 0:
+                behind = "behind" if skew.lag_s > 0 else "ahead of"
+                _LOG.warning(
+                    "sysid %d: autopilot clock %.2f s %s the fleet clock over %.0f s (it runs "
+                    "at %.3fx fleet time, speedup %g): lower --speedup, or give the autopilot "
+                    "more CPU",
+                    self.sysid, abs(skew.lag_s), behind, skew.span_s, skew.rate,
+                    clock.speedup,
+                )  # fmt: skip
+                self._skew_warned = True
+                self._count("clock_warnings")
+        for peer, offset in list(self._peer_offset.items()):
+            if abs(offset) < _PEER_OFFSET_WARN_STEPS or peer in self._peer_offset_warned:
+                continue
+            self._peer_offset_warned.add(peer)
+            self._count("clock_warnings")
+            side = "ahead of" if offset > 0 else "behind"
+            remedy = (
+                "sync the companion computers' clocks (NTP/chrony) or check their --speedup"
+                if self.clock_source == "host"
+                else "fly on one fleet clock: --clock host (the default on ArduPilot and PX4)"
+            )
+            _LOG.warning(
+                "sysid %d: sysid %d steps %.0f steps (%.1f s) %s ours: fleet clocks disagree, "
+                "its messages cannot be fused; %s",
+                self.sysid, peer, abs(offset), abs(offset) * dt, side, remedy,
+            )  # fmt: skip
 
     def _loop_figures(self) -> dict[str, float]:
         # Over the last 2000 steps / ticks: one conversion each (status goes out at 2.5 Hz).
@@ -1437,6 +1599,18 @@ class Companion:
                 self._count("stale_pose_steps")
                 return k, t
             return None
+        clock = self.fleet_clock
+        if isinstance(clock, HostClock):
+            # Every companion of the fleet starts step k when the shared clock reaches k·Δt,
+            # with the latest pose (extrapolated to k·Δt in _begin_step).
+            t_now = clock.now_t_s()
+            k = host_step(t_now, dt)
+            if self._last_k is not None and k <= self._last_k:
+                return None
+            stamp = self._pose.stamp()
+            if stamp is None or stamp < t_now - _HOST_POSE_MAX_AGE_S:
+                return None
+            return k, k * dt
         stamp = self._pose.stamp()
         if stamp is None:
             return None
@@ -1444,6 +1618,15 @@ class Companion:
         if self._last_k is not None and k <= self._last_k:
             return None
         return k, k * dt
+
+    def _wall_to_next_step_s(self) -> float | None:
+        """Host clock: wall seconds until the next step begins (the loop's longest sleep)."""
+        clock = self.fleet_clock
+        if not isinstance(clock, HostClock) or clock.epoch_unix_s is None:
+            return None
+        dt = self.params.dt_s
+        t_now = clock.now_t_s()
+        return max(0.0, ((host_step(t_now, dt) + 1) * dt - t_now) / clock.speedup)
 
     def tick(self, link_ready: bool = True) -> None:
         """One loop iteration: input, periodic work, the step's phases.
@@ -1491,6 +1674,7 @@ class Companion:
         if pending is not None and self._fusion_due(pending):
             self._finish_step(pending)
         if self._status_limiter.due():
+            self._check_clocks()
             self._publish_status()
         busy = self._clock() - started
         self._loop_busy_s.append(busy)
@@ -1511,6 +1695,10 @@ class Companion:
             timeout = _IDLE_TICK_S
             if self._pending is not None and not self.options.lockstep:
                 timeout = max(0.0, min(timeout, self._pending.deadline_s - self._clock()))
+            elif self._pending is None:
+                to_step = self._wall_to_next_step_s()
+                if to_step is not None:
+                    timeout = min(timeout, to_step + 1e-4)
             link_ready, ready = self.link.wait(timeout, also=(wake_fd,))
             if wake_fd in ready:
                 self._waker.drain()
@@ -1563,6 +1751,14 @@ def _check_finite(*arrays: FloatArray) -> None:
     for a in arrays:
         if not np.all(np.isfinite(a)):
             raise ValueError("non-finite filter quantities")
+
+
+def _with_target_model(scenario: Scenario, model: Literal["paper", "surface"]) -> Scenario:
+    import dataclasses
+
+    return dataclasses.replace(
+        scenario, filter=dataclasses.replace(scenario.filter, target_model=model)
+    )
 
 
 def _with_trackers(scenario: Scenario, trackers: int) -> Scenario:

@@ -26,6 +26,7 @@ __all__ = [
     "CompanionRecords",
     "RecordError",
     "RunRecords",
+    "engaged_at",
     "load_run_records",
     "read_jsonl",
     "run_data_from_records",
@@ -177,6 +178,12 @@ def _targets(
     return _array(rows, (len(ids), 3), f"{where}: {list_key}.{key}")
 
 
+def engaged_at(companion: CompanionRecords, k: int) -> bool:
+    """True if the companion's record of step k says it was streaming setpoints."""
+    line = companion.by_step.get(k)
+    return line is not None and line.get("engagement") == "streaming"
+
+
 def run_data_from_records(
     records: RunRecords,
     *,
@@ -188,8 +195,13 @@ def run_data_from_records(
     vehicle_model: str = "unicycle",
     initial_state: str = "paper_safe",
     sysids: Sequence[int] | None = None,
+    align: str = "fleet",
 ) -> RunData:
     """One seed of :class:`RunData` from a run's records, on the steps every file has.
+
+    ``align`` "fleet": sample k at t = k·Δt. "engagement" (real autopilots, which take off
+    before they track): only the steps from the first one at which every companion was
+    streaming setpoints, with t = 0 there, so that [50, 200] s means engagement time.
 
     Targets are those of the first truth line, by id; trackers the companions, by sysid.
     From the truth: the targets' positions and velocities. From each companion's line of step k
@@ -215,6 +227,8 @@ def run_data_from_records(
     """
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ValueError("dt_s must be finite and > 0")
+    if align not in ("fleet", "engagement"):
+        raise ValueError(f"align {align!r} must be fleet or engagement")
     chosen = sorted(records.companions) if sysids is None else sorted(sysids)
     missing = [s for s in chosen if s not in records.companions]
     if missing:
@@ -226,6 +240,16 @@ def run_data_from_records(
         raise RecordError(
             f"{records.directory}: the truth and the companions' records share no step"
         )
+    k0 = 0
+    if align == "engagement":
+        engaged = [k for k in steps if all(engaged_at(c, k) for c in companions)]
+        if not engaged:
+            raise RecordError(
+                f"{records.directory}: the companions were never all streaming setpoints "
+                "(no engagement to align on; use --align fleet)"
+            )
+        k0 = engaged[0]
+        steps = [k for k in steps if k >= k0]
     first_targets = _field(records.truth[0], "targets", f"{records.directory / TRUTH_FILE}")
     if not isinstance(first_targets, list) or not first_targets:
         raise RecordError(f"{records.directory / TRUTH_FILE}: no targets")
@@ -280,7 +304,7 @@ def run_data_from_records(
         vehicle_model=vehicle_model,
         initial_state=initial_state,
         seeds=1,
-        t_s=np.asarray(steps, dtype=np.float64) * dt_s,
+        t_s=(np.asarray(steps, dtype=np.float64) - k0) * dt_s,
         target_position_ned_m=target_p,
         target_velocity_ned_mps=target_v,
         tracker_position_ned_m=per["pos"],

@@ -52,8 +52,12 @@ class RunSettings:
     profile: str = "rates"
     height_offset_m: float = 0.0
     wall_s: float | None = None
+    #: "fleet": t = k·Δt; "engagement": t = 0 when every companion streams (real autopilots).
+    align: str = "fleet"
 
     def __post_init__(self) -> None:
+        if self.align not in ("fleet", "engagement"):
+            raise ValueError(f"align {self.align!r} must be fleet or engagement")
         if self.vehicle_model not in ("unicycle", "multirotor"):
             raise ValueError(f"vehicle_model {self.vehicle_model!r} must be unicycle or multirotor")
         if self.profile not in ("rates", "velocity"):
@@ -95,6 +99,7 @@ def resolve_settings(
     trackers: int | None = None,
     vehicle_model: str | None = None,
     default_trackers: int | None = None,
+    align: str | None = None,
 ) -> RunSettings:
     """The run's settings: explicit arguments, else ``run.json``, else the paper's spreading
     case with ``default_trackers`` (or 3) trackers."""
@@ -110,6 +115,12 @@ def resolve_settings(
     else:
         scenario = paper_scenario(case or manifest.get("case") or "spread", trackers=n)  # type: ignore[arg-type]
     wall = manifest.get("wall_s")
+    model = manifest.get("target_model")
+    if model in ("paper", "surface") and model != scenario.filter.target_model:
+        # What the companions flew (on real autopilots "auto" resolves to surface).
+        scenario = dataclasses.replace(
+            scenario, filter=dataclasses.replace(scenario.filter, target_model=model)
+        )
     return RunSettings(
         scenario=scenario,
         vehicle_model=vehicle_model or manifest.get("vehicle_model") or "unicycle",
@@ -117,6 +128,7 @@ def resolve_settings(
         profile=manifest.get("profile") or "rates",
         height_offset_m=float(manifest.get("height_offset_m") or 0.0),
         wall_s=float(wall) if isinstance(wall, int | float) else None,
+        align=align or manifest.get("align") or "fleet",
     )
 
 
@@ -132,6 +144,7 @@ def build_run_data(records: RunRecords, settings: RunSettings) -> RunData:
         target_model=sc.filter.target_model,
         vehicle_model=settings.vehicle_model,
         initial_state=settings.initial_state,
+        align=settings.align,
     )
 
 
@@ -151,6 +164,7 @@ def write_report(
     params["source"] = "records"
     params["profile"] = settings.profile
     params["samples"] = int(run.t_s.shape[0])
+    params["align"] = settings.align
     params["t_first_s"] = float(run.t_s[0])
     params["t_last_s"] = float(run.t_s[-1])
     params["sysids"] = sorted(records.companions)
@@ -171,6 +185,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("dir", type=Path, metavar="DIR", help="run folder")
     add_scenario_options(p)
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: DIR")
+    p.add_argument(
+        "--align",
+        choices=("fleet", "engagement"),
+        default=None,
+        help="t = 0 at fleet time 0, or when every companion streams setpoints (real "
+        "autopilots take off first); default: the run's run.json, else fleet",
+    )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(func=run)
 
@@ -207,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
             trackers=args.trackers,
             vehicle_model=args.vehicle_model,
             default_trackers=records_n,
+            align=args.align,
         )
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)

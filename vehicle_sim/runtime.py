@@ -91,6 +91,7 @@ CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MSG_ID_SET_MODE = 11
 
 # HEARTBEAT constants (MAVLink common).
+_MAV_TYPE_FIXED_WING = 1  # the unicycle: constant-speed forward flight steered by body rates
 _MAV_TYPE_QUADROTOR = 2
 _MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 _FLAG_CUSTOM_MODE = 1
@@ -356,7 +357,9 @@ class Simulator:
             if state.armed:
                 base |= _FLAG_ARMED
             return {
-                "type": _MAV_TYPE_QUADROTOR,
+                "type": _MAV_TYPE_FIXED_WING
+                if self.options.vehicle_model == "unicycle"
+                else _MAV_TYPE_QUADROTOR,
                 "autopilot": _MAV_AUTOPILOT_ARDUPILOTMEGA,
                 "base_mode": base,
                 "custom_mode": int(state.mode),

@@ -12,6 +12,8 @@ import argparse
 import math
 from collections.abc import Callable
 
+from estimator.core.frames import GeodeticOrigin
+
 
 def real(text: str, *, minimum: float | None = None, strict: bool = False) -> float:
     """A finite number, ``> minimum`` (``strict``) or ``>= minimum``."""
@@ -63,6 +65,20 @@ def integer_in(
 
 #: A UDP/TCP port number, 0 (any) to 65535.
 port = integer_in(0, 65535, what="port")
+
+
+def origin(text: str) -> GeodeticOrigin:
+    """The fleet origin ``LAT,LON,ALT`` (decimal degrees, m AMSL), e.g. ``-35.36,149.16,584``."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected LAT,LON,ALT (decimal degrees, metres AMSL)"
+        )
+    lat, lon, alt = (real(p) for p in parts)
+    try:
+        return GeodeticOrigin(lat_deg=lat, lon_deg=lon, alt_m=alt)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
 
 
 def signing_key(data: bytes, source: str) -> bytes:

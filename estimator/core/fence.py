@@ -1,14 +1,17 @@
 """The companion's geofence: a vertical cylinder about the fleet origin (issue 4 §3 "Safety").
 
-Inside the fence a setpoint passes unchanged. Outside it (beyond the radius, below the minimum
-or above the maximum height) no setpoint may carry the vehicle further out:
+Inside the fence a setpoint passes unchanged (the velocity profile brakes near the floor and
+the ceiling). Outside it (beyond the radius, below the minimum or above the maximum height) no
+setpoint may carry the vehicle further out:
 
-- :func:`cap_velocity` (``velocity`` profile) removes the outward components of a NED velocity;
+- :func:`cap_velocity` (``velocity`` profile) removes the outward horizontal component of a NED
+  velocity, and limits the vertical one so that the floor and the ceiling hold;
 - :func:`cap_body_rates` (``rates`` profile, eq. 1's body rates with the surge along body x)
   keeps the law's rates while the heading they give after one step does not point further out,
   and otherwise turns body x toward the capped direction, within the rate limits.
 
-Pure functions over numpy; heights are above the fleet origin (−down).
+Pure functions over numpy; heights are above the fleet origin (−down). :func:`home_refusal`
+says when a vehicle's home is too far from the fleet origin to be flown at all.
 """
 
 from __future__ import annotations
@@ -21,7 +24,15 @@ import numpy as np
 from estimator.core.rotation import so3_exp
 from estimator.core.types import FloatArray
 
-__all__ = ["Geofence", "cap_body_rates", "cap_velocity", "outside"]
+__all__ = [
+    "BAND_GAIN_PER_S",
+    "MAX_HOME_HEIGHT_DIFFERENCE_M",
+    "Geofence",
+    "cap_body_rates",
+    "cap_velocity",
+    "home_refusal",
+    "outside",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,16 +59,37 @@ def outside(fence: Geofence, position_ned_m: FloatArray) -> bool:
     return distance > fence.radius_m or height < fence.min_height_m or height > fence.max_height_m
 
 
+#: Vertical braking gain [1/s]: the velocity profile approaches the floor or the ceiling no
+#: faster than this times the distance to it, and is pulled back at that rate when beyond it
+#: (an autopilot's velocity loop lags: zeroing descent only below the floor lets it overshoot;
+#: with a first-order lag of time constant τ there is no overshoot while gain ≤ 1/(4τ), τ ≤ 1 s).
+BAND_GAIN_PER_S = 0.25
+#: The largest height difference between a vehicle's home and the fleet origin that is flown.
+MAX_HOME_HEIGHT_DIFFERENCE_M = 100.0
+
+
 def cap_velocity(
-    fence: Geofence, position_ned_m: FloatArray, velocity_ned_mps: FloatArray
+    fence: Geofence,
+    position_ned_m: FloatArray,
+    velocity_ned_mps: FloatArray,
+    *,
+    gain_per_s: float = BAND_GAIN_PER_S,
 ) -> FloatArray:
-    """``velocity_ned_mps`` without the components that lead further outside (a copy)."""
+    """``velocity_ned_mps`` capped at the fence (a copy).
+
+    Horizontally, beyond the radius, the outward component is removed. Vertically the descent
+    is at most ``gain_per_s``·(height − floor) and the climb at most ``gain_per_s``·(ceiling −
+    height): far inside nothing changes, near the floor the vehicle brakes, and below the floor
+    (or above the ceiling) it is sent back at that rate.
+    """
     out = np.array(velocity_ned_mps, dtype=np.float64)
     height = -float(position_ned_m[2])
-    if height < fence.min_height_m and out[2] > 0.0:  # below and descending (NED z down)
-        out[2] = 0.0
-    if height > fence.max_height_m and out[2] < 0.0:
-        out[2] = 0.0
+    max_down = gain_per_s * (height - fence.min_height_m)  # NED z down; < 0: climb back
+    max_up = gain_per_s * (fence.max_height_m - height)
+    if out[2] > max_down:
+        out[2] = max_down
+    if -out[2] > max_up:
+        out[2] = -max_up
     north, east = float(position_ned_m[0]), float(position_ned_m[1])
     distance = math.hypot(north, east)
     if distance > fence.radius_m:
@@ -66,6 +98,42 @@ def cap_velocity(
         if outward > 0.0:
             out[:2] -= outward * radial
     return out
+
+
+def home_refusal(
+    fence: Geofence,
+    home_ned_m: FloatArray,
+    *,
+    max_height_difference_m: float = MAX_HOME_HEIGHT_DIFFERENCE_M,
+) -> str:
+    """Why a vehicle whose home is ``home_ned_m`` (fleet frame) must not be engaged ("" if it may).
+
+    A home outside the fence horizontally, or more than ``max_height_difference_m`` above or
+    below the fleet origin, means the fleet origin is not where the vehicles are (a wrong
+    ``[origin]``, a home given in the wrong unit): the law would fly the vehicle there.
+    """
+    home = np.asarray(home_ned_m, dtype=np.float64)
+    fix = (
+        "set the fleet origin where the vehicles fly "
+        "([origin] in the scenario or --origin LAT,LON,ALT)"
+    )
+    if not np.all(np.isfinite(home)):
+        return f"vehicle home is not finite: {fix}"
+    distance = math.hypot(float(home[0]), float(home[1]))
+    if distance > fence.radius_m:
+        where = f"{distance / 1000.0:.1f} km" if distance >= 10_000.0 else f"{distance:.0f} m"
+        return (
+            f"vehicle home is {where} from the fleet origin, outside the fence "
+            f"(radius {fence.radius_m:g} m): {fix}"
+        )
+    above = -float(home[2])
+    if abs(above) > max_height_difference_m:
+        side = "above" if above > 0 else "below"
+        return (
+            f"vehicle home is {abs(above):.0f} m {side} the fleet origin (more than "
+            f"{max_height_difference_m:g} m): {fix}"
+        )
+    return ""
 
 
 def cap_body_rates(

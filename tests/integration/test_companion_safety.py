@@ -243,7 +243,11 @@ def test_no_unix_time_refuses_to_engage_with_one_line(tmp_path: Path) -> None:
         autopilot = NoClockAutopilot(fleet.companion_base)
         # velocity: the profile an ArduPilot takes (rates would be refused for another reason);
         # --autostart: the engagement state machine itself is asked to engage, too.
-        companion = fleet.start_companion(1, ["--profile", "velocity", "--autostart"])
+        # --clock autopilot: fleet time from its SYSTEM_TIME (with --clock host, the default on
+        # ArduPilot, no Unix time is needed from the autopilot).
+        companion = fleet.start_companion(
+            1, ["--profile", "velocity", "--autostart", "--clock", "autopilot"]
+        )
         wait_for(lambda: watcher.latest(1).get("stack") == "ardupilot", 20, "identification")
         wait_for(lambda: "HEARTBEAT" in autopilot.names(), 10, "companion's HEARTBEAT")
         accepted, reason = watcher.command("track start", 1)

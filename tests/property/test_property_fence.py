@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from estimator.core.fence import Geofence, cap_body_rates, cap_velocity
+from estimator.core.fence import BAND_GAIN_PER_S, Geofence, cap_body_rates, cap_velocity
 from estimator.core.rotation import euler_to_rotation
 
 FENCE = Geofence(radius_m=100.0, min_height_m=10.0, max_height_m=120.0)
@@ -28,10 +28,13 @@ def test_cap_velocity_removes_only_outward_motion(
     if distance > FENCE.radius_m:
         assert float(out[:2] @ position[:2]) <= 1e-9 * max(1.0, distance * np.abs(v).max())
     if h < FENCE.min_height_m:
-        assert out[2] <= 0.0
+        assert out[2] < 0.0  # climbing back
     if h > FENCE.max_height_m:
-        assert out[2] >= 0.0
-    assert np.linalg.norm(out) <= np.linalg.norm(velocity) + 1e-9
+        assert out[2] > 0.0
+    # Descent toward the floor and climb toward the ceiling are braked; nothing else grows.
+    assert out[2] <= max(BAND_GAIN_PER_S * (h - FENCE.min_height_m), min(v[2], 0.0)) + 1e-9
+    assert -out[2] <= max(BAND_GAIN_PER_S * (FENCE.max_height_m - h), min(-v[2], 0.0)) + 1e-9
+    assert np.linalg.norm(out[:2]) <= np.linalg.norm(velocity[:2]) + 1e-9
 
 
 @given(coord, coord, height, st.tuples(angle, angle, angle), st.tuples(rate, rate, rate),

@@ -53,3 +53,16 @@ def test_signing_key_raw_hex_and_bad() -> None:
     for bad in (b"short", b"z" * 64, bytes(33)):
         with pytest.raises(ValueError, match="k: a signing key must be"):
             cli_values.signing_key(bad, "k")
+
+
+def test_origin() -> None:
+    o = cli_values.origin("-35.363262, 149.165237, 584")
+    assert (o.lat_deg, o.lon_deg, o.alt_m) == (-35.363262, 149.165237, 584.0)
+    for bad, why in [
+        ("-35.36,149.16", "LAT,LON,ALT"),
+        ("-35.36,149.16,nan", "finite"),
+        ("95,149.16,0", "lat"),
+        ("1,2,3,4", "LAT,LON,ALT"),
+    ]:
+        with pytest.raises(argparse.ArgumentTypeError, match=why):
+            cli_values.origin(bad)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimator.core.fence import Geofence, cap_body_rates, cap_velocity, outside
+from estimator.core.fence import Geofence, cap_body_rates, cap_velocity, home_refusal, outside
 from estimator.core.rotation import euler_to_rotation, so3_exp
 
 FENCE = Geofence(radius_m=100.0, min_height_m=10.0, max_height_m=120.0)
@@ -35,9 +35,11 @@ def test_inside_nothing_changes() -> None:
 @pytest.mark.parametrize(
     ("position", "velocity", "expected"),
     [
-        ([0.0, 0.0, -5.0], [1.0, 2.0, 3.0], [1.0, 2.0, 0.0]),  # below: no descent
-        ([0.0, 0.0, -5.0], [1.0, 2.0, -3.0], [1.0, 2.0, -3.0]),  # below: climbing is fine
-        ([0.0, 0.0, -130.0], [1.0, 2.0, -3.0], [1.0, 2.0, 0.0]),  # above: no climb
+        ([0.0, 0.0, -5.0], [1.0, 2.0, 3.0], [1.0, 2.0, -1.25]),  # below: climb back at 0.25/s
+        ([0.0, 0.0, -5.0], [1.0, 2.0, -3.0], [1.0, 2.0, -3.0]),  # below: a faster climb is fine
+        ([0.0, 0.0, -12.0], [1.0, 2.0, 3.0], [1.0, 2.0, 0.5]),  # near the floor: braking
+        ([0.0, 0.0, -130.0], [1.0, 2.0, -3.0], [1.0, 2.0, 2.5]),  # above: back down
+        ([0.0, 0.0, -119.0], [1.0, 2.0, -3.0], [1.0, 2.0, -0.25]),  # near the ceiling: braking
         ([200.0, 0.0, -50.0], [4.0, 3.0, 0.0], [0.0, 3.0, 0.0]),  # beyond: no outward part
         ([200.0, 0.0, -50.0], [-4.0, 3.0, 0.0], [-4.0, 3.0, 0.0]),  # beyond: inward is fine
     ],
@@ -86,3 +88,29 @@ def test_bad_fences_are_refused() -> None:
         Geofence(0.0, 10.0, 120.0)
     with pytest.raises(ValueError, match="min_height_m must be <"):
         Geofence(100.0, 50.0, 20.0)
+
+
+def test_velocity_loop_never_goes_below_the_floor() -> None:
+    """A first-order velocity loop (time constant 1 s, like an autopilot's) descending at the law's
+    full 3 m/s toward the floor: the braking band keeps it above the floor."""
+    position = np.array([0.0, 0.0, -40.0])
+    velocity = np.zeros(3)
+    lowest = 40.0
+    for _ in range(2000):
+        wanted = cap_velocity(FENCE, position, np.array([0.0, 0.0, 3.0]))
+        velocity = velocity + (wanted - velocity) * DT / 1.0
+        position = position + velocity * DT
+        lowest = min(lowest, -position[2])
+    assert FENCE.min_height_m <= lowest < FENCE.min_height_m + 0.5
+
+
+def test_home_refusal() -> None:
+    assert home_refusal(FENCE, np.array([30.0, -40.0, 5.0])) == ""
+    far = home_refusal(FENCE, np.array([14_000e3, 0.0, 0.0]))
+    assert "14000.0 km from the fleet origin" in far and "--origin" in far and "[origin]" in far
+    assert "150 m from" in home_refusal(FENCE, np.array([90.0, 120.0, 0.0]))
+    below = home_refusal(FENCE, np.array([0.0, 0.0, 552.0]))
+    assert "552 m below" in below and "--origin" in below
+    assert "120 m above" in home_refusal(FENCE, np.array([0.0, 0.0, -120.0]))
+    assert home_refusal(FENCE, np.array([0.0, 0.0, 99.0])) == ""
+    assert "not finite" in home_refusal(FENCE, np.array([np.nan, 0.0, 0.0]))

@@ -319,3 +319,33 @@ def test_tlog_recorder_writes_a_log_pymavlink_reads(tmp_path: Path) -> None:
     assert len(packets) == 7
     assert all(t == pytest.approx(1_700_000_000.25) for t, _s, _m in packets)
     assert sum(m == "ATTITUDE" for _t, _s, m in packets) == 2
+
+
+def test_engagement_alignment_starts_when_every_companion_streams(run_dir: Path) -> None:
+    # Companion 1 streams from k = 30, companion 2 from k = 45 (after takeoff, as on a real
+    # autopilot); before that both were "engaging" and their estimates were 100 m off.
+    for sysid, first in ((1, 30), (2, 45)):
+        path = run_dir / f"companion-{sysid}.jsonl"
+        lines = read_jsonl(path)
+        for line in lines:
+            streaming = line["k"] >= first
+            line["engagement"] = "streaming" if streaming else "engaging"
+            if not streaming:
+                line["estimates"][0]["position_ned_m"] = [100.0, 0.0, 0.0]
+        _write_jsonl(path, lines)
+    records = load_run_records(run_dir)
+    fleet = run_data_from_records(records, dt_s=DT, u_min=U_MIN, u_max=U_MAX, case="spread")
+    engaged = run_data_from_records(
+        records, dt_s=DT, u_min=U_MIN, u_max=U_MAX, case="spread", align="engagement"
+    )
+    np.testing.assert_allclose(engaged.t_s, np.arange(STEPS - 45) * DT)
+    assert compute_run_metrics(engaged)["position_rmse_m"]["t0_200"] == pytest.approx(5.0)
+    assert compute_run_metrics(fleet)["position_rmse_m"]["t0_200"] > 10.0  # control
+    for line in (lines := read_jsonl(run_dir / "companion-2.jsonl")):
+        line["engagement"] = "engaging"
+    _write_jsonl(run_dir / "companion-2.jsonl", lines)
+    with pytest.raises(RecordError, match="never all streaming"):
+        run_data_from_records(
+            load_run_records(run_dir), dt_s=DT, u_min=U_MIN, u_max=U_MAX, case="spread",
+            align="engagement",
+        )  # fmt: skip
