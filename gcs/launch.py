@@ -25,26 +25,24 @@ scripts are not on PATH.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import errno
 import json
-import os
 import shutil
 import signal
 import socket
-import subprocess
 import sys
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from types import FrameType
-from typing import IO, Any
+from typing import Any
 
 from estimator.core import cli_values
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
+from gcs.processes import Launcher as _Launcher
+from gcs.processes import StopFlag as _Stop
+from gcs.processes import wait_ready as _wait_ready
 from gcs.records import RecordError
 from gcs.report import MANIFEST_FILE, RunSettings, summary, write_report
 
@@ -130,19 +128,60 @@ def register(subparsers: Any) -> None:
         "everything and write the run folder with metrics.json and the figures.",
     )
     p.add_argument("--vehicles", type=_count, default=None, metavar="N", help="UAVs (default 3)")
+    p.add_argument(
+        "--autopilot",
+        choices=("hullwatch", "arducopter", "px4"),
+        default="hullwatch",
+        help="the vehicles: the Hullwatch simulator (default), or N ArduCopter SITL / PX4 SIH "
+        "instances with `hullwatch-sim --targets-only` for the vessels",
+    )
+    p.add_argument(
+        "--autopilot-binary",
+        default=None,
+        metavar="PATH",
+        help="the SITL build (default: $HULLWATCH_ARDUCOPTER / $HULLWATCH_PX4, then "
+        "arducopter / px4 on PATH); for PX4 its bin/px4 or the folder holding bin/ and etc/",
+    )
+    p.add_argument(
+        "--autopilot-defaults",
+        default=None,
+        metavar="FILE",
+        help="ArduCopter: its --defaults parameter file (default: copter.parm next to the "
+        "binary); PX4: extra parameters, one NAME VALUE a line",
+    )
+    p.add_argument(
+        "--origin",
+        type=cli_values.origin,
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="fleet origin (decimal degrees, m AMSL; default: the scenario's); real autopilots "
+        "get their homes on a line about it",
+    )
+    p.add_argument(
+        "--target-model",
+        choices=("auto", "paper", "surface"),
+        default="auto",
+        help="the companions' vessel model; auto (default): the scenario's on the Hullwatch "
+        "simulator, surface on real autopilots",
+    )
     world = p.add_mutually_exclusive_group()
     world.add_argument("--case", choices=("sync", "spread"), default=None, help="default spread")
     world.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="TOML file")
-    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default="unicycle")
-    p.add_argument("--profile", choices=("rates", "velocity"), default="rates",
-                   help="companion setpoint profile (default rates)")  # fmt: skip
+    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default=None,
+                   help="the Hullwatch simulator's vehicles (default unicycle)")  # fmt: skip
+    p.add_argument("--profile", choices=("auto", "rates", "velocity"), default="auto",
+                   help="companion setpoints; auto (default): rates on the unicycle, velocity "
+                   "otherwise")  # fmt: skip
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speedup", type=_positive, default=None, metavar="X",
                       help="fleet time / wall time (default 1)")  # fmt: skip
     pace.add_argument("--lockstep", action="store_true", help="simulator steps with companions")
     p.add_argument("--duration", type=_positive, default=None, metavar="S",
-                   help="seconds of fleet time (default: until Ctrl-C)")  # fmt: skip
-    p.add_argument("--start", choices=("airborne", "ground"), default="airborne")
+                   help="seconds of fleet time (real autopilots: of tracking, counted from "
+                   "when every companion streams setpoints); default: until Ctrl-C")  # fmt: skip
+    p.add_argument("--start", choices=("airborne", "ground"), default=None,
+                   help="the Hullwatch simulator's vehicles start airborne (default) or on "
+                   "the ground")  # fmt: skip
     p.add_argument("--seed", type=_seed, default=0, help="sensor noise seed (default 0)")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="run folder (default runs/<timestamp>/)")  # fmt: skip
@@ -160,98 +199,6 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-@dataclass
-class _Child:
-    name: str
-    popen: subprocess.Popen[bytes]
-    log: Path | None
-    essential: bool = True  # its death ends the run
-
-    def alive(self) -> bool:
-        return self.popen.poll() is None
-
-    def last_line(self) -> str:
-        if self.log is None:
-            return ""
-        try:
-            lines = [x for x in self.log.read_text(errors="replace").splitlines() if x.strip()]
-        except OSError:
-            return ""
-        return lines[-1].strip() if lines else ""
-
-    def output(self) -> str:
-        if self.log is None:
-            return ""
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
-
-
-@dataclass
-class _Launcher:
-    directory: Path
-    children: list[_Child] = field(default_factory=list)
-    _logs: list[IO[bytes]] = field(default_factory=list)
-
-    def spawn(
-        self, name: str, argv: Sequence[str], *, to_terminal: bool = False, essential: bool = True
-    ) -> _Child:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        log: Path | None = None
-        if to_terminal:
-            out: int | IO[bytes] | None = None
-        else:
-            log = self.directory / f"{name}.log"
-            handle = log.open("wb")
-            self._logs.append(handle)
-            out = handle
-        popen = subprocess.Popen(
-            list(argv),
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=subprocess.STDOUT if out is not None else None,
-            env=env,
-            start_new_session=True,  # Ctrl-C reaches `up` only; `up` stops them in order
-        )
-        child = _Child(name, popen, log, essential)
-        self.children.append(child)
-        return child
-
-    def stop_all(self, wait_s: float = _STOP_WAIT_S) -> dict[str, int | None]:
-        """SIGTERM every child still running, wait up to ``wait_s`` for all, SIGKILL the rest."""
-        for child in self.children:
-            if child.alive():
-                with contextlib.suppress(ProcessLookupError):
-                    child.popen.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + wait_s
-        for child in self.children:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                child.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
-        codes: dict[str, int | None] = {}
-        for child in self.children:
-            if child.alive():
-                with contextlib.suppress(ProcessLookupError):
-                    child.popen.kill()
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    child.popen.wait(timeout=5.0)
-                codes[child.name] = None  # killed
-            else:
-                codes[child.name] = child.popen.returncode
-        for handle in self._logs:
-            with contextlib.suppress(OSError):
-                handle.close()
-        return codes
-
-
-class _Stop:
-    def __init__(self) -> None:
-        self.signal: int | None = None
-
-    def __call__(self, signum: int, frame: FrameType | None) -> None:
-        self.signal = signum
-
-
 def _default_folder() -> Path:
     base = Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     folder, n = base, 1
@@ -266,8 +213,15 @@ def _scenario(args: argparse.Namespace, vehicles: int | None) -> Scenario:
         sc = load_scenario(args.scenario)
         if vehicles is not None:
             sc = dataclasses.replace(sc, trackers=vehicles)
-        return sc
-    return paper_scenario(args.case or "spread", trackers=vehicles or 3)
+    else:
+        sc = paper_scenario(args.case or "spread", trackers=vehicles or 3)
+    if args.origin is not None:
+        sc = dataclasses.replace(sc, origin=args.origin)
+    if args.target_model in ("paper", "surface"):
+        sc = dataclasses.replace(
+            sc, filter=dataclasses.replace(sc.filter, target_model=args.target_model)
+        )
+    return sc
 
 
 def _world_args(args: argparse.Namespace, vehicles: int) -> list[str]:
@@ -276,24 +230,16 @@ def _world_args(args: argparse.Namespace, vehicles: int) -> list[str]:
     return ["--case", args.case or "spread"]
 
 
-def _wait_ready(children: Sequence[_Child], stop: _Stop, wall_s: float) -> _Child | None:
-    """Wait until each child printed ``ready``; return the first that died or timed out."""
-    deadline = time.monotonic() + wall_s
-    pending = list(children)
-    while pending and stop.signal is None:
-        for child in list(pending):
-            if any(line.strip() == "ready" for line in child.output().splitlines()):
-                pending.remove(child)
-            elif not child.alive():
-                return child
-        if time.monotonic() > deadline:
-            return pending[0] if pending else None
-        time.sleep(0.05)
-    return None
-
-
 def run(args: argparse.Namespace) -> int:
     """The ``up`` subcommand; returns the exit code."""
+    if args.autopilot != "hullwatch":
+        from gcs.launch_stack import run_stack  # the SITL launcher (its own imports)
+
+        return run_stack(args)
+    args.vehicle_model = args.vehicle_model or "unicycle"
+    args.start = args.start or "airborne"
+    if args.profile == "auto":
+        args.profile = "rates" if args.vehicle_model == "unicycle" else "velocity"
     monitor = not args.no_monitor
     try:
         scenario = _scenario(args, args.vehicles)
@@ -375,6 +321,7 @@ def run(args: argparse.Namespace) -> int:
             ]  # fmt: skip
             if args.lockstep:
                 argv.append("--lockstep")
+            argv += _shared_world_options(args)
             companions.append(launcher.spawn(f"companion-{sysid}", argv))
         launcher.spawn(
             "record",
@@ -407,6 +354,8 @@ def run(args: argparse.Namespace) -> int:
             "--gcs-target", f"127.0.0.1:{ports.gcs}",
             "--zenoh-listen", hub,
         ]  # fmt: skip
+        if args.origin is not None:
+            sim_argv += ["--origin", _origin_text(args.origin)]
         if args.lockstep:
             sim_argv.append("--lockstep")
         else:
@@ -472,6 +421,20 @@ def run(args: argparse.Namespace) -> int:
     if stop.signal is not None and code == EXIT_OK:
         return EXIT_OK  # Ctrl-C is the normal end of an open-ended run
     return code
+
+
+def _origin_text(origin: Any) -> str:
+    return f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
+
+
+def _shared_world_options(args: argparse.Namespace) -> list[str]:
+    """The companions' --origin and --target-model, as given to ``up``."""
+    out: list[str] = []
+    if args.origin is not None:
+        out += ["--origin", _origin_text(args.origin)]
+    if args.target_model != "auto":
+        out += ["--target-model", args.target_model]
+    return out
 
 
 def _finish(launcher: _Launcher, code: int, directory: Path) -> int:

@@ -124,6 +124,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--link", choices=("udp", "tcp"), default="udp")
     p.add_argument("--seed", type=_non_negative_int, default=0, help="sensor noise seed")
+    p.add_argument(
+        "--origin",
+        type=cli_values.origin,
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
+    )
     p.add_argument("--record", type=Path, default=None, metavar="DIR", help="write truth.jsonl")
     p.add_argument(
         "--signing-key",
@@ -184,6 +191,8 @@ def _scenario(args: argparse.Namespace) -> Scenario:
     changes: dict[str, object] = {"trackers": args.vehicles}
     if args.fleet is not None:
         changes["fleet"] = args.fleet
+    if args.origin is not None:
+        changes["origin"] = args.origin
     return dataclasses.replace(scenario, **changes)  # type: ignore[arg-type]
 
 
