@@ -25,6 +25,7 @@ from estimator.peer_bus import (
     to_zenoh_config,
     zenoh_options_from_args,
 )
+from vehicle_sim.core.pose_check import DEFAULT_MAX_POSE_DISTANCE_M, LIMIT_MAX_POSE_DISTANCE_M
 from vehicle_sim.core.world import home_line_ned_m
 from vehicle_sim.mavlink_endpoint import EndpointConfig
 from vehicle_sim.runtime import SimOptions, Simulator, TargetsOnly
@@ -54,6 +55,15 @@ def _address(text: str) -> tuple[str, int]:
     if not sep or not host:
         raise argparse.ArgumentTypeError(f"{text!r} must be HOST:PORT")
     return host, _port(port)
+
+
+def _pose_distance(text: str) -> float:
+    value = _positive_float(text)
+    if value > LIMIT_MAX_POSE_DISTANCE_M:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} must be <= {LIMIT_MAX_POSE_DISTANCE_M:.0f} m (ranges must fit the wire)"
+        )
+    return value
 
 
 def _home(text: str) -> tuple[float, float, float]:
@@ -161,6 +171,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="vessels and range sensors only, from the fleet's …/pose (ArduPilot/PX4 SITL)",
     )
     p.add_argument(
+        "--max-pose-distance",
+        type=_pose_distance,
+        default=DEFAULT_MAX_POSE_DISTANCE_M,
+        metavar="M",
+        help="--targets-only: drop (and count) poses more than M m from the fleet origin "
+        f"horizontally (default {DEFAULT_MAX_POSE_DISTANCE_M:.0f}; at most "
+        f"{LIMIT_MAX_POSE_DISTANCE_M:.0f})",
+    )
+    p.add_argument(
         "--check-config",
         action="store_true",
         help="check the arguments, scenario, key and zenoh config, print the resolved links, "
@@ -247,6 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             lockstep_step_timeout_s=args.lockstep_timeout,
             substeps=args.substeps,
             readiness_delay_s=args.readiness_delay,
+            max_pose_distance_m=args.max_pose_distance,
         )
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
@@ -303,7 +323,9 @@ def _check_config(options: SimOptions, args: argparse.Namespace) -> int:
     c = options.endpoint
     mode = "lockstep" if args.lockstep else f"speedup {args.speedup:g}"
     what = (
-        "targets only" if args.targets_only else f"{args.vehicles} {args.vehicle_model} vehicle(s)"
+        f"targets only (poses within {options.max_pose_distance_m:g} m)"
+        if args.targets_only
+        else f"{args.vehicles} {args.vehicle_model} vehicle(s)"
     )
     print(
         f"hullwatch-sim: config ok: {what}, scenario {options.scenario.name!r}, fleet "
@@ -350,7 +372,8 @@ def _run_targets_only(options: SimOptions, args: argparse.Namespace) -> int:
         print(
             f"hullwatch-sim: targets only: {len(options.scenario.vessels)} vessel(s), range "
             f"sensors for sysids 1..{args.vehicles} from "
-            f"hullwatch/{options.scenario.fleet}/uav/*/pose; zenoh {options.zenoh.mode} on "
+            f"hullwatch/{options.scenario.fleet}/uav/*/pose (within "
+            f"{options.max_pose_distance_m:g} m of the origin); zenoh {options.zenoh.mode} on "
             f"{', '.join(options.zenoh.listen)}",
             flush=True,
         )

@@ -5,7 +5,8 @@ Speaks only through :mod:`estimator.peer_bus` (the one zenoh import) and :mod:`e
 the runtime reads them from its loop.
 
 - ``…/uav/<sysid>/ranges``: a :class:`~estimator.wire.RangesMessage` per measurement epoch
-  (t = k·Δt, k), only the targets actually measured.
+  (t = k·Δt, k), only the targets actually measured (and only ranges the wire can carry).
+- ``…/uav/*/pose`` (``--targets-only``): decoded poses queued for the runtime, which judges them.
 - ``…/truth``: a :class:`~estimator.wire.TruthMessage` every step.
 - ``…/clock``: EPOCH at start (and every 10 s), STEP k in lockstep; ACKs from companions are
   collected per (k, sysid) with the MAVLink sequence of their setpoint.
@@ -25,6 +26,7 @@ import numpy as np
 from estimator.core.types import FloatArray
 from estimator.peer_bus import PeerBus, Publisher, Waker, ZenohOptions
 from estimator.wire import (
+    MAX_RANGE_M,
     ClockKind,
     ClockMessage,
     PoseMessage,
@@ -45,6 +47,8 @@ __all__ = ["TruthRecorder", "ZenohSide"]
 logger = logging.getLogger(__name__)
 
 _SIM_SENDER = 0
+#: Decoded poses waiting for the runtime; beyond this the oldest half is dropped (counted).
+_POSE_BACKLOG = 8192
 
 
 class TruthRecorder:
@@ -105,7 +109,7 @@ class ZenohSide:
         # Companions lockstep waits for: those present at the start, and joiners once they have
         # acknowledged a step (a joiner cannot before the step it first sees telemetry of).
         self._awaited: set[int] = set()
-        self._poses: dict[int, list[PoseMessage]] = {}
+        self._new_poses: list[tuple[int, PoseMessage]] = []
         # An ACK (or a companion leaving) wakes the lockstep loop's select at once: the ACK is
         # sent just before the setpoint, but Zenoh is slower than the setpoint's UDP datagram.
         self.waker = Waker()
@@ -124,8 +128,13 @@ class ZenohSide:
             self.bus.close()
             raise
 
-    def _count(self, key: str) -> None:
-        self.counters[key] = self.counters.get(key, 0) + 1
+    def _count(self, key: str, n: int = 1) -> None:
+        self.counters[key] = self.counters.get(key, 0) + n
+
+    def counts(self) -> dict[str, int]:
+        """A copy of the counters (they are also written on zenoh threads)."""
+        with self._lock:
+            return dict(self.counters)
 
     # ------------------------------------------------------------------ callbacks (zenoh threads)
 
@@ -169,10 +178,10 @@ class ZenohSide:
                 self._count("pose_invalid")
             return
         with self._lock:
-            history = self._poses.setdefault(sysid, [])
-            history.append(message)
-            if len(history) > 64:
-                del history[:32]
+            self._new_poses.append((sysid, message))
+            if len(self._new_poses) > _POSE_BACKLOG:
+                self._count("dropped_pose_backlog", _POSE_BACKLOG // 2)
+                del self._new_poses[: _POSE_BACKLOG // 2]
 
     # ------------------------------------------------------------------ runtime side
 
@@ -202,29 +211,34 @@ class ZenohSide:
             for old in [key for key in self._acks if key < k]:
                 del self._acks[old]
 
-    def poses(self) -> dict[int, list[PoseMessage]]:
-        """Recent poses per sysid (``--targets-only``)."""
+    def take_poses(self) -> list[tuple[int, PoseMessage]]:
+        """The (sysid, pose) pairs received since the last call, in arrival order."""
         with self._lock:
-            return {s: list(h) for s, h in self._poses.items()}
+            poses, self._new_poses = self._new_poses, []
+        return poses
 
     def publish_ranges(
         self, sysid: int, *, k: int, t_s: float, target_ids: tuple[int, ...], range_m: FloatArray
-    ) -> None:
+    ) -> int:
         """Publish one vehicle's measured ranges (NaN entries = not measured, left out).
 
         Eq. (4) can give a slightly negative range very close to a target; the wire format
-        requires ≥ 0, so such a value is sent as 0 and counted (``ranges_clipped``).
+        requires ≥ 0, so such a value is sent as 0 and counted (``ranges_clipped``). A range the
+        wire cannot carry (> ``MAX_RANGE_M`` or infinite) is left out; returns how many were.
         """
-        measured = np.isfinite(range_m)
-        if not measured.any():
-            return
-        values = np.asarray(range_m, dtype=np.float64)[measured]
-        if np.any(values < 0.0):
-            self._count("ranges_clipped")
-            values = np.maximum(values, 0.0)
-        ids = np.asarray(target_ids, dtype=np.int64)[measured]
-        message = RangesMessage(sender=sysid, k=k, t_s=t_s, target_ids=ids, range_m=values)
-        self._ranges[sysid].put(encode(message, self.fleet))
+        values = np.asarray(range_m, dtype=np.float64)
+        out_of_bounds = np.isinf(values) | (values > MAX_RANGE_M)
+        measured = np.isfinite(values) & ~out_of_bounds
+        if measured.any():
+            kept = values[measured]
+            if np.any(kept < 0.0):
+                with self._lock:
+                    self._count("ranges_clipped")
+                kept = np.maximum(kept, 0.0)
+            ids = np.asarray(target_ids, dtype=np.int64)[measured]
+            message = RangesMessage(sender=sysid, k=k, t_s=t_s, target_ids=ids, range_m=kept)
+            self._ranges[sysid].put(encode(message, self.fleet))
+        return int(np.count_nonzero(out_of_bounds))
 
     def publish_truth(
         self,
