@@ -126,6 +126,7 @@ _EPOCH_LISTEN_S = 1.5  # "auto": listen this long for a fleet epoch before annou
 _EPOCH_REPEAT_S = 1.0  # "auto": the epoch in use is announced on …/clock at this period
 _IDLE_TICK_S = 0.05  # longest sleep of the loop with nothing to do (timers are coarser)
 _MAV_TYPE_FIXED_WING = 1  # what the Hullwatch simulator's unicycle says it is
+_TAKEOFF_ABOVE_FLOOR_M = 5.0  # default takeoff height: at least this far above the fence floor
 _HOST_POSE_MAX_AGE_S = 0.5  # host clock: a step needs a pose at most this old (fleet s)
 _PEER_OFFSET_WARN_STEPS = 2.0  # a peer whose messages run this many steps off: clocks disagree
 
@@ -613,7 +614,8 @@ class Companion:
     def _takeoff_height(self) -> float:
         h = self.options.takeoff_height_m
         if h is None:
-            h = max(self._start_height_m, self.options.fence_min_height_m)
+            # Clear of the fence floor: streaming starts within 1 m of the takeoff height.
+            h = max(self._start_height_m, self.options.fence_min_height_m + _TAKEOFF_ABOVE_FLOOR_M)
         return h + self.options.height_offset_m
 
     def _set_engagement(self, state: str, reason: str) -> None:
@@ -1378,6 +1380,7 @@ class Companion:
             "u": u,
             "setpoint": setpoint,
             "engagement": self.engagement,
+            "mode": self._mode,  # the autopilot's custom mode when the setpoint went out
             "estimates": [
                 {
                     "id": tid,
@@ -1462,6 +1465,7 @@ class Companion:
         out: dict[str, Any] = {
             "source": self.clock_source,
             "speedup": self.options.speedup if self.clock_source == "host" else None,
+            "epoch_unix_s": None if clock is None else clock.epoch_unix_s,
             "jumps": 0 if clock is None else clock.jumps,
             "autopilot_lag_s": None,
             "autopilot_rate": None,

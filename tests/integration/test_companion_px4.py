@@ -42,10 +42,11 @@ HOME = {
 
 def _takeoff_height_m(sysid: int) -> float:
     """Companion._takeoff_height with the CLI defaults: the default scenario's ``paper_safe``
-    start height of this tracker, at least --fence-min-height (10 m), plus --height-offset (0)."""
+    start height of this tracker, at least 5 m above --fence-min-height (10 m), plus
+    --height-offset (0)."""
     positions, _att, _gamma = initial_tracker_states(paper_scenario("spread", trackers=3),
                                                      "paper_safe")  # fmt: skip
-    return max(float(-positions[sysid - 1, 2]), 10.0) + 0.0
+    return max(float(-positions[sysid - 1, 2]), 15.0) + 0.0
 
 
 @contextlib.contextmanager
