@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -18,14 +19,24 @@ settings.register_profile(
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
 
-_FOLDER_MARKERS = {"integration": "integration", "sitl": "sitl", "slow": "slow"}
+_TESTS = Path(__file__).resolve().parent
+_FOLDER_MARKERS = {
+    "integration": "integration",
+    "sitl": "sitl",
+    "slow": "slow",
+    "autopilots": "autopilot",
+}
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Every test under tests/integration, tests/sitl, tests/slow carries its folder's marker,
-    so the CI stages (-m) split by folder even where a file forgot its pytestmark."""
+    """Every test under tests/integration, tests/sitl, tests/slow carries its folder's marker
+    (tests/sitl/autopilots: sitl and autopilot), so the CI stages (-m) split by folder even
+    where a file forgot its pytestmark."""
     for item in items:
-        parts = item.path.parts
+        try:  # folders below tests/ only: a checkout under ~/sitl/ must not mark every test
+            parts = item.path.relative_to(_TESTS).parts[:-1]
+        except ValueError:
+            continue
         for folder, marker in _FOLDER_MARKERS.items():
-            if folder in parts and "tests" in parts:
+            if folder in parts:
                 item.add_marker(getattr(pytest.mark, marker))
