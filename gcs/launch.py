@@ -355,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
             "--zenoh-listen", hub,
         ]  # fmt: skip
         if args.origin is not None:
-            sim_argv += ["--origin", _origin_text(args.origin)]
+            sim_argv.append(f"--origin={_origin_text(args.origin)}")
         if args.lockstep:
             sim_argv.append("--lockstep")
         else:
@@ -431,7 +431,7 @@ def _shared_world_options(args: argparse.Namespace) -> list[str]:
     """The companions' --origin and --target-model, as given to ``up``."""
     out: list[str] = []
     if args.origin is not None:
-        out += ["--origin", _origin_text(args.origin)]
+        out.append(f"--origin={_origin_text(args.origin)}")
     if args.target_model != "auto":
         out += ["--target-model", args.target_model]
     return out

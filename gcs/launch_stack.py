@@ -190,7 +190,7 @@ def run_stack(args: argparse.Namespace) -> int:
     py = sys.executable
     hub = f"tcp/127.0.0.1:{args.zenoh_port}"
     world = _world_args(args, n)
-    origin = ["--origin", _origin_text(scenario.origin)]
+    origin = [f"--origin={_origin_text(scenario.origin)}"]  # "=": a latitude may be negative
     code = EXIT_OK
     bus: PeerBus | None = None
     started = time.monotonic()
@@ -259,7 +259,7 @@ def run_stack(args: argparse.Namespace) -> int:
                 code = EXIT_FAILURE
                 break
             status = feed.snapshot()
-            ks = [b.get("k") for b in status.values() if isinstance(b.get("k"), int)]
+            ks: list[int] = [b["k"] for b in status.values() if isinstance(b.get("k"), int)]
             t_now = max(ks) * dt if ks else 0.0
             streaming = sorted(s for s, b in status.items() if b.get("engagement") == "streaming")
             if engaged_k is None and len(streaming) == n and ks:
@@ -286,7 +286,7 @@ def run_stack(args: argparse.Namespace) -> int:
                 engaged_k is not None
                 and args.duration is not None
                 and ks
-                and min(ks) * dt >= engaged_k * dt + args.duration
+                and min(ks) * dt >= engaged_k * dt + float(args.duration)
             ):
                 break
             if not sim.alive():
