@@ -3,7 +3,9 @@
 :class:`MavlinkClient` opens a pymavlink connection from a URL users know (``udpin:``,
 ``udpout:``, ``udp:``, ``udpbcast:``, ``tcp:``, ``tcpin:``, or a serial device with a baud rate,
 checked by :func:`parse_url`), sends as the GCS (sysid 255, component 190) and is polled
-non-blocking from the caller's loop. What leaves it is plain Python: :class:`VehicleView` (per
+non-blocking from the caller's loop. It may hold several links (one per SITL instance), keep
+``tcp:`` links to vehicles not up yet retrying quietly, and forward every frame received, byte
+for byte, to output links. What leaves it is plain Python: :class:`VehicleView` (per
 sysid: autopilot, type, mode, armed, position, speed, link age, packet loss) and
 :class:`AckResult`, so pymavlink objects never reach the monitor or the commands.
 
@@ -18,12 +20,13 @@ import contextlib
 import dataclasses
 import errno
 import logging
+import math
 import os
 import select
 import socket
 import struct
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
@@ -38,7 +41,9 @@ __all__ = [
     "MAV_RESULT_NAMES",
     "PX4_MODES",
     "AckResult",
+    "Frame",
     "LinkError",
+    "LinkStatus",
     "MavlinkClient",
     "MavlinkUrl",
     "ModeRequest",
@@ -428,13 +433,307 @@ def _probe_bind(url: MavlinkUrl) -> None:
         probe.close()
 
 
+#: A ``tcp:`` link that is down tries again this often [s] (a vehicle not up yet, or restarting).
+_TCP_RETRY_S: Final = 0.5
+#: One non-blocking TCP connect is given up after this long [s] (a host that drops SYNs).
+_TCP_CONNECT_TIMEOUT_S: Final = 3.0
+#: Bytes queued for a ``tcp:`` peer that reads slower than we write; beyond, frames are dropped.
+_TCP_BACKLOG_MAX_BYTES: Final = 1 << 20
+#: Reads of an output link per poll (what its peer sends is discarded; see :class:`_Link`).
+_OUTPUT_DRAIN_READS: Final = 64
+
+
+def _open_connection(url: MavlinkUrl, source_system: int, source_component: int) -> Any:
+    """pymavlink's connection for ``url``, opened now (a refused ``tcp:`` is a LinkError)."""
+    try:
+        with contextlib.redirect_stdout(None):  # pymavlink prints its TCP retries
+            return mavutil.mavlink_connection(
+                url.text,
+                baud=url.baud or 115200,
+                source_system=source_system,
+                source_component=source_component,
+                robust_parsing=True,
+                retries=0,
+                reconnect_delay=0.2,
+            )
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise LinkError(f"cannot open MAVLink {url.text}: {reason}") from None
+    except Exception as exc:  # pymavlink/serial raise assorted types
+        raise LinkError(f"cannot open MAVLink {url.text}: {exc}") from None
+
+
+class _TcpPeer(mavutil.mavtcp):  # type: ignore[misc]  # pymavlink is untyped
+    """pymavlink's ``tcp:`` connection around a socket connected by :class:`_Link` (without
+    blocking). A closed or reset peer sets :attr:`peer_lost` instead of pymavlink's printed,
+    blocking reconnect; writes are queued (bounded) so a full socket never cuts a frame."""
+
+    def __init__(
+        self, sock: socket.socket, url: MavlinkUrl, *, source_system: int, source_component: int
+    ) -> None:
+        self._adopt: socket.socket | None = sock
+        self.peer_lost = False
+        self._backlog = bytearray()
+        self.dropped_bytes = 0
+        super().__init__(
+            f"{url.host}:{url.port}",
+            autoreconnect=False,
+            source_system=source_system,
+            source_component=source_component,
+            retries=0,
+        )
+
+    def do_connect(self) -> None:
+        sock, self._adopt = self._adopt, None
+        if sock is None:  # pymavlink reconnecting: the link makes a new peer instead
+            raise OSError(errno.ENOTCONN, "TCP peer lost")
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.port = sock
+
+    def recv(self, n: int | None = None) -> bytes:
+        try:
+            data: bytes = super().recv(n)
+        except OSError:  # reset, timed out, unreachable: pymavlink flags only some
+            self.peer_lost = True
+            raise
+        return data
+
+    def handle_disconnect(self) -> None:
+        self.peer_lost = True
+
+    def handle_eof(self) -> None:
+        self.peer_lost = True
+
+    def write(self, buf: bytes | bytearray) -> None:
+        if self.peer_lost:
+            return
+        if len(self._backlog) + len(buf) > _TCP_BACKLOG_MAX_BYTES:
+            self.dropped_bytes += len(buf)  # whole frames only: the stream stays parsable
+            return
+        self._backlog += buf
+        self.flush_backlog()
+
+    def flush_backlog(self) -> None:
+        while self._backlog and not self.peer_lost:
+            try:
+                sent = self.port.send(self._backlog)
+            except BlockingIOError:
+                return
+            except OSError:
+                self.peer_lost = True
+                return
+            del self._backlog[:sent]
+
+
+@dataclass(frozen=True, slots=True)
+class LinkStatus:
+    """One link of a :class:`MavlinkClient`: ``connected`` is False while a ``tcp:`` link waits
+    for its peer; ``connects`` counts (re)connections, ``frames`` the MAVLink frames received
+    (an input) or written (an output)."""
+
+    url: str
+    role: Literal["input", "output"]
+    connected: bool
+    connects: int
+    frames: int
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One MAVLink frame as received: its bytes (``msg.get_msgbuf()``), sender, type, and the
+    index of the input link it came on."""
+
+    raw: bytes
+    sysid: int
+    compid: int
+    mtype: str
+    link: int
+
+
+class _Link:
+    """One pymavlink connection of a :class:`MavlinkClient`.
+
+    Opened at once (any failure is a :class:`LinkError`), except a ``tcp:`` link with
+    ``reconnect``: its peer may not be up yet, so it connects without blocking, tries again
+    every ``_TCP_RETRY_S`` and after the peer closes, quietly; while down it receives nothing and
+    what is sent to it is dropped. An output link is read only to be drained (a ``tcpin:``
+    accepts and a ``udpin:`` learns its peer on reading); what its peer sends is discarded.
+    """
+
+    def __init__(
+        self,
+        url: MavlinkUrl,
+        role: Literal["input", "output"],
+        *,
+        source_system: int,
+        source_component: int,
+        reconnect: bool,
+        clock: Callable[[], float],
+    ) -> None:
+        self.url = url
+        self.role: Literal["input", "output"] = role
+        self.frames = 0
+        self.connects = 0
+        self._ids = (source_system, source_component)
+        self._clock = clock
+        self._reconnect = reconnect and url.kind == "tcp"
+        self._connecting: socket.socket | None = None
+        self._connect_started_s = 0.0
+        self._next_attempt_s = -math.inf
+        self.conn: Any = None
+        if url.kind != "serial":
+            _resolve(url.host)
+        _probe_bind(url)
+        if self._reconnect:
+            self.service()
+        else:
+            self.conn = _open_connection(url, source_system, source_component)
+            self.connects = 1
+
+    def _has_peer(self) -> bool:
+        """Up, and for a ``tcpin:`` server: a client accepted (UDP has no peer to wait for)."""
+        if self.conn is None:
+            return False
+        return self.url.kind != "tcpin" or getattr(self.conn, "port", None) is not None
+
+    def status(self) -> LinkStatus:
+        return LinkStatus(self.url.text, self.role, self._has_peer(), self.connects, self.frames)
+
+    def read_fd(self) -> int | None:
+        """The descriptor to wait on for data (None while down)."""
+        fd = getattr(self.conn, "fd", None) if self.conn is not None else None
+        return fd if isinstance(fd, int) else None
+
+    def connecting(self) -> socket.socket | None:
+        """The socket of a TCP connect in progress (writable once it is decided)."""
+        return self._connecting
+
+    def service(self) -> None:
+        """A reconnecting ``tcp:`` link: flush its queue, drop a lost peer, finish or start a
+        connect. Nothing for the other links."""
+        if not self._reconnect:
+            return
+        now = self._clock()
+        conn = self.conn
+        if conn is not None:
+            conn.flush_backlog()
+            if not conn.peer_lost:
+                return
+            _LOG.debug("MAVLink %s: peer closed; reconnecting", self.url.text)
+            self.conn = None
+            with contextlib.suppress(Exception):
+                conn.close()
+            self._next_attempt_s = now + _TCP_RETRY_S
+        sock = self._connecting
+        if sock is None:
+            if now < self._next_attempt_s:
+                return
+            sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            sock.setblocking(False)
+            try:
+                err = sock.connect_ex((self.url.host, self.url.port))
+            except OSError as exc:  # the name no longer resolves, no route, …
+                err = exc.errno or errno.EHOSTUNREACH
+            if err not in (0, errno.EINPROGRESS, errno.EALREADY, errno.EWOULDBLOCK):
+                self._retry_later(sock, now, err)
+                return
+            self._connecting, self._connect_started_s = sock, now
+        try:
+            _, writable, _ = select.select([], [sock], [], 0)
+        except (OSError, ValueError):
+            writable = [sock]
+        if not writable:
+            if now - self._connect_started_s > _TCP_CONNECT_TIMEOUT_S:
+                self._retry_later(sock, now, errno.ETIMEDOUT)
+            return
+        err = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        if err == 0 and _self_connected(sock):
+            err = errno.ECONNREFUSED  # Linux's simultaneous open to our own ephemeral port
+        if err != 0:
+            self._retry_later(sock, now, err)
+            return
+        self._connecting = None
+        try:
+            with contextlib.redirect_stdout(None):
+                self.conn = _TcpPeer(
+                    sock, self.url, source_system=self._ids[0], source_component=self._ids[1]
+                )
+        except Exception as exc:  # pymavlink's constructor: nothing expected, never fatal
+            self._retry_later(sock, now, errno.EIO, str(exc))
+            return
+        self.connects += 1
+        _LOG.debug("MAVLink %s: connected", self.url.text)
+
+    def _retry_later(self, sock: socket.socket, now_s: float, err: int, why: str = "") -> None:
+        _LOG.debug("MAVLink %s: %s", self.url.text, why or os.strerror(err))
+        sock.close()
+        self._connecting = None
+        self._next_attempt_s = now_s + _TCP_RETRY_S
+
+    def receive(self) -> Any:
+        """The next message waiting (non-blocking), or None; OSError/ValueError pass through."""
+        return None if self.conn is None else self.conn.recv_match(blocking=False)
+
+    def drain(self) -> None:
+        """Read and discard what an output's peer sent (see the class docstring)."""
+        conn = self.conn
+        if conn is None:
+            return
+        for _ in range(_OUTPUT_DRAIN_READS):
+            try:
+                if not conn.recv():
+                    return
+            except (OSError, ValueError):
+                return
+
+    def write(self, raw: bytes) -> bool:
+        """Send raw bytes; False if the link is down or the send failed."""
+        conn = self.conn
+        if not self._has_peer():
+            return False
+        try:
+            conn.write(raw)
+        except OSError as exc:  # pymavlink swallows most socket errors; serial may not
+            _LOG.debug("write on %s: %s", self.url.text, exc)
+            return False
+        self.frames += 1
+        return True
+
+    def close(self) -> None:
+        conn, self.conn = self.conn, None
+        if conn is not None:
+            with contextlib.suppress(Exception):
+                conn.close()
+        if self._connecting is not None:
+            self._connecting.close()
+            self._connecting = None
+
+
+def _self_connected(sock: socket.socket) -> bool:
+    try:
+        return bool(sock.getsockname() == sock.getpeername())
+    except OSError:
+        return False
+
+
 class MavlinkClient:
-    """A GCS link polled from the caller's loop.
+    """A GCS on one or several MAVLink links, polled from the caller's loop.
+
+    Vehicles are keyed by sysid across links (a fleet of SITL instances has one link per
+    vehicle); packet loss is counted per (link, sysid, compid) stream, so a vehicle heard on two
+    links does not read the other link's copies as gaps. Every frame received can be forwarded,
+    byte for byte, to ``outputs`` (MAVProxy, QGroundControl).
 
     Parameters
     ----------
-    url : str
-        A pymavlink URL (see :func:`parse_url`).
+    url : str or sequence of str
+        One pymavlink URL or several (see :func:`parse_url`); each given once.
+    outputs : sequence of str
+        URLs every received frame is written to (raw, unchanged).
+    reconnect : bool
+        A ``tcp:`` link whose peer is not up (or goes away) is retried quietly instead of
+        failing (see :class:`_Link`); without it a refused connection is a LinkError.
     source_system, source_component : int
         This ground station's ids (255 / 190 by default).
     clock : callable
@@ -443,56 +742,69 @@ class MavlinkClient:
     Raises
     ------
     UrlError
-        A malformed URL.
+        A malformed URL, none, or one given twice.
     LinkError
-        The link cannot be opened (port in use, unknown host, TCP connection refused, …).
+        A link cannot be opened (port in use, unknown host, TCP connection refused, …); the
+        links already opened are closed.
     """
 
     def __init__(
         self,
-        url: str,
+        url: str | Sequence[str],
         *,
+        outputs: Sequence[str] = (),
+        reconnect: bool = False,
         source_system: int = GCS_SYSID,
         source_component: int = GCS_COMPONENT,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self.url = parse_url(url)
+        texts = [url] if isinstance(url, str) else list(url)
+        if not texts:
+            raise UrlError("no MAVLink URL given")
+        inputs = [parse_url(t) for t in texts]
+        outs = [parse_url(t) for t in outputs]
+        seen: set[str] = set()
+        for u in (*inputs, *outs):
+            if u.text in seen:
+                raise UrlError(f"MAVLink URL {u.text!r} is given twice")
+            seen.add(u.text)
         if not 1 <= source_system <= 255:
             raise ValueError(f"source_system {source_system} must be in [1, 255]")
+        self.url = inputs[0]
+        self.urls = tuple(inputs)
+        self._source_system = source_system
         self._clock = clock
         self.vehicles: dict[int, VehicleView] = {}
-        self._loss: dict[tuple[int, int], SequenceLoss] = {}
+        self._loss: dict[tuple[int, int, int], SequenceLoss] = {}
+        self._routes: dict[int, set[int]] = {}  # sysid → the input links it was heard on
         self._pending: dict[tuple[int, int], _Pending] = {}
         self.counters = _Counters()
         self._last_heartbeat_sent_s: float | None = None
-        if self.url.kind != "serial":
-            _resolve(self.url.host)
-        _probe_bind(self.url)
+        self._closed = False
+        self._links: list[_Link] = []
+        self._outputs: list[_Link] = []
+        kw: dict[str, Any] = {
+            "source_system": source_system,
+            "source_component": source_component,
+            "reconnect": reconnect,
+            "clock": clock,
+        }
         try:
-            with contextlib.redirect_stdout(None):  # pymavlink prints its TCP retries
-                self._conn: Any = mavutil.mavlink_connection(
-                    self.url.text,
-                    baud=self.url.baud or 115200,
-                    source_system=source_system,
-                    source_component=source_component,
-                    robust_parsing=True,
-                    retries=0,
-                    reconnect_delay=0.2,
-                )
-        except OSError as exc:
-            reason = exc.strerror or str(exc)
-            raise LinkError(f"cannot open MAVLink {self.url.text}: {reason}") from None
-        except Exception as exc:  # pymavlink/serial raise assorted types
-            raise LinkError(f"cannot open MAVLink {self.url.text}: {exc}") from None
+            for u in inputs:
+                self._links.append(_Link(u, "input", **kw))
+            for u in outs:
+                self._outputs.append(_Link(u, "output", **kw))
+        except BaseException:
+            self.close()
+            raise
 
     # ------------------------------------------------------------------ lifecycle
 
     def close(self) -> None:
-        """Close the connection (idempotent)."""
-        conn, self._conn = self._conn, None
-        if conn is not None:
-            with contextlib.suppress(Exception):
-                conn.close()
+        """Close every link (idempotent)."""
+        self._closed = True
+        for link in (*self._links, *self._outputs):
+            link.close()
 
     def __enter__(self) -> MavlinkClient:
         return self
@@ -500,54 +812,102 @@ class MavlinkClient:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _live_conn(self) -> Any:
-        if self._conn is None:
+    @property
+    def _conn(self) -> Any:
+        """The first link's pymavlink connection (None while down or closed; for tests)."""
+        return self._links[0].conn if self._links else None
+
+    def _check_open(self) -> None:
+        if self._closed:
             raise LinkError(f"MAVLink {self.url.text} is closed")
-        return self._conn
+
+    def links(self) -> list[LinkStatus]:
+        """Every link's state: the inputs in the order given, then the outputs."""
+        return [link.status() for link in (*self._links, *self._outputs)]
+
+    @property
+    def connects(self) -> int:
+        """(Re)connections of the input links so far (grows when a ``tcp:`` peer comes back)."""
+        return sum(link.connects for link in self._links)
 
     # ------------------------------------------------------------------ receiving
 
     def wait_readable(self, timeout_s: float) -> None:
-        """Block up to ``timeout_s`` until data may be readable (never raises)."""
-        conn = self._conn
-        fd = getattr(conn, "fd", None) if conn is not None else None
-        if fd is None or timeout_s <= 0:
-            if timeout_s > 0:
-                time.sleep(min(timeout_s, 0.01))
+        """Block up to ``timeout_s`` until data may be readable on a link, or a TCP connect
+        in progress is decided (never raises)."""
+        if timeout_s <= 0:
+            return
+        readable = [fd for link in self._links if (fd := link.read_fd()) is not None]
+        pending = [
+            s for link in (*self._links, *self._outputs) if (s := link.connecting()) is not None
+        ]
+        if not readable and not pending:
+            time.sleep(min(timeout_s, 0.01))
             return
         with contextlib.suppress(OSError, ValueError):
-            select.select([fd], [], [], timeout_s)
+            select.select(readable, pending, [], timeout_s)
 
-    def poll(self, max_messages: int = 5000) -> int:
-        """Read what is waiting (non-blocking) and update the views; return how many."""
-        conn = self._live_conn()
+    def poll(
+        self, max_messages: int = 5000, *, on_frame: Callable[[Frame], None] | None = None
+    ) -> int:
+        """Read what is waiting on every link (non-blocking, at most ``max_messages`` per link),
+        forward each frame to the outputs, hand it to ``on_frame`` and update the views;
+        return how many messages were read."""
+        self._check_open()
+        for out in self._outputs:
+            out.service()
+            out.drain()
         n = 0
-        while n < max_messages:
-            try:
-                msg = conn.recv_match(blocking=False)
-            except (OSError, ValueError) as exc:
-                self.counters.add("recv_errors")
-                _LOG.debug("recv on %s: %s", self.url.text, exc)
-                break
-            if msg is None:
-                break
-            n += 1
-            self._handle(msg)
+        for index, link in enumerate(self._links):
+            before = link.connects
+            link.service()
+            if link.connects != before:
+                self._last_heartbeat_sent_s = None  # a new peer hears from us at once
+            for _ in range(max_messages):
+                try:
+                    msg = link.receive()
+                except (OSError, ValueError) as exc:
+                    self.counters.add("recv_errors")
+                    _LOG.debug("recv on %s: %s", link.url.text, exc)
+                    break
+                if msg is None:
+                    break
+                n += 1
+                self._frame(index, link, msg, on_frame)
         return n
 
-    def _handle(self, msg: Any) -> None:
+    def _frame(
+        self, index: int, link: _Link, msg: Any, on_frame: Callable[[Frame], None] | None
+    ) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             self.counters.add("bad_data")
             return
+        link.frames += 1
+        raw = msg.get_msgbuf()
+        if raw:
+            raw = bytes(raw)
+            for out in self._outputs:
+                if not out.write(raw):
+                    self.counters.add("forward_drops")
+            if on_frame is not None:
+                frame = Frame(
+                    raw, int(msg.get_srcSystem()), int(msg.get_srcComponent()), mtype, index
+                )
+                on_frame(frame)
+        self._handle(index, msg)
+
+    def _handle(self, link: int, msg: Any) -> None:
+        mtype = msg.get_type()
         sysid, compid = int(msg.get_srcSystem()), int(msg.get_srcComponent())
-        if sysid == 0 or sysid == self._conn.mav.srcSystem:
+        if sysid == 0 or sysid == self._source_system:
             return  # our own echo, or another ground station with our sysid
         now = self._clock()
         if mtype == "HEARTBEAT" and int(msg.type) == _MAV_TYPE_GCS:
             self.counters.add("other_gcs")
             return
-        loss = self._loss.setdefault((sysid, compid), SequenceLoss())
+        self._routes.setdefault(sysid, set()).add(link)
+        loss = self._loss.setdefault((link, sysid, compid), SequenceLoss())
         lost = loss.update(int(msg.get_seq()))
         view = self.vehicles.get(sysid)
         if view is None:
@@ -587,7 +947,7 @@ class MavlinkClient:
 
     def _on_ack(self, sysid: int, msg: Any) -> None:
         target = getattr(msg, "target_system", 0)
-        if target not in (0, self._conn.mav.srcSystem):
+        if target not in (0, self._source_system):
             return  # another ground station's command (a udpin link hears everything)
         pending = self._pending.get((sysid, int(msg.command)))
         if pending is None or pending.done:
@@ -604,8 +964,8 @@ class MavlinkClient:
     # ------------------------------------------------------------------ sending
 
     def send_heartbeat(self, *, every_s: float = 1.0) -> None:
-        """Send the GCS HEARTBEAT if ``every_s`` has passed since the last one (udpout peers
-        and the simulator learn our address from it)."""
+        """Send the GCS HEARTBEAT on every link if ``every_s`` has passed since the last one
+        (udpout peers and the simulator learn our address from it)."""
         now = self._clock()
         last = self._last_heartbeat_sent_s
         if last is not None and now - last < every_s:
@@ -615,15 +975,20 @@ class MavlinkClient:
 
     def request_streams(self, sysid: int, rate_hz: int) -> None:
         """REQUEST_DATA_STREAM(ALL, rate) to a vehicle (ArduPilot streams nothing until asked)."""
-        self._send(lambda mav: mav.request_data_stream_send(sysid, 1, 0, int(rate_hz), 1))
+        self._send(lambda mav: mav.request_data_stream_send(sysid, 1, 0, int(rate_hz), 1), sysid)
 
-    def _send(self, fn: Callable[[Any], None]) -> None:
-        conn = self._live_conn()
-        try:
-            fn(conn.mav)
-        except OSError as exc:
-            self.counters.add("send_errors")
-            _LOG.debug("send on %s: %s", self.url.text, exc)
+    def _send(self, fn: Callable[[Any], None], sysid: int | None = None) -> None:
+        """``fn(mav)`` on the links ``sysid`` was heard on (every link if none or unknown)."""
+        self._check_open()
+        route = self._routes.get(sysid) if sysid is not None else None
+        for index, link in enumerate(self._links):
+            if link.conn is None or (route and index not in route):
+                continue
+            try:
+                fn(link.conn.mav)
+            except OSError as exc:
+                self.counters.add("send_errors")
+                _LOG.debug("send on %s: %s", link.url.text, exc)
 
     def send_command(self, sysid: int, command: int, params: Iterable[float]) -> None:
         """Send COMMAND_LONG to (sysid, 1) and track its COMMAND_ACK (see :meth:`wait_acks`)."""
@@ -637,7 +1002,8 @@ class MavlinkClient:
         self._send(
             lambda mav: mav.command_long_send(
                 pending.sysid, 1, pending.command, pending.confirmation, *pending.params
-            )
+            ),
+            pending.sysid,
         )
 
     def wait_acks(
@@ -707,19 +1073,21 @@ class MavlinkClient:
 
 
 class TlogRecorder:
-    """Record a MAVLink link to a tlog that ``mavlogdump.py`` and ``mavutil`` read.
+    """Record one or several MAVLink links to a tlog that ``mavlogdump.py`` and ``mavutil`` read.
 
-    Every packet received (any sysid, unfiltered) is written as its raw bytes behind the
-    receive time. The recorder heartbeats as a GCS (so a ``udpout:`` peer such as the
-    simulator's command port streams to it) and sends nothing else unless asked to
+    Every packet received (any sysid, any link, unfiltered) is written as its raw bytes behind
+    the receive time. The recorder heartbeats as a GCS on every link (so a ``udpout:`` peer such
+    as the simulator's command port streams to it) and sends nothing else unless asked to
     (:meth:`request_streams`).
 
     Parameters
     ----------
-    url : str
-        A pymavlink URL (see :func:`parse_url`).
+    url : str or sequence of str
+        One pymavlink URL or several (see :func:`parse_url`).
     path : path-like
         The tlog to create (truncated if it exists).
+    reconnect : bool
+        Retry ``tcp:`` links quietly (see :class:`MavlinkClient`).
     source_system, source_component : int
         The ids the heartbeats carry.
     unix_clock : callable
@@ -733,15 +1101,19 @@ class TlogRecorder:
 
     def __init__(
         self,
-        url: str,
+        url: str | Sequence[str],
         path: str | os.PathLike[str],
         *,
+        reconnect: bool = False,
         source_system: int = GCS_SYSID,
         source_component: int = GCS_COMPONENT,
         unix_clock: Callable[[], float] = time.time,
     ) -> None:
         self._client = MavlinkClient(
-            url, source_system=source_system, source_component=source_component
+            url,
+            reconnect=reconnect,
+            source_system=source_system,
+            source_component=source_component,
         )
         self._unix_clock = unix_clock
         self.heartbeats: dict[int, int] = {}
@@ -755,34 +1127,26 @@ class TlogRecorder:
 
     @property
     def url(self) -> str:
-        return self._client.url.text
+        """The links' URLs, comma separated."""
+        return ", ".join(u.text for u in self._client.urls)
+
+    def links(self) -> list[LinkStatus]:
+        """Every link's state."""
+        return self._client.links()
 
     def poll(self, max_messages: int = 5000) -> int:
         """Write what is waiting (non-blocking); return how many packets."""
-        conn = self._client._live_conn()
-        n = 0
-        while n < max_messages:
-            try:
-                msg = conn.recv_match(blocking=False)
-            except (OSError, ValueError) as exc:
-                _LOG.debug("recv on %s: %s", self.url, exc)
-                break
-            if msg is None:
-                break
-            if msg.get_type() == "BAD_DATA":
-                continue
-            raw = msg.get_msgbuf()
-            if not raw:
-                continue
-            usec = int(self._unix_clock() * 1e6)
-            self._file.write(struct.pack(">Q", usec) + bytes(raw))
-            self.bytes_written += 8 + len(raw)
-            n += 1
-            if msg.get_type() == "HEARTBEAT":
-                sysid = int(msg.get_srcSystem())
-                self.heartbeats[sysid] = self.heartbeats.get(sysid, 0) + 1
-        self.packets += n
-        return n
+        before = self.packets
+        self._client.poll(max_messages, on_frame=self._write)
+        return self.packets - before
+
+    def _write(self, frame: Frame) -> None:
+        usec = int(self._unix_clock() * 1e6)
+        self._file.write(struct.pack(">Q", usec) + frame.raw)
+        self.bytes_written += 8 + len(frame.raw)
+        self.packets += 1
+        if frame.mtype == "HEARTBEAT":
+            self.heartbeats[frame.sysid] = self.heartbeats.get(frame.sysid, 0) + 1
 
     def send_heartbeat(self, *, every_s: float = 1.0) -> None:
         """The GCS HEARTBEAT, at most every ``every_s``."""
@@ -791,6 +1155,11 @@ class TlogRecorder:
     def request_streams(self, sysid: int, rate_hz: int) -> None:
         """REQUEST_DATA_STREAM(ALL, rate) to a vehicle."""
         self._client.request_streams(sysid, rate_hz)
+
+    @property
+    def connects(self) -> int:
+        """(Re)connections of the links so far (see :attr:`MavlinkClient.connects`)."""
+        return self._client.connects
 
     def wait_readable(self, timeout_s: float) -> None:
         """Block up to ``timeout_s`` until data may be readable."""
@@ -801,7 +1170,7 @@ class TlogRecorder:
             self._file.flush()
 
     def close(self) -> None:
-        """Flush and close the file and the link (idempotent)."""
+        """Flush and close the file and the links (idempotent)."""
         if not self._file.closed:
             self._file.flush()
             self._file.close()

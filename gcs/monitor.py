@@ -2,6 +2,9 @@
 
 MAVLink (any autopilot, ArduPilot SITL included, no Zenoh needed): per sysid the autopilot, mode,
 armed, position, height, ground speed, link age and packet loss (per-sysid sequence numbers).
+``--mavlink`` may be given once per link (a SITL fleet has one per vehicle): vehicles are merged
+by sysid, a ``tcp:`` vehicle not up yet is retried quietly and shown once it answers, and
+``--out URL`` forwards every frame received, byte for byte (MAVProxy, QGroundControl).
 Zenoh (when companions publish ``…/uav/<sysid>/status`` and the simulator ``…/truth``): per
 vehicle engagement, radius, slot, phase error, separation, drop counters; per target the
 estimate, its σ and the error against truth. A summary line covers the fleet.
@@ -50,7 +53,14 @@ from gcs.commands import (
     mavlink_url_arg,
     zenoh_options,
 )
-from gcs.mavlink_client import LinkError, MavlinkClient, UrlError, VehicleView, autopilot_name
+from gcs.mavlink_client import (
+    LinkError,
+    LinkStatus,
+    MavlinkClient,
+    UrlError,
+    VehicleView,
+    autopilot_name,
+)
 
 __all__ = ["DEFAULT_MONITOR_URL", "ZenohFeed", "register", "render", "run", "snapshot"]
 
@@ -75,9 +85,20 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--mavlink",
         type=mavlink_url_arg,
-        default=DEFAULT_MONITOR_URL,
+        action="append",
+        default=None,
         metavar="URL",
-        help=f"pymavlink URL (default {DEFAULT_MONITOR_URL}; ArduPilot SITL: tcp:127.0.0.1:5760)",
+        help=f"pymavlink URL, once per link (default {DEFAULT_MONITOR_URL}; ArduPilot SITL: "
+        "tcp:127.0.0.1:5760, retried until the vehicle is up)",
+    )
+    p.add_argument(
+        "--out",
+        type=mavlink_url_arg,
+        action="append",
+        default=None,
+        metavar="URL",
+        help="forward every frame received to URL, unchanged (repeatable; e.g. "
+        "udpout:127.0.0.1:14551 for MAVProxy or QGroundControl)",
     )
     zenoh_options(p)
     p.add_argument("--no-zenoh", action="store_true", help="MAVLink only")
@@ -251,10 +272,12 @@ def snapshot(
     source: str,
     fleet: str | None,
     invalid: int = 0,
+    links: Sequence[LinkStatus] = (),
 ) -> dict[str, Any]:
     """The monitor's state as a JSON-able dict (what ``--json`` prints and the table shows).
 
-    ``now_s`` is the same monotonic clock as the views' and statuses' times.
+    ``now_s`` is the same monotonic clock as the views' and statuses' times; ``links`` the
+    client's inputs and outputs (``links`` in the dict).
     """
     phase = _phase_errors(statuses)
     truth_pos = _truth_targets(truth)
@@ -339,6 +362,16 @@ def snapshot(
         "type": "hullwatch.monitor",
         "source": source,
         "fleet": fleet,
+        "links": [
+            {
+                "url": link.url,
+                "role": link.role,
+                "connected": link.connected,
+                "connects": link.connects,
+                "frames": link.frames,
+            }
+            for link in links
+        ],
         "vehicles": vehicles,
         "targets": targets,
         "summary": summary,
@@ -444,8 +477,10 @@ def render(snap: Mapping[str, Any]) -> RenderableType:
 def summary_line(snap: Mapping[str, Any]) -> str:
     """One line about the whole fleet."""
     s = snap["summary"]
+    down = [link["url"] for link in snap.get("links", ()) if not link["connected"]]
+    waiting = f"; waiting for {', '.join(down)}" if down else ""
     if not s["vehicles"] and not s["companions"]:
-        return f"fleet: no vehicle heard yet on {snap['source']}"
+        return f"fleet: no vehicle heard yet on {snap['source']}{waiting}"
     modes = ", ".join(f"{n}×{m}" for m, n in sorted(s["modes"].items()))
     text = f"fleet: {s['vehicles']} vehicle(s), {s['armed']} armed"
     if modes:
@@ -463,7 +498,7 @@ def summary_line(snap: Mapping[str, Any]) -> str:
             text += f", min separation {s['min_separation_m']:.1f} m"
         if s["invalid_zenoh_messages"]:
             text += f", {s['invalid_zenoh_messages']} invalid message(s)"
-    return text
+    return text + waiting
 
 
 # --------------------------------------------------------------------------- shell
@@ -491,16 +526,19 @@ def _open_zenoh(args: argparse.Namespace) -> tuple[PeerBus | None, ZenohFeed | N
     return bus, feed
 
 
-def _collect(client: MavlinkClient, rate_hz: int, asked: set[int], until_s: float) -> None:
-    """Read the link until ``until_s`` (monotonic), heartbeating and asking new vehicles for
-    their streams."""
+def _collect(
+    client: MavlinkClient, rate_hz: int, asked: set[tuple[int, int]], until_s: float
+) -> None:
+    """Read the links until ``until_s`` (monotonic), heartbeating and asking new vehicles for
+    their streams (again after a link reconnected: a restarted autopilot forgot them)."""
     while True:
         client.send_heartbeat()
         client.poll()
         if rate_hz > 0:
             for sysid in client.vehicles:
-                if sysid not in asked:
-                    asked.add(sysid)
+                key = (sysid, client.connects)
+                if key not in asked:
+                    asked.add(key)
                     client.request_streams(sysid, rate_hz)
         now = time.monotonic()
         if now >= until_s:
@@ -520,16 +558,28 @@ def _check_config(args: argparse.Namespace) -> int:
             print(f"{_PROG}: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
         where = f"peer, listen {', '.join(options.listen)}, connect {', '.join(options.connect)}"
-    print(f"{_PROG}: config ok: MAVLink {args.mavlink}, fleet {args.fleet!r}, zenoh {where}")
+    outs = f", out {', '.join(args.out)}" if args.out else ""
+    print(f"{_PROG}: config ok: MAVLink {_source(args)}{outs}, fleet {args.fleet!r}, zenoh {where}")
     return EXIT_OK
+
+
+def _source(args: argparse.Namespace) -> str:
+    return ", ".join(args.mavlink)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the monitor; returns the exit code."""
+    args.mavlink = args.mavlink or [DEFAULT_MONITOR_URL]
+    args.out = args.out or []
+    urls = [*args.mavlink, *args.out]
+    twice = next((u for i, u in enumerate(urls) if u in urls[:i]), None)
+    if twice is not None:  # --check-config too (the client would refuse it as well)
+        print(f"{_PROG}: error: MAVLink URL {twice!r} is given twice", file=sys.stderr)
+        return EXIT_USAGE
     if args.check_config:
         return _check_config(args)
     try:
-        client = MavlinkClient(args.mavlink)
+        client = MavlinkClient(args.mavlink, outputs=args.out, reconnect=True)
     except UrlError as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -559,23 +609,29 @@ def _snap(
         statuses,
         truth,
         now_s=time.monotonic(),
-        source=args.mavlink,
+        source=_source(args),
         fleet=None if feed is None else feed.fleet,
         invalid=invalid,
+        links=client.links(),
     )
 
 
 def _loop(
     args: argparse.Namespace, client: MavlinkClient, feed: ZenohFeed | None, stop: _Stop
 ) -> int:
-    asked: set[int] = set()
+    asked: set[tuple[int, int]] = set()
     start = time.monotonic()
     if args.once:
         _collect(client, args.request_streams, asked, start + args.window)
         snap = _snap(args, client, feed)
         if not snap["vehicles"]:
+            down = [
+                lk["url"] for lk in snap["links"] if lk["role"] == "input" and not lk["connected"]
+            ]
+            why = f" ({', '.join(down)}: not connected)" if down else ""
             print(
-                f"{_PROG}: error: no vehicle heard on {args.mavlink} within {args.window:g} s",
+                f"{_PROG}: error: no vehicle heard on {_source(args)} within {args.window:g} s"
+                + why,
                 file=sys.stderr,
             )
             return EXIT_NO_VEHICLE

@@ -3,7 +3,8 @@
 ``DIR/mavlink.tlog`` is pymavlink's logfile format (8-byte big-endian µs Unix time + the raw
 packet), readable by ``mavlogdump.py`` and ``mavutil.mavlink_connection``. The default link is
 the simulator's command port (``udpout:127.0.0.1:18570``), which streams to every GCS that
-heartbeats to it, so a recorder and a monitor on 14550 run side by side.
+heartbeats to it, so a recorder and a monitor on 14550 run side by side. ``--mavlink`` may be
+given once per link (all of them go to the one tlog; ``tcp:`` links are retried quietly).
 ``DIR/status.jsonl`` holds one line per Zenoh ``…/uav/<sysid>/status`` message:
 ``{"sysid", "k", "t_s", "received_unix_s", "body"}`` (``t_s`` is fleet time; the receive
 stamp is for debugging only).
@@ -61,9 +62,11 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--mavlink",
         type=mavlink_url_arg,
-        default=DEFAULT_COMMAND_URL,
+        action="append",
+        default=None,
         metavar="URL",
-        help=f"pymavlink URL (default {DEFAULT_COMMAND_URL}, the simulator's command port)",
+        help=f"pymavlink URL, once per link (default {DEFAULT_COMMAND_URL}, the simulator's "
+        "command port; tcp: links are retried until the vehicle is up)",
     )
     zenoh_options(p)
     p.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no status.jsonl)")
@@ -124,7 +127,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{_PROG}: error: cannot create {directory}: {exc.strerror}", file=sys.stderr)
         return EXIT_FAILURE
     try:
-        recorder = TlogRecorder(args.mavlink, directory / TLOG_FILE)
+        recorder = TlogRecorder(
+            args.mavlink or [DEFAULT_COMMAND_URL], directory / TLOG_FILE, reconnect=True
+        )
     except UrlError as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -148,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"{_PROG}: recording {recorder.url} → {directory / TLOG_FILE}", flush=True)
     end = time.monotonic() + args.duration if args.duration is not None else math.inf
-    asked: set[int] = set()
+    asked: set[tuple[int, int]] = set()
     last_flush = time.monotonic()
     try:
         while not stop.flag and time.monotonic() < end:
@@ -156,8 +161,9 @@ def run(args: argparse.Namespace) -> int:
             recorder.poll()
             if args.request_streams > 0:
                 for sysid in recorder.heartbeats:
-                    if sysid not in asked:
-                        asked.add(sysid)
+                    key = (sysid, recorder.connects)  # again after a tcp: link reconnected
+                    if key not in asked:
+                        asked.add(key)
                         recorder.request_streams(sysid, args.request_streams)
             if sink is not None and status_file is not None:
                 while True:

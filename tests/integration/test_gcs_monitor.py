@@ -1,28 +1,40 @@
 """``hullwatch-gcs monitor`` against a real 3-vehicle simulator: ``--once`` lists every vehicle,
 ``--json`` parses, the live table renders under a pty, Zenoh status/truth are shown, bad input
-is one line with its exit code. Also the pure snapshot arithmetic on hand-made inputs."""
+is one line with its exit code. Several links (one per vehicle, as a SITL fleet has): pymavlink
+"vehicles" on UDP and TCP shown together, frames forwarded byte for byte with ``--out``, a TCP
+vehicle that comes up late and restarts, ``record`` of every link. Also the pure snapshot
+arithmetic on hand-made inputs."""
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import contextlib
 import json
 import math
-import os
 import pty
+import queue
 import select
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 from sim_testkit import REPO, SimProcess, free_ports, start_sim
 
 from estimator.peer_bus import PeerBus, ZenohOptions
 from estimator.wire import StatusMessage, TruthMessage, encode, key_status
-from gcs.mavlink_client import VehicleView
+from gcs.mavlink_client import VehicleView, tlog_heartbeats
 from gcs.monitor import _Status, render, snapshot, summary_line
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
@@ -228,12 +240,276 @@ def test_port_in_use_exits_1() -> None:
         ["--interval", "0"],
         ["--fleet", "no/slash"],
         ["--zenoh-connect", "tcp/127.0.0.1"],
+        ["--out", "udpout:127.0.0.1"],
+        ["--out", "not-a-url"],
+        ["--mavlink", "udpin:127.0.0.1:14560", "--mavlink", "udpin:127.0.0.1:14560"],
     ],
 )
 def test_bad_input_exits_2(argv: list[str]) -> None:
     proc = gcs("monitor", "--once", *argv)
     assert proc.returncode == 2
     one_line_error(proc)
+
+
+# --------------------------------------------------------------------------- several links
+
+
+class FakeVehicle:
+    """A pymavlink "vehicle" on its own link, in a thread: an ArduCopter HEARTBEAT and a
+    GLOBAL_POSITION_INT every 50 ms (with ``skip_every``: one sequence number skipped after every
+    that many frames, a known loss), the GCS's messages drained. Keeps every frame's bytes."""
+
+    def __init__(self, url: str, sysid: int, *, custom_mode: int = 0, skip_every: int = 0):
+        self.sysid = sysid
+        self.custom_mode = custom_mode
+        self.skip_every = skip_every
+        self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
+        self._sent: set[bytes] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        mav, frames = self.conn.mav, 0
+        while not self._stop.is_set():
+            with contextlib.suppress(OSError):  # a tcpin: server accepts its client in recv
+                while self.conn.recv_match(blocking=False) is not None:
+                    pass
+            if getattr(self.conn, "port", None) is not None:  # tcpin: only once connected
+                boot_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
+                for msg in (
+                    mav.heartbeat_encode(2, 3, 1, self.custom_mode, 3),  # quad, ArduPilot
+                    mav.global_position_int_encode(
+                        boot_ms, -353632620, 1491652370, 584000, 10000 * self.sysid, 0, 0, 0, 0
+                    ),
+                ):
+                    mav.send(msg)
+                    with self._lock:
+                        self._sent.add(bytes(msg.get_msgbuf()))
+                    frames += 1
+                    if self.skip_every and frames % self.skip_every == 0:
+                        mav.seq = (mav.seq + 1) % 256
+            self._stop.wait(0.05)
+
+    def sent(self) -> set[bytes]:
+        with self._lock:
+            return set(self._sent)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.conn.close()
+
+
+@contextlib.contextmanager
+def two_vehicles() -> Iterator[tuple[list[str], FakeVehicle, FakeVehicle]]:
+    """Vehicle 7 sending to a monitor's ``udpin:`` (one frame in 6 lost), vehicle 12 a TCP server
+    the monitor connects to (``tcp:``); yields the monitor's ``--mavlink`` arguments."""
+    (udp_port,) = free_ports(1)
+    (tcp_port,) = free_ports(1, socket.SOCK_STREAM)
+    udp = FakeVehicle(f"udpout:127.0.0.1:{udp_port}", 7, skip_every=5)
+    tcp = FakeVehicle(f"tcpin:127.0.0.1:{tcp_port}", 12, custom_mode=4)
+    try:
+        yield (
+            ["--mavlink", f"udpin:127.0.0.1:{udp_port}", "--mavlink", f"tcp:127.0.0.1:{tcp_port}"],
+            udp,
+            tcp,
+        )
+    finally:
+        udp.close()
+        tcp.close()
+
+
+class JsonLines:
+    """A live ``monitor --json`` subprocess whose snapshots are read on a thread."""
+
+    def __init__(self, *argv: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "gcs", "monitor", "--json", "--no-zenoh", *argv],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self._result: tuple[int, str] | None = None
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line)
+
+    def wait(
+        self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float, what: str
+    ) -> dict[str, Any]:
+        """The first snapshot with ``predicate``; fails after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                line = self.lines.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                assert self.proc.poll() is None, f"monitor exited: {self.stop()}"
+                continue
+            snap: dict[str, Any] = json.loads(line)  # stdout carries nothing else
+            if predicate(snap):
+                return snap
+        raise AssertionError(f"no snapshot with {what} within {timeout_s} s")
+
+    def stop(self) -> tuple[int, str]:
+        """SIGTERM (once); the exit code and stderr."""
+        if self._result is None:
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self._reader.join(timeout=5)  # the reader owns stdout until its end
+            assert self.proc.stdout is not None and self.proc.stderr is not None
+            self.proc.stdout.close()
+            self._result = (self.proc.returncode, self.proc.stderr.read())
+            self.proc.stderr.close()
+        return self._result
+
+
+def _sysids(snap: Mapping[str, Any]) -> list[int]:
+    return [v["sysid"] for v in snap["vehicles"]]
+
+
+def test_two_links_once_json_shows_both_vehicles() -> None:
+    with two_vehicles() as (links, _udp, _tcp):
+        proc = gcs("monitor", "--once", "--json", "--no-zenoh", "--window", "2", *links)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    (line,) = proc.stdout.strip().splitlines()
+    snap = json.loads(line)
+    assert _sysids(snap) == [7, 12]
+    v7, v12 = snap["vehicles"]
+    assert v7["mode"] == "STABILIZE" and v12["mode"] == "GUIDED"
+    assert v7["autopilot"] == v12["autopilot"] == "ArduPilot"
+    assert v7["height_m"] == pytest.approx(70.0) and v12["height_m"] == pytest.approx(120.0)
+    # Per-sysid sequence numbers on each link: 7 skips one number after every 5 frames.
+    assert v7["loss_fraction"] == pytest.approx(1 / 6, abs=0.03), v7
+    assert v12["packets_lost"] == 0 and v12["packets_received"] > 20
+    assert [(k["role"], k["connected"]) for k in snap["links"]] == [("input", True)] * 2
+    assert snap["source"] == ", ".join(links[1::2])
+    assert snap["summary"]["vehicles"] == 2
+
+
+def test_out_forwards_every_frame_of_both_vehicles_byte_for_byte() -> None:
+    (out_port,) = free_ports(1)
+    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{out_port}", source_system=200)
+    received: dict[int, list[bytes]] = {7: [], 12: []}
+    types: set[tuple[int, str]] = set()
+    try:
+        with two_vehicles() as (links, udp, tcp):
+            monitor = JsonLines(
+                "--interval", "0.5", "--duration", "60", *links,
+                "--out", f"udpout:127.0.0.1:{out_port}",
+            )  # fmt: skip
+            try:
+                deadline = time.monotonic() + 20
+                while min(len(r) for r in received.values()) < 20:
+                    assert time.monotonic() < deadline, {s: len(r) for s, r in received.items()}
+                    msg = listener.recv_match(blocking=True, timeout=0.1)
+                    if msg is None or msg.get_type() == "BAD_DATA":
+                        continue
+                    sysid = msg.get_srcSystem()
+                    assert sysid in received, f"forwarded a frame of sysid {sysid}"
+                    received[sysid].append(bytes(msg.get_msgbuf()))
+                    types.add((sysid, msg.get_type()))
+                # The table's JSON counts the output's frames.
+                snap = monitor.wait(lambda s: s["links"][-1]["frames"] >= 40, 10, "frames out")
+            finally:
+                code, err = monitor.stop()
+            sent = {7: udp.sent(), 12: tcp.sent()}
+    finally:
+        listener.close()
+    assert code == 0 and err == "", err
+    for sysid, frames in received.items():
+        assert set(frames) <= sent[sysid], f"sysid {sysid}: bytes changed on the way"
+        assert {(sysid, "HEARTBEAT"), (sysid, "GLOBAL_POSITION_INT")} <= types
+    out = snap["links"][-1]
+    assert out["role"] == "output" and out["url"] == f"udpout:127.0.0.1:{out_port}"
+
+
+def test_tcp_vehicle_not_up_yet_appears_then_reconnects_after_a_restart() -> None:
+    (port,) = free_ports(1, socket.SOCK_STREAM)
+    url = f"tcp:127.0.0.1:{port}"
+    monitor = JsonLines("--interval", "0.2", "--duration", "60", "--mavlink", url)
+    vehicle: FakeVehicle | None = None
+    try:
+        first = monitor.wait(lambda s: True, 10, "any")
+        assert first["vehicles"] == [] and first["links"][0]["connected"] is False
+        vehicle = FakeVehicle(f"tcpin:127.0.0.1:{port}", 3)
+        snap = monitor.wait(lambda s: _sysids(s) == [3], 10, "vehicle 3")
+        assert snap["vehicles"][0]["mode"] == "STABILIZE"
+        vehicle.close()
+        monitor.wait(lambda s: not s["links"][0]["connected"], 10, "the link down")
+        vehicle = FakeVehicle(f"tcpin:127.0.0.1:{port}", 3, custom_mode=4)
+        snap = monitor.wait(
+            lambda s: s["links"][0]["connects"] == 2 and s["vehicles"][0]["mode"] == "GUIDED",
+            10,
+            "vehicle 3 back in GUIDED",
+        )
+        assert snap["links"][0]["connected"] is True
+    finally:
+        if vehicle is not None:
+            vehicle.close()
+        code, err = monitor.stop()
+    assert code == 0
+    assert err == ""  # quiet: no retry chatter, no traceback
+
+
+def test_record_writes_every_link_to_one_tlog(tmp_path: Path) -> None:
+    tlog = tmp_path / "mavlink.tlog"
+    with two_vehicles() as (links, udp, tcp):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "gcs", "record", str(tmp_path), "--no-zenoh", "--duration",
+             "60", *links],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 20
+            while not (tlog.exists() and {7, 12} <= set(tlog_heartbeats(tlog))):
+                assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+                time.sleep(0.1)  # the recorder flushes every second
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=10)
+        sent = {7: udp.sent(), 12: tcp.sent()}
+    assert proc.returncode == 0 and err == "", err
+    assert links[1] in out and links[3] in out
+    log = mavutil.mavlink_connection(str(tlog))
+    try:
+        frames = []
+        while (msg := log.recv_match()) is not None:
+            frames.append((msg.get_srcSystem(), bytes(msg.get_msgbuf())))
+    finally:
+        log.close()
+    assert {s for s, _ in frames} == {7, 12}
+    assert all(raw in sent[s] for s, raw in frames)
+
+
+def test_out_port_in_use_exits_1() -> None:
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.bind(("127.0.0.1", 0))
+    (free,) = free_ports(1)
+    try:
+        port = holder.getsockname()[1]
+        proc = gcs(
+            "monitor", "--once", "--no-zenoh", "--mavlink", f"udpin:127.0.0.1:{free}",
+            "--out", f"udpin:127.0.0.1:{port}",
+        )  # fmt: skip
+    finally:
+        holder.close()
+    assert proc.returncode == 1
+    line = one_line_error(proc)
+    assert "already in use" in line and str(port) in line
 
 
 # --------------------------------------------------------------------------- pure snapshot
