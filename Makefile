@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 PY := $(BIN)/python
 STAMP := $(VENV)/.hullwatch-installed
 
-.PHONY: install demo paper lint typecheck test test-fast test-integration test-slow bench clean
+.PHONY: install demo paper lint typecheck test test-fast test-integration test-slow test-autopilots bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,15 +37,34 @@ typecheck: install
 
 FAST := not integration and not sitl and not slow
 INTEGRATION := integration and not sitl and not slow
-SLOW := sitl or slow
+SLOW := (sitl or slow) and not autopilot
+AUTOPILOT := autopilot
 
-# The test command of the README: three timed stages (pytest's exit 5, "no tests collected",
-# fails a stage like any error).
+# Real ArduCopter SITL / PX4 SIH (tests/sitl/autopilots) open ports on every interface and PX4
+# may broadcast: they run only in a private network namespace with loopback up. The namespace
+# also gets a private /tmp (PX4's machine-wide /tmp/px4_lock-i and /tmp/px4-sock-i never clash
+# with another PX4 on this machine); pytest's temporary folders go to /var/tmp (TMPDIR), where
+# they outlive the namespace, and the unpacked PX4 lives in ~/.cache/hullwatch. Needs root.
+NETNS := unshare --net --mount
+NETNS_SETUP := ip link set lo up && mount -t tmpfs hullwatch-tmp /tmp
+NETNS_PYTEST := TMPDIR=/var/tmp exec $(PY) -m pytest -q -p no:cacheprovider
+
+# The test command of the README: four timed stages (pytest's exit 5, "no tests collected",
+# fails a stage like any error). The autopilot stage runs in the private namespace when it can
+# be made (root); otherwise its tests run outside it and skip, with the reason.
 test: install
-	@for stage in fast integration slow; do \
-	  case $$stage in fast) m="$(FAST)";; integration) m="$(INTEGRATION)";; slow) m="$(SLOW)";; esac; \
+	@for stage in fast integration slow autopilot; do \
+	  case $$stage in fast) m="$(FAST)";; integration) m="$(INTEGRATION)";; \
+	    slow) m="$(SLOW)";; autopilot) m="$(AUTOPILOT)";; esac; \
 	  start=$$(date +%s); \
-	  $(PY) -m pytest -q -p no:cacheprovider -m "$$m"; rc=$$?; \
+	  if [ $$stage != autopilot ]; then \
+	    $(PY) -m pytest -q -p no:cacheprovider -m "$$m"; rc=$$?; \
+	  elif $(NETNS) sh -c '$(NETNS_SETUP)' 2>/dev/null; then \
+	    $(NETNS) sh -c '$(NETNS_SETUP) && $(NETNS_PYTEST) -m "$(AUTOPILOT)"'; rc=$$?; \
+	  else \
+	    echo "== stage test-autopilot: no private network namespace here ($(NETNS) needs root): its tests skip"; \
+	    $(PY) -m pytest -q -p no:cacheprovider -m "$$m"; rc=$$?; \
+	  fi; \
 	  echo "== stage test-$$stage: $$(( $$(date +%s) - start )) s (exit $$rc)"; \
 	  [ $$rc -eq 0 ] || exit $$rc; \
 	done
@@ -58,6 +77,10 @@ test-integration: install
 
 test-slow: install
 	$(PY) -m pytest -q -m "$(SLOW)"
+
+# The real-autopilot tests alone, in their private network namespace (root: unshare --net).
+test-autopilots: install
+	$(NETNS) sh -c '$(NETNS_SETUP) && $(NETNS_PYTEST) -m "$(AUTOPILOT)"'
 
 bench: install
 	$(PY) benchmarks/bench_dekf.py

@@ -132,6 +132,7 @@ _LABELS: Final[Mapping[Stack, str]] = {"arducopter": "ArduCopter SITL", "px4": "
 ARDUCOPTER_SERIAL0_BASE_PORT: Final = 5760  # TCP, the companion link (first client awaited)
 ARDUCOPTER_GCS_BASE_PORT: Final = 5762  # TCP SERIAL1, the ground station's link
 ARDUCOPTER_SERIAL2_BASE_PORT: Final = 5763  # TCP SERIAL2
+_ARDUCOPTER_SIM_IN_BASE_PORT: Final = 5501  # UDP, its physics input
 ARDUCOPTER_STRIDE: Final = 10  # -I i adds 10 i to every port
 ARDUCOPTER_DEFAULTS_NAME: Final = "copter.parm"
 
@@ -412,6 +413,7 @@ def instance_ports(stack: Stack, index: int) -> tuple[BoundPort, ...]:
             BoundPort(ARDUCOPTER_SERIAL0_BASE_PORT + k, "tcp", f"ArduCopter SERIAL0 of {sysid}"),
             BoundPort(ARDUCOPTER_GCS_BASE_PORT + k, "tcp", f"ArduCopter SERIAL1 of {sysid}"),
             BoundPort(ARDUCOPTER_SERIAL2_BASE_PORT + k, "tcp", f"ArduCopter SERIAL2 of {sysid}"),
+            BoundPort(_ARDUCOPTER_SIM_IN_BASE_PORT + k, "udp", f"ArduCopter sim input of {sysid}"),
         )
     return (
         BoundPort(PX4_API_LOCAL_BASE_PORT + index, "udp", f"PX4 API link of {sysid}"),
@@ -759,6 +761,19 @@ def _exited(popen: subprocess.Popen[bytes]) -> bool:
         return True
 
 
+def _exit_code(popen: subprocess.Popen[bytes]) -> str:
+    """An ended process's exit code as text (−N: killed by signal N), still without reaping."""
+    if popen.returncode is not None:
+        return str(popen.returncode)
+    try:
+        info = os.waitid(os.P_PID, popen.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+    except ChildProcessError:
+        return "?"
+    if info is None:
+        return "?"
+    return str(info.si_status if info.si_code == os.CLD_EXITED else -info.si_status)
+
+
 def _signal_group(popen: subprocess.Popen[bytes], sig: int) -> None:
     if popen.returncode is not None:
         return  # reaped: the group id may belong to someone else now
@@ -941,10 +956,7 @@ class AutopilotFleet:
     def _death(self, index: int) -> str:
         plan = self.instance(index)
         run = self._running.get(index)
-        code = "?"
-        if run is not None:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                code = str(run.popen.wait(timeout=1.0))
+        code = "?" if run is None else _exit_code(run.popen)
         return (f"{self.plan.build.label} {plan.sysid} exited (code {code}): "
                 f"{self.last_line(index) or 'no output'} (log {plan.log})")  # fmt: skip
 
