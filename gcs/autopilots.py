@@ -619,6 +619,10 @@ def plan_fleet(
     except (TypeError, ValueError) as exc:
         raise AutopilotError(str(exc)) from None
     run = Path(run_dir).absolute()
+    if stack == "px4" and os.pathsep in str(run):
+        # the rc script is found through PATH, which a ':' would split (SIH_LOC_H0 then silently
+        # stays PX4's default)
+        raise AutopilotError(f"PX4 run folder {run} contains {os.pathsep!r}; choose another")
     homes = fleet_homes(origin, vehicles, first_home)
     out: list[InstancePlan] = []
     for index, home in enumerate(homes):

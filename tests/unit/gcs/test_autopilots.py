@@ -386,6 +386,12 @@ def test_plan_refuses_fleet_sizes(tmp_path: Path, stack: ap.Stack, n: int) -> No
         plan_fleet(_build(stack, tmp_path), n, tmp_path, DEFAULT_ORIGIN)
 
 
+def test_plan_refuses_a_px4_folder_that_would_split_path(tmp_path: Path) -> None:
+    with pytest.raises(AutopilotError, match="contains ':'"):
+        plan_fleet(_build("px4", tmp_path), 1, tmp_path / "a:b", DEFAULT_ORIGIN)
+    plan_fleet(_build("arducopter", tmp_path), 1, tmp_path / "a:b", DEFAULT_ORIGIN)
+
+
 def test_plan_refuses_speedups(tmp_path: Path) -> None:
     for bad in (0.0, -1.0, math.inf, math.nan):
         with pytest.raises(AutopilotError, match="speedup"):
