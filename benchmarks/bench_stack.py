@@ -246,6 +246,8 @@ def cpu_figures(
     per_kind_total: dict[str, list[float]] = {}
     per_kind_each: dict[str, list[float]] = {}
     machine: list[float] = []
+    stack: list[float] = []
+    other: list[float] = []
     for a, b in itertools.pairwise(samples):
         if window is not None and not (window[0] <= a.unix_s and b.unix_s <= window[1]):
             continue
@@ -264,11 +266,14 @@ def cpu_figures(
             per_kind_each.setdefault(kind, []).append(sum(values) / len(values))
         busy = b.machine[0] - a.machine[0]
         total = b.machine[1] - a.machine[1]
+        ours = sum(sum(v) for v in totals.values())
+        stack.append(ours)
         if total > 0:
             machine.append(100.0 * (os.cpu_count() or 1) * busy / total)
+            other.append(max(0.0, machine[-1] - ours))
     med = _median
     return {
-        "intervals": len(machine),
+        "intervals": len(stack),
         "per_process": {k: med(v) for k, v in sorted(per_label.items())},
         "per_kind_total": {k: med(v) for k, v in sorted(per_kind_total.items())},
         "per_kind_each": {k: med(v) for k, v in sorted(per_kind_each.items())},
@@ -276,7 +281,9 @@ def cpu_figures(
             k: len({lbl for lbl, kd in kinds.items() if kd == k and lbl in per_label})
             for k in sorted(per_kind_total)
         },
+        "stack_total": med(stack),
         "machine_all_cores": med(machine),
+        "machine_other_load": med(other),
         "machine_cores": os.cpu_count(),
     }
 
@@ -415,6 +422,8 @@ def analyse_run(directory: Path, speedup: float) -> dict[str, Any]:
             1e3 * r["processing_s"] for r in stream_rows if r.get("processing_s") is not None
         ]
         mine = [r for r in in_window if r.get("sysid") == s]
+        ours = [r for r in status if r.get("sysid") == s and isinstance(r.get("body"), dict)]
+        last = ours[-1]["body"] if ours else {}
         fit = _fit_wall(mine) or fit_all
         wall_per_step = fit[1] if fit is not None else dt / speedup
         fleet_rate = dt / wall_per_step
@@ -451,6 +460,9 @@ def analyse_run(directory: Path, speedup: float) -> dict[str, Any]:
             "fleet_s_per_wall_s": fleet_rate,
             "autopilot_real_time_factor": ap_each[str(s)],
             "autopilot_lag_p50_s": _median(lags),
+            "autopilot_lag_max_s": max(lags) if lags else None,
+            "last_engagement": last.get("engagement"),
+            "last_reason": last.get("reason"),
         }
     med_ap = _median(ap_rates)
     wall_s = manifest.get("wall_s")
@@ -610,10 +622,12 @@ def print_run(stack: str, r: dict[str, Any]) -> None:
         for k, n in cpu["processes_per_kind"].items()
     )
     print(
-        f"  CPU % of a core (median of {cpu['intervals']} s): {kinds}; machine "
-        f"{_f(cpu['machine_all_cores'])} of {100 * (cpu['machine_cores'] or 1)}"
+        f"  CPU % of a core (median of {cpu['intervals']} s): {kinds}; stack "
+        f"{_f(cpu['stack_total'])}, machine {_f(cpu['machine_all_cores'])} of "
+        f"{100 * (cpu['machine_cores'] or 1)} (other load {_f(cpu['machine_other_load'])})"
     )
-    print("  sysid  setpoints/s  latency p50 / p99 ms  missed steps  fused with all  tlog loss")
+    print("  sysid  setpoints/s  latency p50 / p99 ms  missed steps  fused with all  tlog loss"
+          "       at the end")  # fmt: skip
     loss = r["mavlink"]["per_sysid"]
     for s, c in r["companions"].items():
         lost = loss.get(s)
@@ -621,7 +635,8 @@ def print_run(stack: str, r: dict[str, Any]) -> None:
         print(f"  {s:>5}  {c['setpoints_per_wall_s']:11.2f}  "
               f"{_f(c['latency_p50_ms'], '8.1f')} / {_f(c['latency_p99_ms'], '6.1f')}    "
               f"{c['steps_missed']:5d} / {c['steps_expected']:<5d} "
-              f"{100 * c['fused_every_fraction']:9.1f} %   {lost_text}")  # fmt: skip
+              f"{100 * c['fused_every_fraction']:9.1f} %   {lost_text:<18} "
+              f"{c['last_engagement']}")  # fmt: skip
     rm = r["rmse_m"] or {}
     print(f"  RMSE t0–200 {_f(rm.get('t0_200'), '.2f')} m, t50–200 {_f(rm.get('t50_200'), '.2f')}"
           f" m, final {_f(rm.get('final'), '.2f')} m; sustained: {r['sustained']}")  # fmt: skip

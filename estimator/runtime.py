@@ -441,6 +441,15 @@ class Companion:
         self.drops.add("invalid")
         self.drops.add(f"{kind}_{reason}")
 
+    def _clock_step(self) -> int | None:
+        """The step our fleet clock is at now (None before it runs, and in lockstep)."""
+        clock = self.fleet_clock
+        if isinstance(clock, HostClock) and clock.epoch_unix_s is not None:
+            return host_step(clock.now_t_s(), self.params.dt_s)
+        if isinstance(clock, FleetClock) and clock.latest_t_s is not None:
+            return step_of(clock.latest_t_s, self.params.dt_s)
+        return None
+
     def _in_window(self, kind: str, k: int) -> bool:
         current = self._last_k
         if current is None:
@@ -463,10 +472,12 @@ class Companion:
         if msg.state_size != self.n_state or not np.array_equal(msg.target_ids, self.target_ids):
             self._invalid("dekf", "targets")
             return
-        last = self._last_k
-        if last is not None and abs(msg.k - last) <= _STEP_WINDOW:
+        now_k = self._clock_step()
+        if now_k is not None and abs(msg.k - now_k) <= _STEP_WINDOW:
+            # Against our clock's step now, not our last step: a companion that pauses (no
+            # pose, its autopilot rebooting) is not a clock disagreement.
             old = self._peer_offset.get(msg.sender)
-            offset = float(msg.k - last)
+            offset = float(msg.k - now_k)
             self._peer_offset[msg.sender] = offset if old is None else 0.9 * old + 0.1 * offset
         if self._in_window("dekf", msg.k):
             self._heard.add(msg.sender)
@@ -1428,6 +1439,7 @@ class Companion:
             "reason": self.engagement_reason,
             "stack": None if self.stack is None else self.stack.value,
             "profile": self.profile,
+            "target_model": self.scenario.filter.target_model,
             "mode": self._mode,
             "armed": self._armed,
             "link_stale": self.link.stale,

@@ -204,6 +204,18 @@ def _drops_total(dropped: Any) -> int | None:
     return int(sum(v for v in dropped.values() if isinstance(v, int) and not isinstance(v, bool)))
 
 
+def _clock_off_s(clock: Any, dt_s: float = 0.1) -> float | None:
+    """The worst clock disagreement a companion reports [s]: its autopilot's lag against the
+    fleet clock, or a peer's step offset × Δt (None without figures)."""
+    if not isinstance(clock, Mapping):
+        return None
+    values = [abs(v) for v in [_num(clock.get("autopilot_lag_s"))] if v is not None]
+    offsets = clock.get("peer_step_offset")
+    if isinstance(offsets, Mapping):
+        values += [abs(v) * dt_s for v in (_num(x) for x in offsets.values()) if v is not None]
+    return max(values) if values else None
+
+
 def _companion(status: _Status, now_s: float, phase_error_rad: float | None) -> dict[str, Any]:
     body = status.body
     engagement = body.get("engagement")
@@ -224,7 +236,15 @@ def _companion(status: _Status, now_s: float, phase_error_rad: float | None) -> 
         else None,
         "dropped": dict(dropped) if isinstance(dropped, Mapping) else None,
         "dropped_total": _drops_total(dropped),
+        "clock_off_s": _clock_off_s(body.get("clock")),
     }
+
+
+def _clock_cell(off_s: float | None) -> RenderableType:
+    """Red once the clocks disagree by more than a step (0.1 s): the companions cannot fuse."""
+    if off_s is None:
+        return "—"
+    return Text(f"{off_s:.2f}", style="red" if off_s > 0.1 else "")
 
 
 def _phase_errors(statuses: Mapping[int, _Status]) -> dict[int, float]:
@@ -417,7 +437,8 @@ def render(snap: Mapping[str, Any]) -> RenderableType:
         "loss [%]",
     ]
     if has_zenoh:
-        headers += ["track", "radius [m]", "slot [deg]", "phase err [deg]", "sep [m]", "drops"]
+        headers += ["track", "radius [m]", "slot [deg]", "phase err [deg]", "sep [m]", "drops",
+                    "clock [s]"]  # fmt: skip
     for h in headers:
         justify: Literal["left", "right"] = (
             "left" if h in ("autopilot", "mode", "track") else "right"
@@ -442,7 +463,7 @@ def render(snap: Mapping[str, Any]) -> RenderableType:
         if has_zenoh:
             c = v["companion"]
             if c is None:
-                row += ["—"] * 6
+                row += ["—"] * 7
             else:
                 stale = c["age_s"] > _STATUS_STALE_S
                 row += [
@@ -452,6 +473,7 @@ def render(snap: Mapping[str, Any]) -> RenderableType:
                     _deg(c["phase_error_rad"]),
                     _f(c["min_separation_m"], ".1f"),
                     _f(c["dropped_total"], "d"),
+                    _clock_cell(c["clock_off_s"]),
                 ]
         table.add_row(*row)
     parts: list[RenderableType] = [table]
