@@ -29,7 +29,31 @@ from typing import Any, Literal
 import numpy as np
 
 from estimator.clock import FleetClock, RateLimiter, step_of
+from estimator.core import engagement
 from estimator.core.dekf import metropolis_row
+from estimator.core.engagement import (
+    Action,
+    EngagementConfig,
+    EngagementState,
+    Event,
+    Identified,
+    LinkStale,
+    Log,
+    Phase,
+    PilotTookOver,
+    Reconnected,
+    Refusal,
+    SendCommand,
+    SetpointSent,
+    StackKind,
+    StartSetpoints,
+    TrackStart,
+    TrackStop,
+    boot_went_back,
+    engagement_step,
+    initial_state,
+    telemetry_events,
+)
 from estimator.core.fence import Geofence, cap_body_rates, cap_velocity
 from estimator.core.frames import geodetic_to_ned
 from estimator.core.reference_path import phase_slots, rank_among_live
@@ -94,16 +118,13 @@ _LOG = logging.getLogger(__name__)
 
 Profile = Literal["rates", "velocity"]
 
-# ArduCopter custom modes; PX4 main mode OFFBOARD in custom_mode bits 16–23.
-_COPTER_GUIDED = 4
-_PX4_OFFBOARD_MAIN = 6
-_PX4_AUTO_MAIN, _PX4_AUTO_TAKEOFF, _PX4_AUTO_LOITER = 4, 2, 3
-_PX4_OFFBOARD_AFTER_S = 1.2  # PX4 wants > 2 Hz setpoints for ≥ 1 s before OFFBOARD (+ margin)
 _FLAG_ARMED = 128
-_CMD_NAV_TAKEOFF = 22
-_CMD_DO_SET_MODE = 176
-_CMD_ARM = 400
-_RESULT_ACCEPTED = 0
+_STACK_KIND = {
+    Stack.HULLWATCH: StackKind.HULLWATCH,
+    Stack.ARDUPILOT: StackKind.ARDUPILOT,
+    Stack.PX4: StackKind.PX4,
+    Stack.UNKNOWN: StackKind.UNKNOWN,
+}
 # What the loop reads, no more: every MAVLink message parsed costs ~40 µs of the companion's CPU.
 _STREAM_RATES_HZ = {
     "SYSTEM_TIME": 2.0,  # the boot→Unix offset only: it is constant while the autopilot runs
@@ -114,6 +135,8 @@ _STREAM_RATES_HZ = {
     "GPS_GLOBAL_ORIGIN": 1.0,
     "SYS_STATUS": 1.0,
 }
+# Asked of real autopilots only (the simulator has none): landed_state decides "airborne".
+_AUTOPILOT_RATES_HZ = {"EXTENDED_SYS_STATE": 2.0}
 _POSE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")
 _STEP_WINDOW = 50
 _MAX_RANGE_M = 100_000.0  # messages further than this from the current step are invalid ("window")
@@ -123,14 +146,7 @@ _EPOCH_REPEAT_S = 1.0  # "auto": the epoch in use is announced on …/clock at t
 _IDLE_TICK_S = 0.05  # longest sleep of the loop with nothing to do (timers are coarser)
 
 
-class Engagement:
-    """Engagement states (issue 4 §3)."""
-
-    IDLE = "idle"
-    ENGAGING = "engaging"
-    STREAMING = "streaming"
-    HOLD = "hold"
-    PILOT = "pilot"  # the autopilot left GUIDED/OFFBOARD: never fight the pilot
+Engagement = Phase  # engagement phases (issue 4 §3; the machine is estimator.core.engagement)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -297,9 +313,11 @@ class Companion:
         self._cmd_lock = threading.Lock()
         self._commands: list[str] = []
         self.counters: dict[str, int] = {}
-        self.engagement = Engagement.IDLE
-        self.engagement_reason = "waiting for track start"
-        self.requested = options.autostart
+        self._eng: EngagementState = initial_state(autostart=options.autostart)
+        self._eng_config = EngagementConfig(takeoff_height_m=self._takeoff_height())
+        self._eng_events: list[Event] = []  # telemetry for the engagement, since its last step
+        self._boot_ms: int | None = None  # the autopilot's latest time_boot_ms (reboot watch)
+        self._silent = False  # the link has been silent: the next HEARTBEAT is a new boot
         self.stack: Stack | None = None
         self.fleet_clock: FleetClock | None = None
         self._clock_epoch_heard: float | None = None
@@ -322,12 +340,6 @@ class Companion:
         self._lockstep_k: int | None = None
         self._lockstep_since_s: float | None = None
         self._started_s = clock()
-        self._engage_next_s = 0.0
-        self._engage_command: int | None = None
-        self._takeoff_sent_s: float | None = None
-        self._armed_at_s: float | None = None
-        self._offboard_stream_since_s: float | None = None
-        self._px4_stream_mode: int | None = None  # PX4: streaming, not yet in OFFBOARD
         self._last_setpoint: dict[str, Any] = {}
         self._last_diag: StepDiagnostics | None = None
         self._min_separation_m: float | None = None
@@ -552,176 +564,97 @@ class Companion:
         STEP's telemetry is fresh by construction however long the previous step took."""
         return self.link.stale and not (self.options.lockstep and self._lockstep_k is not None)
 
-    def _in_offboard_mode(self) -> bool:
-        if self._mode is None:
-            return False
-        if self.stack is Stack.PX4:
-            return (self._mode >> 16) & 0xFF == _PX4_OFFBOARD_MAIN
-        return self._mode == _COPTER_GUIDED
-
     def _takeoff_height(self) -> float:
         h = self.options.takeoff_height_m
         if h is None:
             h = max(self._start_height_m, self.options.fence_min_height_m)
         return h + self.options.height_offset_m
 
-    def _set_engagement(self, state: str, reason: str) -> None:
-        if state != self.engagement or reason != self.engagement_reason:
-            _LOG.info("sysid %d: %s (%s)", self.sysid, state, reason)
-        if state == Engagement.ENGAGING and self.engagement != Engagement.ENGAGING:
-            self._takeoff_sent_s = None  # a new attempt: airborne already means stream at once
-        self.engagement = state
-        self.engagement_reason = reason
+    @property
+    def engagement(self) -> str:
+        """The engagement phase (:class:`Engagement` value)."""
+        return self._eng.phase.value
 
-    def _handle_commands(self) -> None:
-        with self._cmd_lock:
-            commands, self._commands = self._commands, []
-        for command in commands:
-            if command == "track start":
-                self.requested = True
-                if self.engagement in (Engagement.IDLE, Engagement.HOLD, Engagement.PILOT):
-                    self._set_engagement(Engagement.ENGAGING, "track start")
-            else:
-                self.requested = False
-                if self.engagement != Engagement.IDLE:
-                    self._set_engagement(Engagement.HOLD, "track stop")
+    @property
+    def engagement_reason(self) -> str:
+        return self._eng.reason
+
+    @property
+    def requested(self) -> bool:
+        """The operator (or ``--autostart``) wants the vehicle engaged."""
+        return self._eng.requested
 
     def _engage_tick(self) -> None:
-        """Advance the engagement state machine (non-blocking; commands retried each second)."""
-        self._handle_commands()
-        now = self._clock()
-        if self.engagement == Engagement.IDLE and self.requested:
-            reason = self.refusal()
-            if reason:
-                if self.engagement_reason != reason:
-                    _LOG.warning("sysid %d: not engaging: %s", self.sysid, reason)
-                self.engagement_reason = reason
-                if self.options.profile == "rates" and self.stack not in (None, Stack.HULLWATCH):
-                    self.requested = False
-                return
-            self._set_engagement(Engagement.ENGAGING, "autostart")
-        if self.engagement == Engagement.STREAMING:
-            if self._px4_waiting_offboard():
-                if self._in_offboard_mode():
-                    self._offboard_stream_since_s = None
-                    self._px4_stream_mode = None
-                    self._set_engagement(Engagement.STREAMING, "in OFFBOARD")
-                elif not _px4_same_hold(self._px4_stream_mode, self._mode):
-                    self._pilot_took_over("the pilot chose another mode before OFFBOARD")
-                else:
-                    self._px4_offboard(now)
-            elif not self._in_offboard_mode():
-                self._pilot_took_over("autopilot left GUIDED/OFFBOARD")
-            return
-        if self.engagement != Engagement.ENGAGING:
-            return
-        if self._engage_command is not None:
-            state = self.link.commands.get(self._engage_command)
-            if state is not None and state.answered_s is not None:
-                # Answered: go on at once (accepted) or retry soon (refused), not in 1 s.
-                self._engage_next_s = min(self._engage_next_s, state.answered_s + 0.2)
-                self._engage_command = None
-        if now < self._engage_next_s:
-            return
-        if self._link_stale() or self._mode is None:
-            return
-        self._engage_next_s = now + 1.0
-        if self.stack is Stack.PX4:
-            self._engage_px4(now)
-        else:
-            self._engage_copter(now)
+        """One step of the engagement state machine with what happened since the last one."""
+        with self._cmd_lock:
+            commands, self._commands = self._commands, []
+        events = self._eng_events
+        self._eng_events = []
+        kind = None if self.stack is None else _STACK_KIND[self.stack]
+        if kind is not self._eng.stack:
+            events.append(Identified(stack=kind))
+        events.append(LinkStale(stale=self._link_stale()))
+        final = self.options.profile == "rates" and self.stack not in (None, Stack.HULLWATCH)
+        events.append(Refusal(reason=self.refusal(), final=final))
+        events.extend(TrackStart() if c == "track start" else TrackStop() for c in commands)
+        self._engage(events)
 
-    def _pilot_took_over(self, reason: str) -> None:
-        """Stop commanding at once and for good (issue 4 §3: never fight the pilot)."""
-        self._set_engagement(Engagement.PILOT, reason)
-        _LOG.warning("sysid %d: %s (mode %s): stopped commanding", self.sysid, reason, self._mode)
-        self.requested = False
-        self._px4_stream_mode = None
-        self._offboard_stream_since_s = None
+    def _engage(self, events: list[Event]) -> None:
+        """Events in, actions out: the runtime's whole part in the engagement."""
+        self._eng, actions = engagement_step(self._eng, events, self._clock(), self._eng_config)
+        for action in actions:
+            self._act(action)
 
-    def _airborne(self) -> bool:
-        return self._armed and self._pose.relative_height_m > 1.0
+    def _act(self, action: Action) -> None:
+        if isinstance(action, SendCommand):
+            self.link.command(action.command, *action.params)
+        elif isinstance(action, StartSetpoints):
+            self._virtual_rotation = None  # level at the measured yaw, from now
+        elif isinstance(action, PilotTookOver):
+            self._count("pilot_took_over")
+        elif isinstance(action, Log):
+            level = logging.WARNING if action.level == "warning" else logging.INFO
+            _LOG.log(level, "sysid %d: %s", self.sysid, action.text)
 
-    def _engage_copter(self, now: float) -> None:
-        link = self.link
-        height = self._takeoff_height()
-        if self._mode == _COPTER_GUIDED and self._airborne():
-            if self._takeoff_sent_s is None or self._pose.relative_height_m >= height - 1.0:
-                self._start_streaming("airborne in GUIDED")
-                return
-            self.engagement_reason = f"climbing to {height:.1f} m"
+    def _watch_autopilot(self, messages: list[LinkMessage]) -> None:
+        """Engagement events from the telemetry; a reboot (time_boot_ms back, or a HEARTBEAT
+        after the link was found silent) is handled as a reconnect."""
+        if not messages:
+            last = self.link.last_message_s
+            if (
+                not self.options.lockstep  # lockstep: the simulator sets the pace
+                and last is not None
+                and self._clock() - last >= self.link.reconnect_after_s
+            ):
+                self._silent = True
             return
-        if self._mode != _COPTER_GUIDED:
-            self._engage_send(_CMD_DO_SET_MODE, 1, _COPTER_GUIDED)
-            self.engagement_reason = "switching to GUIDED"
-            return
-        if not self._armed:
-            result = link.command_result(_CMD_ARM)
-            if result is not None and result != _RESULT_ACCEPTED:
-                self.engagement_reason = f"arming refused (MAV_RESULT {result}), retrying"
-            self._engage_send(_CMD_ARM, 1)
-            self._takeoff_sent_s = None
-            self._armed_at_s = None
-            return
-        if self._armed_at_s is None:
-            self._armed_at_s = now
-        if self._takeoff_sent_s is None or link.command_result(_CMD_NAV_TAKEOFF) not in (
-            None,
-            _RESULT_ACCEPTED,
-        ):
-            self._engage_send(_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, height)
-            self._takeoff_sent_s = now
-            self.engagement_reason = f"takeoff to {height:.1f} m"
+        events = self._eng_events
+        for msg in messages:
+            f = msg.fields
+            name = msg.name
+            boot_ms = f.get("time_boot_ms")
+            if boot_ms is not None:
+                if boot_went_back(self._boot_ms, int(boot_ms)):
+                    self._autopilot_restarted(
+                        f"autopilot rebooted (time_boot_ms {self._boot_ms} → {boot_ms})"
+                    )
+                self._boot_ms = int(boot_ms)
+            if name == "HEARTBEAT" and self._silent:
+                self._autopilot_restarted("autopilot back after a silence")
+            events.extend(telemetry_events(name, f))
 
-    def _engage_send(self, command: int, *params: float) -> None:
-        self.link.command(command, *params)
-        self._engage_command = command
-
-    def _engage_px4(self, now: float) -> None:
-        link = self.link
-        height = self._takeoff_height()
-        if self._in_offboard_mode():
-            self._start_streaming("in OFFBOARD")
-            return
-        if self._airborne() and self._pose.relative_height_m >= height - 1.0:
-            # PX4 accepts OFFBOARD only after setpoints have been arriving for a while: stream
-            # first (the clock starts at the first setpoint sent), in the mode we found.
-            self._px4_stream_mode = self._mode
-            self._offboard_stream_since_s = None
-            self._start_streaming("airborne: streaming before OFFBOARD")
-            return
-        if not self._armed:
-            link.command(_CMD_ARM, 1)
-            self.engagement_reason = "arming"
-            return
-        if self._takeoff_sent_s is None:
-            origin_alt = self.scenario.origin.alt_m
-            home_amsl = (
-                origin_alt
-                - (self._pose.position_ned_m[2] if self._pose.position_ned_m is not None else 0.0)
-                - self._pose.relative_height_m
-            )
-            link.command(_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
-                         home_amsl + height)  # fmt: skip
-            self._takeoff_sent_s = now
-            self.engagement_reason = f"takeoff to {height:.1f} m"
-
-    def _px4_waiting_offboard(self) -> bool:
-        return self.stack is Stack.PX4 and self._px4_stream_mode is not None
-
-    def _px4_offboard(self, now: float) -> None:
-        since = self._offboard_stream_since_s  # the first setpoint sent while waiting
-        if (
-            since is not None
-            and now - since >= _PX4_OFFBOARD_AFTER_S
-            and now >= self._engage_next_s
-        ):
-            self.link.command(_CMD_DO_SET_MODE, 1, _PX4_OFFBOARD_MAIN, 0)
-            self._engage_next_s = now + 1.0
-
-    def _start_streaming(self, reason: str) -> None:
-        self._virtual_rotation = None  # level at the measured yaw, from now
-        self._set_engagement(Engagement.STREAMING, reason)
+    def _autopilot_restarted(self, why: str) -> None:
+        """A reconnect or a reboot: identify again, new streams and clock; engagement IDLE."""
+        _LOG.warning("sysid %d: %s", self.sysid, why)
+        self._streams_requested = False
+        self.stack = None
+        self._last_system_time = None  # the old boot's: would misplace the new boot's poses
+        if self.fleet_clock is not None:
+            self.fleet_clock.reset()
+            self.fleet_clock = None
+        self._silent = False
+        self._boot_ms = None
+        self._eng_events.append(Reconnected(reason=why))
 
     # ------------------------------------------------------------------ telemetry
 
@@ -809,6 +742,7 @@ class Companion:
                 # autopilot). Twice the step rate gives every step a fresh pose.
                 for name in ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
                     rates[name] = 2.0 / self.params.dt_s
+                rates.update(_AUTOPILOT_RATES_HZ)
             self.link.request_streams(rates)
             self._streams_requested = True
 
@@ -1019,7 +953,7 @@ class Companion:
         position_law = p.position_ned_m + np.array([0.0, 0.0, self.options.height_offset_m])
         yaw = float(p.attitude_rad[2])
         if self.options.profile == "velocity":
-            if self._virtual_rotation is None or self.engagement != Engagement.STREAMING:
+            if self._virtual_rotation is None or not engagement.commanding(self._eng):
                 self._virtual_rotation = euler_to_rotation(np.array([0.0, 0.0, yaw]))
             law_rotation = self._virtual_rotation
         else:
@@ -1101,13 +1035,13 @@ class Companion:
         dt = self.params.dt_s
         v = float(u[0])
         rates = (float(u[1]), float(u[2]), float(u[3]))
-        streaming = self.engagement == Engagement.STREAMING
+        streaming = engagement.commanding(self._eng)
         stale = self._link_stale()
         if stale and streaming and not self._stale_reported:
             _LOG.warning("sysid %d: autopilot link stale: not commanding", self.sysid)
         self._stale_reported = stale
         commanding = streaming and not stale
-        hold = self.engagement == Engagement.HOLD or (self.options.lockstep and not commanding)
+        hold = self._eng.phase is Phase.HOLD or (self.options.lockstep and not commanding)
         seq: int | None = None
         setpoint: dict[str, Any] = {}
         can_send = self.link.can_send() and (not stale or self.options.lockstep)
@@ -1142,13 +1076,9 @@ class Companion:
             setpoint["mavlink_seq"] = seq
             setpoint["hold"] = not commanding
             self._count("setpoints")
-            if (
-                commanding
-                and self._px4_waiting_offboard()
-                and self._offboard_stream_since_s is None
-            ):
-                self._offboard_stream_since_s = self._clock()
         self._last_setpoint = setpoint
+        if commanding and seq is not None:
+            self._engage([SetpointSent()])  # PX4's OFFBOARD clock starts at the first one
         return setpoint, seq
 
     def _fence_velocity(self, velocity: FloatArray) -> FloatArray:
@@ -1452,22 +1382,16 @@ class Companion:
         """
         started = self._clock()
         self._tick_started_s = started
-        if link_ready:
-            messages = self.link.poll()
-            if messages:
-                self._on_telemetry(messages)
+        messages = self.link.poll() if link_ready else []
+        if messages:
+            self._on_telemetry(messages)
+        self._watch_autopilot(messages)
         self._identify()
         if self._heartbeat.due():
             self.link.send_heartbeat()
             self.link.check_streams()
             if self.link.maybe_reconnect():
-                _LOG.warning("sysid %d: MAVLink silent, reconnecting %s", self.sysid,
-                             self.link.url)  # fmt: skip
-                self._streams_requested = False
-                self.stack = None
-                if self.fleet_clock is not None:
-                    self.fleet_clock.reset()
-                    self.fleet_clock = None
+                self._autopilot_restarted(f"MAVLink silent, reconnected {self.link.url}")
         if (
             self.stack is None
             and self.link.identity.first_heartbeat_s is None
@@ -1531,17 +1455,6 @@ class Companion:
                 _LOG.warning("zenoh close: %s", exc)
         self.link.close()
         self._waker.close()
-
-
-def _px4_same_hold(started: int | None, now: int | None) -> bool:
-    """PX4 modes in which streaming before OFFBOARD may go on: the one it began in, or PX4's own
-    AUTO.TAKEOFF → AUTO.LOITER hand-over (main mode in bits 16–23, sub mode in bits 24–31)."""
-    if started is None or now is None or started == now:
-        return started == now
-    main_a, sub_a = (started >> 16) & 0xFF, (started >> 24) & 0xFF
-    main_b, sub_b = (now >> 16) & 0xFF, (now >> 24) & 0xFF
-    auto = {_PX4_AUTO_TAKEOFF, _PX4_AUTO_LOITER}
-    return main_a == main_b == _PX4_AUTO_MAIN and sub_a in auto and sub_b in auto
 
 
 def _fused_entry(
