@@ -237,6 +237,25 @@ class CpuSampler:
             self._stop.wait(self.period_s)
 
 
+def wait_quiet(max_busy: float, timeout_s: float, window_s: float = 5.0) -> dict[str, Any]:
+    """Wait until the whole machine was busy at most ``max_busy`` % of one core over the last
+    ``window_s`` (other work sharing the cores skews every figure), at most ``timeout_s``."""
+    started = time.monotonic()
+    ticks = [(time.monotonic(), _machine_ticks())]
+    busy = None
+    while True:
+        time.sleep(1.0)
+        ticks.append((time.monotonic(), _machine_ticks()))
+        ticks = [t for t in ticks if t[0] >= ticks[-1][0] - window_s - 0.5]
+        (_, (b0, t0)), (_, (b1, t1)) = ticks[0], ticks[-1]
+        if t1 > t0 and ticks[-1][0] - ticks[0][0] >= window_s:
+            busy = 100.0 * (os.cpu_count() or 1) * (b1 - b0) / (t1 - t0)
+            if busy <= max_busy:
+                return {"quiet": True, "busy_before": busy, "waited_s": time.monotonic() - started}
+        if time.monotonic() - started >= timeout_s:
+            return {"quiet": False, "busy_before": busy, "waited_s": time.monotonic() - started}
+
+
 def cpu_figures(
     samples: Sequence[Sample], kinds: dict[str, str], window: tuple[float, float] | None
 ) -> dict[str, Any]:
@@ -523,8 +542,17 @@ def resolve_build(args: argparse.Namespace) -> AutopilotBuild | str:
 
 
 def run_one(
-    build: AutopilotBuild, vehicles: int, speedup: float, seconds: float, runs: Path
+    build: AutopilotBuild,
+    vehicles: int,
+    speedup: float,
+    seconds: float,
+    runs: Path,
+    quiet: tuple[float, float],
 ) -> dict[str, Any]:
+    before = wait_quiet(*quiet) if quiet[1] > 0 else {"quiet": None}
+    if before["quiet"] is False:
+        print(f"{PROG}: the machine stayed busy ({before['busy_before']:.0f} % of a core) for "
+              f"{quiet[1]:g} s: measuring anyway", file=sys.stderr)  # fmt: skip
     directory = runs / f"{build.stack}-x{speedup:g}"
     if directory.exists():
         shutil.rmtree(directory)
@@ -570,6 +598,7 @@ def run_one(
         "wall_s": wall,
         "run_folder": str(directory),
         "log_tail": tail,
+        "machine_before": before,
     }
     try:
         result.update(analyse_run(directory, speedup))
@@ -603,8 +632,10 @@ def _f(value: float | None, fmt: str = ".1f") -> str:
 
 
 def print_run(stack: str, r: dict[str, Any]) -> None:
+    before = r.get("machine_before", {}).get("busy_before")
     print(f"\n{stack}, speedup {r['speedup']:g}: exit {r['exit_code']}"
-          f"{' (timed out)' if r['timed_out'] else ''}, {r['wall_s']:.0f} s wall")  # fmt: skip
+          f"{' (timed out)' if r['timed_out'] else ''}, {r['wall_s']:.0f} s wall; machine "
+          f"busy {_f(before)} % of a core before the run")  # fmt: skip
     if r.get("window") is None:
         print(f"  no tracking window: {r.get('error', '?')}; {' | '.join(r['log_tail'])}")
         return
@@ -652,6 +683,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, metavar="FILE.json")
     parser.add_argument("--runs", type=Path, default=None, metavar="DIR",
                         help="keep the run folders here (default: a temporary folder)")  # fmt: skip
+    parser.add_argument("--quiet-load", type=float, default=30.0, metavar="PCT",
+                        help="before each run, wait until the machine is busy at most PCT %% "
+                        "of one core over 5 s (default 30)")  # fmt: skip
+    parser.add_argument("--quiet-wait", type=float, default=300.0, metavar="S",
+                        help="wait at most S s for that (default 300; 0: do not wait)")  # fmt: skip
     parser.add_argument("--autopilot-binary", default=None, metavar="PATH")
     parser.add_argument("--autopilot-defaults", default=None, metavar="FILE")
     args = parser.parse_args(raw)
@@ -670,7 +706,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = []
     try:
         for speedup in args.speedups:
-            r = run_one(build, args.vehicles, float(speedup), float(args.seconds), runs)
+            quiet = (float(args.quiet_load), float(args.quiet_wait))
+            r = run_one(build, args.vehicles, float(speedup), float(args.seconds), runs, quiet)
             print_run(build.stack, r)
             results.append(r)
     finally:
