@@ -202,9 +202,11 @@ def _check_tracking(fleet: RealFleet, band: tuple[float, float]) -> dict[str, An
             (i for i, x in enumerate(lines) if _in_offboard(fleet.stack, x["mode"])), None
         )
         assert first_offboard is not None, f"companion {s}: never in GUIDED/OFFBOARD"
-        # PX4 accepts OFFBOARD only after a second of setpoints: those come first (≤ 3 s).
+        # PX4 accepts OFFBOARD only after a second of setpoints: those come first — the
+        # companion asks 1.2 wall seconds after the first (SPEEDUP× that in fleet time), and the
+        # answer and the HEARTBEAT that shows OFFBOARD take up to about 2 s more.
         allowed = first_offboard if fleet.stack == "px4" else 0
-        assert allowed * DT <= 3.0 * 1.0 + 1e-9, (s, allowed)
+        assert allowed * DT <= 1.2 * SPEEDUP + 2.0, (s, allowed)
         outside = [x["k"] for x in lines[allowed:] if not _in_offboard(fleet.stack, x["mode"])]
         # The step that sees the pilot's switch may still have sent one (the HEARTBEAT is
         # read at the step's start): none beyond that here, before any switch.
