@@ -1426,13 +1426,19 @@ class Companion:
         if isinstance(clock, HostClock) and not self._skew_warned:
             skew = clock.skew
             if abs(skew.lag_s) > dt and skew.span_s > 0:
-                behind = "behind" if skew.lag_s > 0 else "ahead of"
+                behind = skew.lag_s > 0
+                remedy = (
+                    "lower --speedup (of the autopilots and the companions), or give the "
+                    "autopilot more CPU"
+                    if behind
+                    else f"give the companions the autopilots' speedup (--speedup "
+                    f"{clock.speedup * skew.rate:.3g}?)"
+                )
                 _LOG.warning(
                     "sysid %d: autopilot clock %.2f s %s the fleet clock over %.0f s (it runs "
-                    "at %.3fx fleet time, speedup %g): lower --speedup, or give the autopilot "
-                    "more CPU",
-                    self.sysid, abs(skew.lag_s), behind, skew.span_s, skew.rate,
-                    clock.speedup,
+                    "at %.3fx fleet time, speedup %g): %s",
+                    self.sysid, abs(skew.lag_s), "behind" if behind else "ahead of",
+                    skew.span_s, skew.rate, clock.speedup, remedy,
                 )  # fmt: skip
                 self._skew_warned = True
                 self._count("clock_warnings")

@@ -47,9 +47,11 @@ def host_step(t_s: float, dt_s: float) -> int:
 class ClockSkew:
     """The autopilot's clock against the fleet clock, over a sliding window.
 
-    ``samples`` holds (fleet t, autopilot boot time) pairs at least :data:`_SAMPLE_SPACING_S`
-    apart, oldest first, covering ``window_s``. Both clocks are in simulated seconds, so an
-    autopilot that keeps up has ``lag_s`` ≈ 0 and ``rate`` ≈ 1 at any speedup.
+    ``samples`` holds one (fleet t, autopilot boot time) pair per :data:`_SAMPLE_SPACING_S`
+    bucket of fleet time, oldest first, covering ``window_s``: the pair with the smallest
+    t − boot of its bucket, since a telemetry message received late (a busy machine, a slow
+    link) only ever makes t − boot larger. Both clocks are in simulated seconds, so an autopilot
+    that keeps up has ``lag_s`` ≈ 0 and ``rate`` ≈ 1 at any speedup.
     """
 
     window_s: float = 30.0
@@ -61,22 +63,33 @@ class ClockSkew:
         """Fleet seconds the window covers."""
         return self.samples[-1][0] - self.samples[0][0] if len(self.samples) > 1 else 0.0
 
+    def _ends(self) -> tuple[tuple[float, float], tuple[float, float]] | None:
+        """The least-delayed sample among the first and among the last three buckets."""
+        if len(self.samples) < 2:
+            return None
+        ends = min(3, len(self.samples) // 2) or 1
+        first = min(self.samples[:ends], key=lambda s: s[0] - s[1])
+        last = min(self.samples[-ends:], key=lambda s: s[0] - s[1])
+        return first, last
+
     @property
     def lag_s(self) -> float:
         """How far the autopilot's clock fell behind the fleet clock over the window [s]
         (negative: ahead)."""
-        if len(self.samples) < 2:
+        ends = self._ends()
+        if ends is None:
             return 0.0
-        (t0, b0), (t1, b1) = self.samples[0], self.samples[-1]
+        (t0, b0), (t1, b1) = ends
         return (t1 - t0) - (b1 - b0)
 
     @property
     def rate(self) -> float:
         """Autopilot seconds per fleet second over the window (1.0: keeping up)."""
-        span = self.span_s
-        if span <= 0.0:
+        ends = self._ends()
+        if ends is None or ends[1][0] <= ends[0][0]:
             return 1.0
-        return (self.samples[-1][1] - self.samples[0][1]) / span
+        (t0, b0), (t1, b1) = ends
+        return (b1 - b0) / (t1 - t0)
 
 
 def observe_skew(skew: ClockSkew, t_s: float, boot_s: float) -> ClockSkew:
@@ -90,11 +103,13 @@ def observe_skew(skew: ClockSkew, t_s: float, boot_s: float) -> ClockSkew:
     samples = skew.samples
     if samples:
         last_t, last_b = samples[-1]
-        if boot_s < last_b - 1e-3:
+        if boot_s < last_b - 1.0:  # (messages a few ms out of order are no reboot)
             return replace(skew, samples=((t_s, boot_s),), reboots=skew.reboots + 1)
-        if t_s < last_t:
+        if t_s < last_t - _SAMPLE_SPACING_S:
             return replace(skew, samples=((t_s, boot_s),))
-        if t_s - last_t < _SAMPLE_SPACING_S:
+        if math.floor(t_s / _SAMPLE_SPACING_S) == math.floor(last_t / _SAMPLE_SPACING_S):
+            if t_s - boot_s < last_t - last_b:  # less delayed: the bucket's new representative
+                return replace(skew, samples=(*samples[:-1], (t_s, boot_s)))
             return skew
     kept = (*samples, (t_s, boot_s))
     # Keep one sample older than the window start so that the span covers the window.

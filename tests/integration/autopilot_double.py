@@ -4,7 +4,8 @@ ArduPilot and PX4 SITL cannot be installed here; the Hullwatch simulator identif
 its AUTOPILOT_VERSION ids, which makes a companion take the simulator's fleet epoch. This
 stand-in answers like an autopilot that is *not* the simulator (ArduPilot's MAV_AUTOPILOT id,
 no AUTOPILOT_VERSION): it streams HEARTBEAT, SYSTEM_TIME (the machine's Unix time, or none),
-ATTITUDE and GLOBAL_POSITION_INT of a vehicle hovering at a fixed place, 10 Hz.
+ATTITUDE and GLOBAL_POSITION_INT of a vehicle hovering at a fixed place, 10 Hz; ``clock_rate``
+makes its boot clock run slower or faster than the wall clock (a SITL that cannot keep up).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class AutopilotDouble:
         lat_deg: float = 59.0,
         lon_deg: float = 10.0,
         height_m: float = 30.0,
+        clock_rate: float = 1.0,
     ) -> None:
         self.conn = mavutil.mavlink_connection(
             f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1
@@ -40,6 +42,7 @@ class AutopilotDouble:
         self.lat_e7, self.lon_e7 = round(lat_deg * 1e7), round(lon_deg * 1e7)
         self.height_mm = round(height_m * 1000)
         self.boot = time.monotonic()
+        self.clock_rate = clock_rate  # its boot clock's seconds per wall second (a slow SITL)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self.received: list[str] = []
@@ -57,7 +60,7 @@ class AutopilotDouble:
         mav = self.conn.mav
         n = 0
         while not self._stop.is_set():
-            boot_ms = int((time.monotonic() - self.boot) * 1000)
+            boot_ms = int((time.monotonic() - self.boot) * 1000 * self.clock_rate)
             if n % 10 == 0:
                 mav.heartbeat_send(_QUADROTOR, _ARDUPILOTMEGA, 1 | 128, _GUIDED, 4)
             unix_us = int(time.time() * 1e6) if self.unix_time else 0

@@ -52,8 +52,19 @@ def test_an_autopilot_that_cannot_keep_up_lags_at_its_rate() -> None:
     t = np.arange(0.0, 60.0, 0.05)
     skew = feed(ClockSkew(), t, 0.9 * t)  # its simulation runs at 0.9x the fleet clock
     assert skew.rate == pytest.approx(0.9, abs=1e-3)
-    assert skew.lag_s == pytest.approx(0.1 * skew.span_s, rel=1e-3)
-    assert skew.lag_s > 2.9
+    assert 0.1 * (skew.span_s - 3.0) <= skew.lag_s <= 0.1 * skew.span_s + 1e-9
+    assert skew.lag_s > 2.6
+
+
+def test_late_receptions_are_not_a_lag() -> None:
+    """A busy receiver stamps some messages late (never early): the window's ends take the
+    least-delayed sample of their buckets, so a late last message is no lag."""
+    t = np.arange(0.0, 20.0, 0.05)
+    late = np.zeros(t.size)
+    late[-3:] = 0.4  # the newest three arrive 0.4 s late
+    late[5] = 0.3
+    skew = feed(ClockSkew(), t + late, t)
+    assert abs(skew.lag_s) < 1e-9 and skew.rate == pytest.approx(1.0, abs=1e-9)
 
 
 def test_a_reboot_starts_the_window_again() -> None:
@@ -61,6 +72,7 @@ def test_a_reboot_starts_the_window_again() -> None:
     skew = feed(ClockSkew(), t, 0.5 * t + 100.0)
     assert skew.lag_s > 9.0
     skew = observe_skew(skew, 20.5, 0.3)  # boot time back near 0
+    assert observe_skew(skew, 20.6, 0.29).reboots == 1  # a few ms out of order: no reboot
     assert skew.reboots == 1 and skew.lag_s == 0.0 and skew.rate == 1.0
     skew = feed(skew, np.arange(21.0, 30.0, 0.5), np.arange(21.0, 30.0, 0.5) - 20.2)
     assert abs(skew.lag_s) < 1e-9
