@@ -105,10 +105,18 @@ def reexec_in_namespace(argv: Sequence[str]) -> int:
     print(f"{PROG}: not in a private network namespace: re-running inside unshare --net "
           "--mount (loopback up, private tmpfs /tmp)", file=sys.stderr, flush=True)  # fmt: skip
     env = dict(os.environ, **{_REEXEC_MARK: "1"})
-    try:
-        return subprocess.call(command, env=env)
-    except KeyboardInterrupt:
-        return 130
+    child = subprocess.Popen(command, env=env)
+
+    def forward(sig: int, _frame: object) -> None:
+        child.send_signal(sig)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, forward)
+    return child.wait()
+
+
+def _interrupt(sig: int, _frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(sig).name)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -548,15 +556,17 @@ def run_one(
     seconds: float,
     runs: Path,
     quiet: tuple[float, float],
+    attempt: int = 1,
 ) -> dict[str, Any]:
     before = wait_quiet(*quiet) if quiet[1] > 0 else {"quiet": None}
     if before["quiet"] is False:
         print(f"{PROG}: the machine stayed busy ({before['busy_before']:.0f} % of a core) for "
               f"{quiet[1]:g} s: measuring anyway", file=sys.stderr)  # fmt: skip
-    directory = runs / f"{build.stack}-x{speedup:g}"
+    name = f"{build.stack}-x{speedup:g}" + (f"-{attempt}" if attempt > 1 else "")
+    directory = runs / name
     if directory.exists():
         shutil.rmtree(directory)
-    log = runs / f"{build.stack}-x{speedup:g}.log"
+    log = runs / f"{name}.log"
     argv = [sys.executable, "-m", "gcs", "up", "--autopilot", build.stack,
             "--autopilot-binary", str(build.binary), "--vehicles", str(vehicles),
             "--no-monitor", "--no-figures", "--duration", repr(seconds),
@@ -593,6 +603,7 @@ def run_one(
     tail = [x for x in log.read_text(errors="replace").splitlines() if x.strip()][-3:]
     result: dict[str, Any] = {
         "speedup": speedup,
+        "attempt": attempt,
         "exit_code": popen.returncode,
         "timed_out": timed_out,
         "wall_s": wall,
@@ -609,6 +620,27 @@ def run_one(
     result["cpu_percent_of_one_core"] = cpu_figures(sampler.samples, sampler.kinds, window)
     result["sustained"] = sustained(result)
     return result
+
+
+def other_load(result: dict[str, Any]) -> float | None:
+    """CPU of processes outside the stack during the run's window [% of one core]."""
+    value = result.get("cpu_percent_of_one_core", {}).get("machine_other_load")
+    return None if value is None else float(value)
+
+
+def attempt_summary(r: dict[str, Any]) -> dict[str, Any]:
+    companions = r.get("companions") or {}
+    rtf = r.get("real_time_factor") or {}
+    return {
+        "attempt": r["attempt"],
+        "exit_code": r["exit_code"],
+        "machine_other_load": other_load(r),
+        "autopilots_slowest": rtf.get("autopilots_slowest"),
+        "missed_fraction_max": max(
+            (c["missed_fraction"] for c in companions.values()), default=None
+        ),
+        "sustained": r["sustained"],
+    }
 
 
 def sustained(result: dict[str, Any]) -> bool:
@@ -686,8 +718,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quiet-load", type=float, default=30.0, metavar="PCT",
                         help="before each run, wait until the machine is busy at most PCT %% "
                         "of one core over 5 s (default 30)")  # fmt: skip
-    parser.add_argument("--quiet-wait", type=float, default=300.0, metavar="S",
-                        help="wait at most S s for that (default 300; 0: do not wait)")  # fmt: skip
+    parser.add_argument("--quiet-wait", type=float, default=180.0, metavar="S",
+                        help="wait at most S s for that (default 180; 0: do not wait)")  # fmt: skip
+    parser.add_argument("--attempts", type=int, default=3, metavar="K",
+                        help="run a speedup again, up to K runs, while other work used more "
+                        "than --max-other-load during it; the least disturbed run is kept "
+                        "(default 3)")  # fmt: skip
+    parser.add_argument("--max-other-load", type=float, default=40.0, metavar="PCT",
+                        help="%% of one core (default 40)")  # fmt: skip
     parser.add_argument("--autopilot-binary", default=None, metavar="PATH")
     parser.add_argument("--autopilot-defaults", default=None, metavar="FILE")
     args = parser.parse_args(raw)
@@ -704,18 +742,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     runs = args.runs.absolute() if keep else Path(tempfile.mkdtemp(prefix="bench-stack-"))
     runs.mkdir(parents=True, exist_ok=True)
     results = []
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # ignored in a background job
+    signal.signal(signal.SIGTERM, _interrupt)
+    quiet = (float(args.quiet_load), float(args.quiet_wait))
     try:
         for speedup in args.speedups:
-            quiet = (float(args.quiet_load), float(args.quiet_wait))
-            r = run_one(build, args.vehicles, float(speedup), float(args.seconds), runs, quiet)
-            print_run(build.stack, r)
-            results.append(r)
+            tries: list[dict[str, Any]] = []
+            for attempt in range(1, max(1, args.attempts) + 1):
+                r = run_one(build, args.vehicles, float(speedup), float(args.seconds), runs,
+                            quiet, attempt)  # fmt: skip
+                print_run(build.stack, r)
+                tries.append(r)
+                load = other_load(r)
+                if load is None or load <= args.max_other_load or attempt == args.attempts:
+                    break
+                again = f"(> {args.max_other_load:g}): running it again"
+                print(f"{PROG}: other work used {load:.0f} % of a core during the run {again}",
+                      file=sys.stderr)  # fmt: skip
+            best = min(tries, key=lambda t: (other_load(t) is None, other_load(t) or 0.0))
+            best["disturbed"] = (other_load(best) or 0.0) > args.max_other_load
+            best["attempts"] = [attempt_summary(t) for t in tries]
+            results.append(best)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
     finally:
         if not keep:
             shutil.rmtree(runs, ignore_errors=True)
+    print(f"\n{build.stack}: speedup  autopilots  worst missed  other load  runs  sustained")
+    for r in results:
+        a = attempt_summary(r)
+        missed = a["missed_fraction_max"]
+        print(f"{build.stack}: {r['speedup']:7g}  {_f(a['autopilots_slowest'], '9.2f')}x  "
+              f"{_f(None if missed is None else 100 * missed, '10.1f')} %  "
+              f"{_f(a['machine_other_load'], '8.0f')} %  {len(r['attempts']):4d}  "
+              f"{r['sustained']}{' (disturbed)' if r['disturbed'] else ''}")  # fmt: skip
     ok = [r["speedup"] for r in results if r["sustained"]]
-    best = max(ok) if ok else None
-    print(f"\n{build.stack}: highest speedup sustained: {_f(best, 'g')} (slowest autopilot ≥ "
+    highest = max(ok) if ok else None
+    print(f"\n{build.stack}: highest speedup sustained: {_f(highest, 'g')} (slowest autopilot ≥ "
           f"{SUSTAINED_RATE:g} × speedup, every companion missed < {100 * SUSTAINED_MISSED:g} % "
           "of steps)")  # fmt: skip
     document = {
@@ -732,11 +796,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             "python": platform.python_version(),
             "platform": platform.platform(),
         },
+        "disturbance": {
+            "quiet_load_pct": args.quiet_load,
+            "quiet_wait_s": args.quiet_wait,
+            "attempts": args.attempts,
+            "max_other_load_pct": args.max_other_load,
+        },
         "criteria": {
             "autopilot_rate_over_speedup_min": SUSTAINED_RATE,
             "companion_missed_fraction_max": SUSTAINED_MISSED,
         },
-        "highest_speedup_sustained": best,
+        "highest_speedup_sustained": highest,
         "runs": [{k: v for k, v in r.items() if k != "run_folder" or keep} for r in results],
     }
     if args.out is not None:

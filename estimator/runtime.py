@@ -456,11 +456,12 @@ class Companion:
     def _clock_step(self) -> int | None:
         """The step our fleet clock is at now (None before it runs, and in lockstep)."""
         clock = self.fleet_clock
-        if isinstance(clock, HostClock) and clock.epoch_unix_s is not None:
-            return host_step(clock.now_t_s(), self.params.dt_s)
-        if isinstance(clock, FleetClock) and clock.latest_t_s is not None:
-            return step_of(clock.latest_t_s, self.params.dt_s)
-        return None
+        if self.options.lockstep or clock is None:
+            return None  # the simulator's STEP sets everybody's k
+        if isinstance(clock, HostClock):
+            return host_step(clock.now_t_s(), self.params.dt_s) if clock.epoch_unix_s else None
+        stamp = self._pose.stamp()  # the autopilot's clock, through its newest telemetry
+        return None if stamp is None else step_of(stamp, self.params.dt_s)
 
     def _in_window(self, kind: str, k: int) -> bool:
         current = self._last_k

@@ -170,6 +170,9 @@ def test_guided_arm_takeoff_rtl_land(sim: SimProcess, watcher: Watcher) -> None:
     proc = gcs("mode", "guided", "--sysid", "1", "--mavlink", u)
     assert (proc.returncode, proc.stdout.strip()) == (0, "sysid 1: mode GUIDED: accepted")
     heartbeat(watcher, 1, lambda m: m.custom_mode == GUIDED, mark)
+    # The simulator runs at 3x: DISARM_DELAY (10 s) would be 3.3 wall seconds between `arm` and
+    # `takeoff`, less than two CLI starts take on a busy machine. Off for this test.
+    _set_param(watcher, 1, "DISARM_DELAY", 0.0)
     mark = watcher.mark()
     proc = gcs("arm", "--sysid", "1", "--mavlink", u)
     assert (proc.returncode, proc.stdout.strip()) == (0, "sysid 1: arm: accepted")
@@ -187,6 +190,22 @@ def test_guided_arm_takeoff_rtl_land(sim: SimProcess, watcher: Watcher) -> None:
     heartbeat(watcher, 1, lambda m: m.custom_mode == LAND, mark)
     # Landing ends disarmed on the ground.
     watcher.wait("HEARTBEAT", 1, lambda m: not m.base_mode & ARMED, mark, wall_s=30)
+    _set_param(watcher, 1, "DISARM_DELAY", 10.0)
+
+
+def _set_param(watcher: Watcher, sysid: int, name: str, value: float) -> None:
+    """PARAM_SET until the simulator's PARAM_VALUE echoes ``value``."""
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        mark = watcher.mark()
+        watcher.client.mav.param_set_send(sysid, 1, name.encode(), value, 9)
+        try:
+            watcher.wait("PARAM_VALUE", sysid, lambda m: m.param_id == name
+                         and abs(m.param_value - value) < 1e-6, mark, wall_s=2.0)  # fmt: skip
+            return
+        except AssertionError:
+            continue
+    raise AssertionError(f"{name} = {value} not taken by sysid {sysid}")
 
 
 def test_unknown_sysid_is_no_such_vehicle(sim: SimProcess) -> None:

@@ -19,7 +19,7 @@ from companion_testkit import Fleet, read_jsonl, wait_for
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(200)]
 
-TAKEOFF_HEIGHT_M = {1: 25.0, 2: 10.0, 3: 10.0}  # paper_safe heights (DESIGN.md §3)
+TAKEOFF_HEIGHT_M = {1: 25.0, 2: 15.0, 3: 15.0}  # paper_safe heights, ≥ 5 m above the floor
 
 
 @pytest.fixture(scope="module")
