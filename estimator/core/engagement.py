@@ -264,8 +264,6 @@ class EngagementConfig:
         NAV_TAKEOFF height above home.
     retry_s : float
         Period of a command not answered or refused.
-    answered_s : float
-        Delay of the next command after an accepted one.
     px4_offboard_after_s : float
         PX4: OFFBOARD is asked for this long after the first setpoint sent (PX4 wants > 2 Hz
         setpoints for ≥ 1 s, plus a margin).
@@ -277,7 +275,6 @@ class EngagementConfig:
 
     takeoff_height_m: float
     retry_s: float = 1.0
-    answered_s: float = 0.2
     px4_offboard_after_s: float = 1.2
     height_margin_m: float = 1.0
     airborne_height_m: float = 1.0
@@ -398,11 +395,19 @@ def _apply(state: EngagementState, event: Event, now_s: float, config: Engagemen
             event.custom_mode, event.armed, event.system_status,
         ):  # fmt: skip
             return state
-        return replace(state, mode=event.custom_mode, armed=event.armed,
-                       system_status=event.system_status)  # fmt: skip
+        changed = (state.mode, state.armed) != (event.custom_mode, event.armed)
+        return replace(
+            state,
+            mode=event.custom_mode,
+            armed=event.armed,
+            system_status=event.system_status,
+            next_try_s=min(state.next_try_s, now_s) if changed else state.next_try_s,
+        )
     if isinstance(event, ExtendedSysState):
         landed = event.landed_state if event.landed_state != LANDED_UNDEFINED else None
-        return state if landed == state.landed_state else replace(state, landed_state=landed)
+        if landed == state.landed_state:
+            return state
+        return replace(state, landed_state=landed, next_try_s=min(state.next_try_s, now_s))
     if isinstance(event, Position):
         home = event.home_amsl_m if event.home_amsl_m is not None else state.home_amsl_m
         if state.relative_height_m == event.relative_height_m and state.home_amsl_m == home:
@@ -420,9 +425,9 @@ def _apply(state: EngagementState, event: Event, now_s: float, config: Engagemen
                    (event.command, event.result))  # fmt: skip
         state = replace(state, results=results)
         if state.pending == event.command and event.result != RESULT_IN_PROGRESS:
-            # Answered: go on soon (accepted), or retry after the usual period (refused).
-            delay = config.answered_s if event.result == RESULT_ACCEPTED else config.retry_s
-            state = replace(state, pending=None, next_try_s=min(state.next_try_s, now_s + delay))
+            # Answered. Accepted: what it does shows in the telemetry (a HEARTBEAT's mode or
+            # armed flag, landed_state: each change wakes the machine), else it is retried.
+            state = replace(state, pending=None)
         return state
     if isinstance(event, SetpointSent):
         if state.px4_waiting and state.first_setpoint_s is None and commanding(state):
@@ -463,20 +468,20 @@ def _refused(state: EngagementState, command: int) -> bool:
 
 
 def _airborne(state: EngagementState, config: EngagementConfig) -> bool:
-    """Flying steadily (not on the ground, not taking off or landing)."""
-    if not state.armed:
+    """Flying steadily: armed, above ``airborne_height_m`` and, where the autopilot sends
+    EXTENDED_SYS_STATE, IN_AIR (not taking off or landing). Both, as neither is enough alone: a
+    real ArduCopter that came down in LOITER and sits armed on the ground in GUIDED goes on
+    reporting IN_AIR (tests/data/arducopter_landed_in_air_trace.jsonl)."""
+    if not state.armed or state.relative_height_m <= config.airborne_height_m:
         return False
-    if state.landed_state is not None:
-        return state.landed_state == IN_AIR
-    return state.relative_height_m > config.airborne_height_m
+    return state.landed_state in (None, IN_AIR)
 
 
 def _off_ground(state: EngagementState, config: EngagementConfig) -> bool:
-    if not state.armed:
-        return False
-    if state.landed_state is not None:
-        return state.landed_state in (IN_AIR, TAKEOFF, LANDING)
-    return state.relative_height_m > config.airborne_height_m
+    """Airborne, or taking off or landing."""
+    if state.armed and state.landed_state in (TAKEOFF, LANDING):
+        return True
+    return _airborne(state, config)
 
 
 def _left_ours(state: EngagementState) -> bool:

@@ -4,9 +4,13 @@ Hypothesis property over arbitrary ones, and replays of real ArduCopter / PX4 tr
 
 from __future__ import annotations
 
+import itertools
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -45,6 +49,7 @@ from estimator.core.engagement import (
     initial_state,
     px4_same_hold,
     target_mode,
+    telemetry_events,
 )
 
 CFG = EngagementConfig(takeoff_height_m=10.0)
@@ -470,3 +475,295 @@ def check_invariants(
             assert state.armed
         if state.phase is Phase.PILOT or reset_since_start:
             assert not state.requested
+
+
+# ---------------------------------------------------------------------------------- real traces
+
+DATA = Path(__file__).resolve().parents[2] / "data"
+_KIND = {3: StackKind.ARDUPILOT, 12: StackKind.PX4}
+NO_TIME = "no Unix time from the autopilot (SYSTEM_TIME): refusing to engage"
+STALE = "autopilot link stale (no telemetry for 1 s)"
+
+
+@dataclass
+class Replay:
+    """A recorded trace's events through the state machine, fed as the runtime feeds them."""
+
+    lines: list[dict[str, Any]]
+    config: EngagementConfig
+    actions: list[tuple[float, Action]] = field(default_factory=list)
+    states: list[tuple[float, EngagementState]] = field(default_factory=list)
+
+    def inbound(self, name: str) -> list[tuple[float, dict[str, Any]]]:
+        return [(ln["t"], ln["fields"]) for ln in self.lines
+                if ln["dir"] == "in" and ln["name"] == name]  # fmt: skip
+
+    def sent(self, src: str, command: int) -> list[tuple[float, dict[str, Any]]]:
+        return [(ln["t"], ln["fields"]) for ln in self.lines if ln["dir"] == "out"
+                and ln["src"] == src and ln["fields"].get("command") == command]  # fmt: skip
+
+    def note(self, text: str) -> float:
+        return next(ln["t"] for ln in self.lines if ln["dir"] == "note" and text in ln["text"])
+
+    def operator(self) -> list[float]:
+        return [ln["t"] for ln in self.lines if ln["dir"] == "operator"]
+
+    def of(self, kind: type, start: float = -1.0, end: float = math.inf) -> list[Any]:
+        return [(t, a) for t, a in self.actions if isinstance(a, kind) and start <= t < end]
+
+    def phase_at(self, t: float) -> EngagementState:
+        return [s for ts, s in self.states if ts <= t][-1]
+
+
+def replay(path: Path) -> Replay:
+    lines = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    meta = lines[0]
+    assert meta["dir"] == "meta"
+    r = Replay(lines, EngagementConfig(takeoff_height_m=meta["takeoff_height_m"]))
+    state = initial_state()
+    last_in: float | None = None
+    unix_time = False
+    boot_ms: int | None = None
+    t_prev = 0.0
+
+    def step(events: list[Event], t: float) -> None:
+        nonlocal state
+        stale = last_in is None or t - last_in > 1.0
+        refusal = NO_TIME if not unix_time else (STALE if stale else "")
+        events = [*events, LinkStale(stale=stale), Refusal(reason=refusal)]
+        state, out = engagement_step(state, events, t, r.config)
+        r.actions.extend((t, a) for a in out)
+        r.states.append((t, state))
+
+    for ln in lines[1:]:
+        t = ln["t"]
+        while t_prev + 0.05 < t:  # the runtime's loop ticks at least every 50 ms
+            t_prev += 0.05
+            step([], t_prev)
+        t_prev = t
+        events: list[Event] = []
+        if ln["dir"] == "in":
+            name, f = ln["name"], ln["fields"]
+            last_in = t
+            boot = f.get("time_boot_ms")
+            if boot is not None:
+                if boot_went_back(boot_ms, int(boot)):
+                    events.append(Reconnected(reason="autopilot rebooted"))
+                boot_ms = int(boot)
+            if name == "HEARTBEAT":
+                kind = _KIND.get(f["autopilot"])
+                if kind is not None and kind is not state.stack:
+                    events.append(Identified(stack=kind))
+            if name == "SYSTEM_TIME" and f["time_unix_usec"] > 0:
+                unix_time = True
+            events.extend(telemetry_events(name, f))
+        elif ln["dir"] == "operator":
+            events.append(TrackStart() if ln["name"] == "track start" else TrackStop())
+        elif ln["dir"] == "link":
+            events.append(Reconnected(reason="MAVLink reconnected"))
+            boot_ms = None
+        elif ln["dir"] == "out" and ln["name"] == "SET_POSITION_TARGET_LOCAL_NED":
+            if not commanding(state):
+                continue
+            events.append(SetpointSent())
+        else:
+            continue
+        step(events, t)
+    return r
+
+
+def _texts(r: Replay, start: float, end: float) -> list[str]:
+    return [f["text"] for t, f in r.inbound("STATUSTEXT") if start <= t <= end]
+
+
+def _modes(r: Replay, start: float, end: float) -> list[int]:
+    return [f["custom_mode"] for t, f in r.inbound("HEARTBEAT") if start <= t <= end]
+
+
+def _commands(r: Replay, start: float = -1.0, end: float = math.inf) -> list[SendCommand]:
+    return [a for _t, a in r.of(SendCommand, start, end)]
+
+
+@pytest.fixture(scope="module")
+def copter() -> Replay:
+    return replay(DATA / "arducopter_trace.jsonl")
+
+
+@pytest.fixture(scope="module")
+def px4() -> Replay:
+    return replay(DATA / "px4_trace.jsonl")
+
+
+def _first(items: Sequence[tuple[float, Any]], after: float = -1.0) -> float:
+    return next(t for t, _ in items if t >= after)
+
+
+def test_arducopter_trace_arming_refused_until_ready_then_takeoff_and_stream(
+    copter: Replay,
+) -> None:
+    acks = [(t, f["result"]) for t, f in copter.inbound("COMMAND_ACK") if f["command"] == ARM]
+    first_ok = next(t for t, res in acks if res == 0)
+    refused = [t for t, res in acks if res != 0 and t < first_ok]
+    assert len(refused) >= 5, acks  # the EKF is not ready for tens of seconds
+    texts = _texts(copter, 0.0, first_ok)
+    assert "Arm: Need Position Estimate" in texts, texts
+    assert {res for t, res in acks if t < first_ok} == {4}, acks  # MAV_RESULT_FAILED
+    start = copter.operator()[0]
+    arms = [t for t, a in copter.of(SendCommand, start, first_ok) if a.command == ARM]
+    assert len(arms) >= len(refused), (arms, refused)  # retried about once a second
+    assert all(0.9 <= b - a <= 1.2 for a, b in itertools.pairwise(arms[1:])), arms
+    assert not copter.of(StartSetpoints, 0.0, first_ok)  # never streams while refused
+    # GUIDED first (accepted at once, even before the EKF has a position), then arm, takeoff.
+    first_cmds = _commands(copter, start, first_ok + 2.0)
+    assert (first_cmds[0].command, first_cmds[0].params) == (DO_SET_MODE, (1, GUIDED))
+    (takeoff,) = [a for a in _commands(copter) if a.command == NAV_TAKEOFF]
+    assert takeoff.params[6] == 10.0
+    t_takeoff = _first([(t, a) for t, a in copter.of(SendCommand) if a.command == NAV_TAKEOFF])
+    armed_hb = _first([(t, f) for t, f in copter.inbound("HEARTBEAT") if f["base_mode"] & 128])
+    assert armed_hb <= t_takeoff < armed_hb + 0.5
+    # Streams once IN_AIR within 1 m of the takeoff height, not during the climb (TAKEOFF).
+    t_stream = _first(copter.of(StartSetpoints))
+    landed = [(t, f["landed_state"]) for t, f in copter.inbound("EXTENDED_SYS_STATE")]
+    assert 3 in [s for t, s in landed if t_takeoff < t < t_stream], landed
+    assert [s for t, s in landed if t <= t_stream][-1] == 2
+    height = [f["relative_alt"] * 1e-3 for t, f in copter.inbound("GLOBAL_POSITION_INT")
+              if t <= t_stream][-1]  # fmt: skip
+    assert height >= 9.0, height
+
+
+def test_arducopter_trace_pilot_then_hand_back_then_track_start(copter: Replay) -> None:
+    assert [f["param2"] for _t, f in copter.sent("pilot", DO_SET_MODE)][:2] == [LOITER, GUIDED]
+    t_seen = _first([(t, f) for t, f in copter.inbound("HEARTBEAT") if f["custom_mode"] == LOITER])
+    second_start = copter.operator()[1]
+    pilots = copter.of(PilotTookOver, 0.0, second_start)
+    assert [(round(t - t_seen, 3), a.reason) for t, a in pilots] == [(0.0, "autopilot left GUIDED")]
+    assert copter.of(StopSetpoints, t_seen, t_seen + 1e-6)
+    # The pilot hands GUIDED back: the HEARTBEAT says so, the companion still does nothing.
+    assert GUIDED in _modes(copter, t_seen + 1.0, second_start)
+    assert not copter.of(SendCommand, t_seen, second_start)
+    assert not copter.of(StartSetpoints, t_seen, second_start)
+    assert copter.phase_at(second_start - 0.01).phase is Phase.PILOT
+    # The operator's track start: airborne in GUIDED, so it streams at once, commanding nothing.
+    restart = copter.of(StartSetpoints, second_start, second_start + 0.5)
+    assert restart and not copter.of(SendCommand, second_start, second_start + 0.5)
+
+
+def test_arducopter_trace_setpoints_withheld_the_copter_holds_in_guided(copter: Replay) -> None:
+    start, end = copter.note("setpoints withheld"), copter.note("setpoints resumed")
+    assert set(_modes(copter, start, end + 2.0)) == {GUIDED}  # GUID_TIMEOUT: holds, stays
+    assert not copter.of(PilotTookOver, start, end + 2.0)
+    assert not copter.of(SendCommand, start, end + 2.0)
+    assert commanding(copter.phase_at(end + 2.0))
+
+
+def test_arducopter_trace_land_then_reboot_resets_without_retaking(copter: Replay) -> None:
+    (t_land, _), *_ = [x for x in copter.sent("pilot", DO_SET_MODE) if x[1]["param2"] == LAND]
+    pilots = copter.of(PilotTookOver, t_land)
+    assert len(pilots) == 1 and pilots[0][1].mode == LAND
+    t_reboot = copter.note("reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN)")
+    assert not copter.of(SendCommand, t_land)
+    reconnects = [ln["t"] for ln in copter.lines if ln["dir"] == "link"]
+    boots = [f["time_boot_ms"] for t, f in copter.inbound("SYSTEM_TIME") if t > t_reboot]
+    assert reconnects or (boots and boots[0] < 30_000), (reconnects, boots[:3])
+    last = copter.states[-1][1]
+    assert (
+        last.phase is Phase.IDLE
+        and not last.requested
+        and "waiting for track start" in (last.reason)
+    )
+    assert len(copter.of(PilotTookOver)) == 2
+
+
+def test_arducopter_trace_on_the_ground_in_air_is_not_airborne() -> None:
+    """First recording: the pilot's LOITER (SITL's throttle stick low) brought the copter down;
+    armed in GUIDED on the ground, ArduCopter kept reporting landed_state IN_AIR. The machine
+    must not take that for airborne: no stream at 0 m, a takeoff instead (unanswered here: the
+    recorder's older machine streamed), and the pilot's LAND ends it."""
+    r = replay(DATA / "arducopter_landed_in_air_trace.jsonl")
+    second = r.operator()[1]
+    ground = [(t, f["relative_alt"] * 1e-3) for t, f in r.inbound("GLOBAL_POSITION_INT")
+              if t > second]  # fmt: skip
+    assert max(h for _t, h in ground) < 0.5
+    landed = {f["landed_state"] for t, f in r.inbound("EXTENDED_SYS_STATE") if second < t}
+    assert 2 in landed
+    assert not r.of(StartSetpoints, second)
+    assert [a.command for _t, a in r.of(SendCommand, second)][:1] == [NAV_TAKEOFF]
+    pilots = r.of(PilotTookOver, second)
+    assert [a.reason for _t, a in pilots] == ["autopilot left GUIDED while engaging"]
+
+
+def _px4_main_sub(mode: int) -> tuple[int, int]:
+    return (mode >> 16) & 0xFF, (mode >> 24) & 0xFF
+
+
+def test_px4_trace_waits_while_uninit_arms_and_takes_off_amsl(px4: Replay) -> None:
+    start = px4.operator()[0]
+    heartbeats = px4.inbound("HEARTBEAT")
+    ready = _first([(t, f) for t, f in heartbeats if f["system_status"] != 0])
+    assert ready - start > 20.0  # PX4 SIH says MAV_STATE_UNINIT until its estimator is up
+    assert not px4.of(SendCommand, start, ready)
+    assert "MAV_STATE_UNINIT" in px4.phase_at(ready - 0.1).reason
+    first = _commands(px4, ready)[0]
+    assert (first.command, first.params) == (ARM, (1,))
+    arm_acks = [f["result"] for t, f in px4.inbound("COMMAND_ACK") if f["command"] == ARM]
+    assert arm_acks and set(arm_acks) == {0}, arm_acks
+    (t_takeoff, takeoff), *_ = [(t, a) for t, a in px4.of(SendCommand) if a.command == NAV_TAKEOFF]
+    gpi = [f for t, f in px4.inbound("GLOBAL_POSITION_INT") if t <= t_takeoff][-1]
+    home_amsl = (gpi["alt"] - gpi["relative_alt"]) * 1e-3
+    assert takeoff.params[6] == pytest.approx(home_amsl + 10.0, abs=1e-6)
+    assert all(math.isnan(p) for p in takeoff.params[3:6])
+    # PX4 flies its AUTO.TAKEOFF, then AUTO.LOITER: PX4's own hand-over, not a pilot.
+    t_stream = _first(px4.of(StartSetpoints))
+    modes = [_px4_main_sub(m) for m in _modes(px4, t_takeoff, t_stream)]
+    assert (4, 2) in modes and modes[-1] == (4, 3), modes
+    assert not px4.of(PilotTookOver, 0.0, t_stream)
+    assert px4.phase_at(t_stream).reason == "airborne: streaming before OFFBOARD"
+
+
+def test_px4_trace_offboard_after_1_2_s_of_setpoints(px4: Replay) -> None:
+    for start in px4.operator()[:2]:
+        t_stream = _first(px4.of(StartSetpoints, start))
+        setpoints = [ln["t"] for ln in px4.lines if ln["dir"] == "out" and ln["t"] >= t_stream
+                     and ln["name"] == "SET_POSITION_TARGET_LOCAL_NED"]  # fmt: skip
+        requests = [t for t, a in px4.of(SendCommand, t_stream)
+                    if a.command == DO_SET_MODE and a.params == (1, 6, 0)]  # fmt: skip
+        assert requests and requests[0] - setpoints[0] >= 1.2, (requests, setpoints[:3])
+        assert requests[0] - setpoints[0] < 1.5
+        ack = next((t, f["result"]) for t, f in px4.inbound("COMMAND_ACK")
+                   if f["command"] == DO_SET_MODE and t >= requests[0])  # fmt: skip
+        assert ack[1] == 0, ack  # accepted at once: > 2 Hz setpoints for ≥ 1 s before it
+        t_offboard = _first([(t, f) for t, f in px4.inbound("HEARTBEAT") if t >= ack[0]
+                             and _px4_main_sub(f["custom_mode"]) == (6, 0)])  # fmt: skip
+        assert px4.phase_at(t_offboard).reason == "in OFFBOARD"
+
+
+def test_px4_trace_pilot_hold_then_track_start(px4: Replay) -> None:
+    (t_switch, _), *_ = px4.sent("pilot", DO_SET_MODE)
+    second = px4.operator()[1]
+    pilots = px4.of(PilotTookOver, t_switch, second)
+    assert [a.reason for _t, a in pilots] == ["autopilot left OFFBOARD"]
+    assert _px4_main_sub(pilots[0][1].mode) == (4, 3)  # Hold
+    assert not px4.of(SendCommand, t_switch, second)
+    assert px4.phase_at(second - 0.01).phase is Phase.PILOT
+
+
+def test_px4_trace_offboard_loss_failsafe_is_not_retaken(px4: Replay) -> None:
+    withheld = px4.note("setpoints withheld")
+    pilots = px4.of(PilotTookOver, withheld)
+    assert len(pilots) == 1, pilots
+    t, took = pilots[0]
+    assert took.reason == "autopilot left OFFBOARD (failsafe)"  # MAV_STATE_CRITICAL
+    assert _px4_main_sub(took.mode) == (3, 0)  # COM_OBL_RC_ACT 0: Position mode
+    assert 0.5 < t - withheld < 4.0  # COM_OF_LOSS_T (1 s) + the next HEARTBEAT
+    assert not px4.of(SendCommand, withheld)  # never asks for OFFBOARD again
+
+
+def test_px4_trace_restart_resets_to_idle(px4: Replay) -> None:
+    restarted = px4.note("PX4 process restarted")
+    boots = [f["time_boot_ms"] for t, f in px4.inbound("LOCAL_POSITION_NED") if t > restarted]
+    assert boots and boots[0] < 5_000
+    last = px4.states[-1][1]
+    assert last.phase is Phase.IDLE and not last.requested
+    assert last.reason == "autopilot rebooted: waiting for track start"
+    assert not px4.of(SendCommand, restarted)
+    assert len(px4.of(PilotTookOver)) == 2
