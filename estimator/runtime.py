@@ -534,6 +534,9 @@ class Companion:
             self._invalid("clock", exc.reason)
             return
         if msg.kind is ClockKind.STEP:
+            if not msg.from_simulator:  # a companion's or a stray process's STEP paces nothing
+                self._invalid("clock", "sender")
+                return
             self._steps.put(msg)
             self._waker.wake()
         elif msg.kind is ClockKind.EPOCH and msg.sender != self.sysid:

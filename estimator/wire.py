@@ -28,7 +28,7 @@ RANGES    u16 M, M×u32 target ids, M×f64 range [m] (k, t_s = sensing step/time
 TRUTH     u16 M, u16 N, M×u32 target ids, M×3 f64 target position NED, M×3 f64 target velocity
           NED, N×u16 vehicle sysids, N×3 f64 vehicle position NED, N×3 f64 vehicle attitude
 CLOCK     u8 kind (1 STEP, 2 ACK, 3 EPOCH), u16 setpoint sequence, f64 epoch_unix_s
-STATUS    u32 L, L bytes of UTF-8 JSON (an object, free-form, no NaN/Inf)
+STATUS    u32 L, L bytes of UTF-8 JSON (an object, free-form; every number a finite float64)
 ========  =========================================================================================
 
 Commands on the ``…/cmd`` queryable use a 4-byte header (magic, version, type) and a
@@ -565,10 +565,19 @@ class ClockMessage:
             raise WireError("value", "epoch_unix_s must be >= 0")
         object.__setattr__(self, "epoch_unix_s", epoch)
 
+    @property
+    def from_simulator(self) -> bool:
+        """Sent by the simulator (sender :data:`SIMULATOR_SENDER`): only its STEPs pace a fleet."""
+        return self.sender == SIMULATOR_SENDER
+
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class StatusMessage:
-    """Free-form companion status for the ground station; ``body`` is a JSON object."""
+    """Free-form companion status for the ground station; ``body`` is a JSON object.
+
+    :func:`decode` admits only numbers that are finite float64s ("nonfinite" otherwise:
+    ``1e999``, an integer beyond ±1.8e308); NaN/Infinity literals are no JSON ("json").
+    """
 
     sender: int
     k: int
@@ -886,9 +895,36 @@ def _reject_constant(name: str) -> None:
     raise ValueError(f"{name} is not allowed")
 
 
+class _NonFiniteNumberError(ValueError):
+    """A JSON number that is no finite float64 (``1e999``, a 400-digit integer)."""
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise _NonFiniteNumberError(text[:40])
+    return value
+
+
+def _finite_int(text: str) -> int:
+    value = int(text)
+    try:
+        float(value)  # a reader's float() of it must not overflow
+    except OverflowError as exc:
+        raise _NonFiniteNumberError(text[:40]) from exc
+    return value
+
+
 def _parse_json_object(text: bytes) -> dict[str, Any]:
     try:
-        body = json.loads(text.decode("utf-8"), parse_constant=_reject_constant)
+        body = json.loads(
+            text.decode("utf-8"),
+            parse_constant=_reject_constant,
+            parse_float=_finite_float,
+            parse_int=_finite_int,
+        )
+    except _NonFiniteNumberError as exc:
+        raise WireError("nonfinite", f"status body has a number beyond float64: {exc}") from exc
     except (ValueError, RecursionError) as exc:
         raise WireError("json", "status body is not valid JSON") from exc
     if not isinstance(body, dict):

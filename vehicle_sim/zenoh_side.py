@@ -27,6 +27,7 @@ from estimator.core.types import FloatArray
 from estimator.peer_bus import PeerBus, Publisher, Waker, ZenohOptions
 from estimator.wire import (
     MAX_RANGE_M,
+    SIMULATOR_SENDER,
     ClockKind,
     ClockMessage,
     PoseMessage,
@@ -46,7 +47,7 @@ __all__ = ["TruthRecorder", "ZenohSide"]
 
 logger = logging.getLogger(__name__)
 
-_SIM_SENDER = 0
+_SIM_SENDER = SIMULATOR_SENDER  # companions obey STEPs of this sender only
 #: Decoded poses waiting for the runtime; beyond this the oldest half is dropped (counted).
 _POSE_BACKLOG = 8192
 

@@ -8,8 +8,11 @@ every float slot, and non-positive-definite Ω̃ written over a valid one.
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import struct
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -176,7 +179,9 @@ def decode_or_wire_error(payload: bytes) -> wire.Message | None:
     except WireError as error:
         assert error.reason in wire.WIRE_REASONS
         return None
-    if not isinstance(message, StatusMessage):
+    if isinstance(message, StatusMessage):
+        assert_finite_json(message.body)
+    else:
         # Every accepted binary payload is canonical: re-encoding gives the same bytes.
         assert wire.encode(message, FLEET) == payload
     # The decoder's own checks (it skips __post_init__) admit nothing the constructor rejects.
@@ -185,6 +190,76 @@ def decode_or_wire_error(payload: bytes) -> wire.Message | None:
     )
     assert fields_equal(rebuilt, message)
     return message
+
+
+def assert_finite_json(value: Any) -> None:
+    """Every number in a decoded status body is a finite float64 (ints: float() of it too)."""
+    if isinstance(value, dict):
+        for item in value.values():
+            assert_finite_json(item)
+    elif isinstance(value, list):
+        for item in value:
+            assert_finite_json(item)
+    elif isinstance(value, int | float) and not isinstance(value, bool):
+        assert math.isfinite(float(value)), value
+
+
+# JSON number tokens, many beyond float64 (json.loads makes ``1e999`` inf): exponents to ±400,
+# integers to 400 digits.
+json_numbers = st.one_of(
+    st.integers(-(10**400), 10**400).map(str),
+    st.builds(
+        "{}{}.{}e{}".format,
+        st.sampled_from(["", "-"]),
+        st.integers(0, 10**20),
+        st.integers(0, 10**6),
+        st.integers(-400, 400),
+    ),
+    st.sampled_from(["1e999", "-1e999", "1E309", "1.7976931348623157e308", "1.8e308", "0e9999"]),
+)
+json_leaves = st.one_of(
+    json_numbers.map(lambda token: (token, [token])),
+    st.sampled_from(["true", "false", "null"]).map(lambda token: (token, [])),
+    st.text(max_size=6).map(lambda text: (json.dumps(text), [])),
+)
+JsonText = tuple[str, list[str]]  # (JSON text, its number tokens)
+
+
+def json_containers(children: st.SearchStrategy[JsonText]) -> st.SearchStrategy[JsonText]:
+    def array(items: list[JsonText]) -> JsonText:
+        return "[" + ",".join(t for t, _ in items) + "]", [n for _, ns in items for n in ns]
+
+    def obj(items: dict[str, JsonText]) -> JsonText:
+        text = ",".join(f"{json.dumps(key)}:{t}" for key, (t, _) in items.items())
+        return "{" + text + "}", [n for _, ns in items.values() for n in ns]
+
+    return st.lists(children, max_size=4).map(array) | st.dictionaries(
+        st.text(max_size=4), children, max_size=4
+    ).map(obj)
+
+
+json_texts = st.recursive(json_leaves, json_containers, max_leaves=10)
+
+
+@SETTINGS
+@given(st.dictionaries(st.text(max_size=4), json_texts, max_size=5), sysid, step, finite)
+def test_decoded_status_bodies_hold_finite_numbers_only(
+    members: dict[str, JsonText], sender: int, k: int, t_s: float
+) -> None:
+    text = "{" + ",".join(f"{json.dumps(key)}:{t}" for key, (t, _) in members.items()) + "}"
+    tokens = [n for _, ns in members.values() for n in ns]
+    body = text.encode("utf-8")
+    header = struct.pack("<2sBBIHqd", b"HW", 1, 7, wire.fleet_id(FLEET), sender, k, t_s)
+    payload = header + struct.pack("<I", len(body)) + body
+    beyond = [n for n in tokens if math.isinf(float(n))]  # float("1" + 400 zeros) is inf too
+    try:
+        message = wire.decode(payload, fleet=FLEET, expected_type=StatusMessage)
+    except WireError as error:
+        assert beyond and error.reason == "nonfinite", (error, tokens)
+        return
+    assert not beyond, beyond
+    assert_finite_json(message.body)
+    assert message.body == json.loads(text)
 
 
 @SETTINGS

@@ -226,6 +226,15 @@ def test_clock_kinds_round_trip() -> None:
         assert decoded.setpoint_sequence == 65535 and decoded.epoch_unix_s == 1.7e9
 
 
+def test_only_the_simulator_sender_paces_the_fleet() -> None:
+    step = ClockMessage(kind=ClockKind.STEP, sender=wire.SIMULATOR_SENDER, k=1, t_s=0.1)
+    assert wire.SIMULATOR_SENDER == 0 and step.from_simulator
+    payload = bytearray(wire.encode(step, FLEET))
+    struct.pack_into("<H", payload, 8, 3)  # the header's sender: companion 3
+    decoded = wire.decode(bytes(payload), fleet=FLEET, expected_type=ClockMessage)
+    assert decoded.kind is ClockKind.STEP and decoded.sender == 3 and not decoded.from_simulator
+
+
 def test_status_accepts_numpy_values() -> None:
     message = StatusMessage(
         sender=1, k=0, t_s=0.0, body={"x": np.float64(0.25), "v": np.arange(3), "n": np.int32(4)}
@@ -398,6 +407,32 @@ def test_duplicate_ids() -> None:
     assert info.value.reason == "duplicate"
 
 
+def test_decoders_reject_duplicate_ids() -> None:
+    """Each decoder with an id list rejects a repeated id ("duplicate"), the original passes."""
+    m = 3
+    encoded = wire.encode(dekf(n=4, m=m), FLEET)
+    assert wire.decode(encoded, fleet=FLEET).target_ids.tolist() == [1, 2, 3]  # type: ignore[union-attr]
+    ids_at = 26 + 5  # header, u16 degree, u16 M, u8 n
+    for index in (1, 2):
+        payload = bytearray(encoded)
+        struct.pack_into("<I", payload, ids_at + 4 * index, 1)  # target id 1 again
+        assert reason_of(bytes(payload)) == "duplicate", index
+    payload = bytearray(encoded)
+    struct.pack_into("<I", payload, ids_at + 8, 2)  # ids 1, 2, 2
+    assert reason_of(bytes(payload)) == "duplicate"
+
+    encoded = wire.encode(truth(), FLEET)  # 3 targets (ids 1, 2, 3), 2 vehicles (1, 2)
+    assert wire.decode(encoded, fleet=FLEET).vehicle_sysids.tolist() == [1, 2]  # type: ignore[union-attr]
+    targets_at = 26 + 4  # header, u16 M, u16 N
+    payload = bytearray(encoded)
+    struct.pack_into("<I", payload, targets_at + 4 * 2, 1)  # target ids 1, 2, 1
+    assert reason_of(bytes(payload)) == "duplicate"
+    sysids_at = targets_at + 3 * 4 + 2 * 3 * 3 * 8  # after ids and target positions, velocities
+    payload = bytearray(encoded)
+    struct.pack_into("<H", payload, sysids_at + 2, 1)  # vehicle sysids 1, 1
+    assert reason_of(bytes(payload)) == "duplicate"
+
+
 def test_value() -> None:
     payload = bytearray(wire.encode(ranges(2), FLEET))
     struct.pack_into("<d", payload, 28 + 8, -1.0)  # a negative range
@@ -430,6 +465,8 @@ def test_status_json() -> None:
     assert wire.decode(status_payload(b'{"a": 1}'), fleet=FLEET).body == {"a": 1}  # type: ignore[union-attr]
     assert reason_of(status_payload(b"[1, 2]")) == "json"
     assert reason_of(status_payload(b'{"a": NaN}')) == "json"
+    for constant in (b"Infinity", b"-Infinity"):
+        assert reason_of(status_payload(b'{"a": ' + constant + b"}")) == "json"
     assert reason_of(status_payload(b"\xff\xfe")) == "json"
     assert reason_of(status_payload(b"[" * 100_00)) == "json"
     assert reason_of(status_payload(b"{" * 50_000)) == "json"
@@ -574,6 +611,25 @@ def test_key_arguments_validated() -> None:
 def test_fleet_id_is_crc32() -> None:
     assert wire.fleet_id("demo") == zlib.crc32(b"demo")
     assert wire.peek_header(wire.encode(gamma(), FLEET)).fleet_id == zlib.crc32(b"demo")
+
+
+def test_status_numbers_must_be_finite_float64() -> None:
+    """``json.loads`` turns ``1e999`` into inf; the decoder rejects it ("nonfinite")."""
+
+    def status_payload(body: bytes) -> bytes:
+        header = HEADER.pack(b"HW", 1, 7, zlib.crc32(b"demo"), 2, 0, 0.0)
+        return header + struct.pack("<I", len(body)) + body
+
+    huge_int = b"1" + b"0" * 400  # finite as an integer, but float() of it overflows
+    for number in (b"1e999", b"-1e999", b"1E309", b"-0.5e400", huge_int, b"-" + huge_int):
+        for body in (b'{"a": %s}', b'{"a": [1, {"b": %s}]}'):
+            assert reason_of(status_payload(body % number)) == "nonfinite", body % number
+    largest = b"1.7976931348623157e308"  # the largest float64 and its neighbours pass
+    for number in (largest, b"-" + largest, b"1e-999", b"4.9e-324", b"1" + b"0" * 308):
+        decoded = wire.decode(status_payload(b'{"a": %s}' % number), fleet=FLEET)
+        assert isinstance(decoded, StatusMessage)
+        value = decoded.body["a"]
+        assert float(value) == float(number.decode()), number
 
 
 def test_status_body_is_compact_json() -> None:
