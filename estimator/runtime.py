@@ -29,7 +29,6 @@ from typing import Any, Literal
 import numpy as np
 
 from estimator.clock import FleetClock, RateLimiter, step_of
-from estimator.core import engagement
 from estimator.core.dekf import metropolis_row
 from estimator.core.engagement import (
     Action,
@@ -54,6 +53,7 @@ from estimator.core.engagement import (
     initial_state,
     telemetry_events,
 )
+from estimator.core.engagement import commanding as is_commanding
 from estimator.core.fence import Geofence, cap_body_rates, cap_velocity
 from estimator.core.frames import geodetic_to_ned
 from estimator.core.reference_path import phase_slots, rank_among_live
@@ -649,8 +649,14 @@ class Companion:
         self._streams_requested = False
         self.stack = None
         self._last_system_time = None  # the old boot's: would misplace the new boot's poses
-        if self.fleet_clock is not None:
-            self.fleet_clock.reset()
+        clock = self.fleet_clock
+        if clock is not None:
+            epoch, heard = clock.epoch_unix_s, self._clock_epoch_heard
+            if epoch is not None and (heard is None or epoch < heard):
+                # --epoch auto: the clock made anew keeps the epoch flown on, else k would
+                # start again from 0 and no step would run until it passed the last one.
+                self._clock_epoch_heard = epoch
+            clock.reset()
             self.fleet_clock = None
         self._silent = False
         self._boot_ms = None
@@ -953,7 +959,7 @@ class Companion:
         position_law = p.position_ned_m + np.array([0.0, 0.0, self.options.height_offset_m])
         yaw = float(p.attitude_rad[2])
         if self.options.profile == "velocity":
-            if self._virtual_rotation is None or not engagement.commanding(self._eng):
+            if self._virtual_rotation is None or not is_commanding(self._eng):
                 self._virtual_rotation = euler_to_rotation(np.array([0.0, 0.0, yaw]))
             law_rotation = self._virtual_rotation
         else:
@@ -1035,7 +1041,7 @@ class Companion:
         dt = self.params.dt_s
         v = float(u[0])
         rates = (float(u[1]), float(u[2]), float(u[3]))
-        streaming = engagement.commanding(self._eng)
+        streaming = is_commanding(self._eng)
         stale = self._link_stale()
         if stale and streaming and not self._stale_reported:
             _LOG.warning("sysid %d: autopilot link stale: not commanding", self.sysid)

@@ -426,8 +426,13 @@ def _apply(state: EngagementState, event: Event, now_s: float, config: Engagemen
         state = replace(state, results=results)
         if state.pending == event.command and event.result != RESULT_IN_PROGRESS:
             # Answered. Accepted: what it does shows in the telemetry (a HEARTBEAT's mode or
-            # armed flag, landed_state: each change wakes the machine), else it is retried.
-            state = replace(state, pending=None)
+            # armed flag, landed_state: each change wakes the machine); a mode or arming shows
+            # in the next 1 Hz HEARTBEAT, so it is not sent again before that (real PX4 got a
+            # second ARM 1 s after an accepted one). Refused: retried after ``retry_s``.
+            next_try = state.next_try_s
+            if event.result == RESULT_ACCEPTED and event.command in (ARM, DO_SET_MODE):
+                next_try = max(next_try, now_s + 1.5 * config.retry_s)
+            state = replace(state, pending=None, next_try_s=next_try)
         return state
     if isinstance(event, SetpointSent):
         if state.px4_waiting and state.first_setpoint_s is None and commanding(state):

@@ -204,3 +204,41 @@ def test_px4_refuses_the_rates_profile_in_one_line(tmp_path: Path) -> None:
     assert not armed
     for name in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"):
         assert received.get(name, 0) == 0, received
+
+
+@pytest.mark.timeout(90)
+def test_px4_reboot_returns_to_idle_and_engages_again_only_on_track_start(tmp_path: Path) -> None:
+    """A reboot (a new autopilot on the same link: time_boot_ms back to 0) in OFFBOARD: the
+    companion goes idle even with --autostart, commands nothing, and flies again after the
+    operator's ``track start``."""
+    fleet = Fleet.allocate(tmp_path, SYSID)
+    watcher = StatusWatcher(fleet, hub=True, sysid=SYSID)
+    try:
+        with Px4Double(fleet.companion_base + SYSID - 1, SYSID, **HOME) as px4:
+            fleet.start_companion(SYSID, ["--profile", "velocity", "--autostart"])
+            wait_for(lambda: watcher.latest().get("stack") == "px4", 20, "PX4 identified")
+            _wait_offboard(fleet, px4)
+            k_before = watcher.latest()["k"]
+        with Px4Double(fleet.companion_base + SYSID - 1, SYSID, **HOME) as rebooted:
+            wait_for(lambda: "rebooted" in watcher.latest().get("reason", ""), 10, "reset")
+            k_reset = watcher.latest()["k"]
+            time.sleep(3.0)
+            status = watcher.latest()
+            # Steps go on (idle) on the same fleet epoch: k does not start again from 0.
+            assert status["k"] >= k_reset + 20, (k_reset, status["k"])
+            with rebooted.lock:
+                early = [c.command for c in rebooted.commands]
+                early_setpoints = len(rebooted.setpoints)
+            assert status["engagement"] == "idle", status
+            assert not {ARM, TAKEOFF, SET_MODE} & set(early), early
+            assert early_setpoints == 0
+            accepted, reply = watcher.command("track start")
+            assert accepted, reply
+            wait_for(lambda: rebooted.mode == OFFBOARD, 30, f"OFFBOARD again\n{fleet.logs()}")
+            wait_for(lambda: watcher.latest().get("engagement") == "streaming", 10, "streaming")
+            assert watcher.latest()["k"] > k_before + 40
+        log = _log(fleet)
+    finally:
+        fleet.stop_all()
+        watcher.close()
+    assert "autopilot rebooted" in log, log
