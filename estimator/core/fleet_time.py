@@ -31,6 +31,7 @@ __all__ = [
 
 #: Skew samples are kept this far apart (s of fleet time) over the window.
 _SAMPLE_SPACING_S = 0.5
+_MAX_TIME_S = 1e12
 
 
 def host_fleet_time(unix_s: float, epoch_unix_s: float, speedup: float) -> float:
@@ -98,8 +99,8 @@ def observe_skew(skew: ClockSkew, t_s: float, boot_s: float) -> ClockSkew:
     A boot time that goes back (the autopilot rebooted) or a fleet time that goes back starts
     the window again (counted in ``reboots`` for the former).
     """
-    if not (math.isfinite(t_s) and math.isfinite(boot_s)):
-        return skew
+    if not (abs(t_s) < _MAX_TIME_S and abs(boot_s) < _MAX_TIME_S):
+        return skew  # NaN, inf or absurd (beyond 30,000 years): no clock to compare
     samples = skew.samples
     if samples:
         last_t, last_b = samples[-1]
