@@ -34,19 +34,38 @@ def inverse_spd(matrix: FloatArray) -> FloatArray:
 
     Written out entry by entry over the batch axis: for the filter's 4×4 and 6×6 matrices this
     is about 3× faster than ``np.linalg.inv`` on a batch of a thousand, and it is exactly
-    symmetric. A matrix that is not positive definite gives NaN entries (the callers reject
-    non-finite results), never a silently wrong inverse.
+    symmetric. A matrix that is not positive definite (Cholesky meets a pivot ≤ 0 or NaN) gives
+    an all-NaN inverse (the callers reject non-finite results), never a silently wrong inverse;
+    the other matrices of the batch are unaffected.
     """
     n = matrix.shape[-1]
     flat = np.asarray(matrix, dtype=np.float64).reshape(-1, n, n)
     if flat.shape[0] < _UNROLLED_MIN_BATCH:  # LAPACK per matrix wins for a few matrices
-        with np.errstate(invalid="ignore"):
+        return _inverse_spd_lapack(flat).reshape(matrix.shape)
+    return _inverse_spd_unrolled(flat).reshape(matrix.shape)
+
+
+def _inverse_spd_lapack(flat: FloatArray) -> FloatArray:
+    """:func:`inverse_spd` of (B, n, n) by ``np.linalg.inv``, a Cholesky checking definiteness."""
+    with np.errstate(invalid="ignore"):
+        try:
+            np.linalg.cholesky(flat)  # raises if any matrix of the batch is not PD
+            return symmetrize(np.asarray(np.linalg.inv(flat), dtype=np.float64))
+        except np.linalg.LinAlgError:
+            pass
+        out = np.full(flat.shape, np.nan)  # some matrix is not PD: find which, one by one
+        for b in range(flat.shape[0]):
             try:
-                return symmetrize(
-                    np.asarray(np.linalg.inv(flat), dtype=np.float64).reshape(matrix.shape)
-                )
+                np.linalg.cholesky(flat[b])
+                out[b] = np.linalg.inv(flat[b])
             except np.linalg.LinAlgError:
-                return np.full(matrix.shape, np.nan)
+                continue
+        return symmetrize(out)
+
+
+def _inverse_spd_unrolled(flat: FloatArray) -> FloatArray:
+    """:func:`inverse_spd` of (B, n, n), entry by entry over the batch axis."""
+    n = flat.shape[-1]
     # Entries as contiguous rows of the batch (n, n, B): far fewer cache misses than views.
     a = np.ascontiguousarray(flat.transpose(1, 2, 0))
     L: list[list[FloatArray]] = [[a[0, 0]] * n for _ in range(n)]
@@ -64,6 +83,9 @@ def inverse_spd(matrix: FloatArray) -> FloatArray:
                     t -= L[i][k] * L[j][k]
                 t *= inv_d
                 L[i][j] = t
+        # A pivot ≤ 0 or NaN makes every later one NaN (√ of a negative, 0·∞, −∞), so the last
+        # one tells whether the matrix is positive definite.
+        positive = L[n - 1][n - 1] > 0
         Li: list[list[FloatArray]] = [[a[0, 0]] * n for _ in range(n)]
         for i in range(n):  # L⁻¹, lower triangular
             Li[i][i] = 1.0 / L[i][i]
@@ -84,7 +106,9 @@ def inverse_spd(matrix: FloatArray) -> FloatArray:
                     t += Li[k][i] * Li[k][j]
                 if i != j:
                     out[j, i] = t
-    return np.asarray(out.transpose(2, 0, 1).reshape(matrix.shape))
+    if not positive.all():
+        out[:, :, ~positive] = np.nan
+    return np.asarray(out.transpose(2, 0, 1))
 
 
 def _matvec(matrix: FloatArray, vector: FloatArray) -> FloatArray:

@@ -1,5 +1,6 @@
 """Hypothesis properties of the DEKF (estimator.core.dekf): Ω stays SPD, fusion is order-free,
-the information form round-trips."""
+the information form round-trips, inverse_spd is the exactly symmetric inverse on both sides of
+its batch threshold and NaN for exactly the matrices that are not positive definite."""
 
 from __future__ import annotations
 
@@ -123,3 +124,78 @@ def test_information_form_round_trip(n: int, data: st.DataObject) -> None:
         mean2, mean, rtol=0, atol=1e-7 * max(1.0, float(np.max(np.abs(mean))))
     )
     assert np.array_equal(cov2, np.swapaxes(cov2, -1, -2))
+
+
+EPS = float(np.finfo(np.float64).eps)
+# Batch sizes on both sides of the unrolled-Cholesky threshold (64) and well inside each path.
+BATCHES = st.one_of(st.sampled_from([63, 64, 65]), st.integers(1, 200))
+
+
+def spd_batch(seed: int, batch: int, n: int, log10_cond: float) -> FloatArray:
+    """(batch, n, n) exactly symmetric SPD matrices of condition 10^log10_cond, random scales."""
+    rng = np.random.default_rng(seed)
+    U, _ = np.linalg.qr(rng.normal(size=(batch, n, n)))
+    lam = 10.0 ** rng.uniform(0.0, log10_cond, (batch, n))
+    lam[:, 0], lam[:, -1] = 1.0, 10.0**log10_cond
+    lam *= 10.0 ** rng.uniform(-4.0, 4.0, (batch, 1))
+    return dekf.symmetrize(U @ (lam[..., None] * np.swapaxes(U, -1, -2)))
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    n=st.sampled_from([4, 6]),
+    batch=BATCHES,
+    log10_cond=st.floats(0.0, 8.0),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_inverse_spd_is_the_symmetric_inverse(
+    n: int, batch: int, log10_cond: float, seed: int
+) -> None:
+    A = spd_batch(seed, batch, n, log10_cond)
+    X = dekf.inverse_spd(A)
+    assert np.array_equal(X, np.swapaxes(X, -1, -2))  # exactly symmetric
+    reference = np.linalg.inv(A)
+    err = np.abs(X - reference).max(axis=(-1, -2))
+    scale = np.abs(reference).max(axis=(-1, -2))
+    assert np.all(err <= 10.0 * 10.0**log10_cond * EPS * scale)
+    # the other path agrees: pad a small batch past the threshold, or cut a large one below it
+    other = A[np.arange(64) % batch] if batch < 64 else A[:63]
+    k = min(batch, 63)
+    X_other = dekf.inverse_spd(other)[:k]
+    np.testing.assert_array_equal(X_other, np.swapaxes(X_other, -1, -2))
+    err_paths = np.abs(X_other - X[:k]).max(axis=(-1, -2))
+    assert np.all(err_paths <= 20.0 * 10.0**log10_cond * EPS * scale[:k])
+
+
+_BAD = st.sampled_from(["indefinite", "singular"])
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    n=st.sampled_from([4, 6]),
+    batch=BATCHES,
+    seed=st.integers(0, 2**32 - 1),
+    bad=st.lists(st.tuples(st.integers(0, 10**6), _BAD), min_size=1, max_size=4),
+)
+def test_inverse_spd_non_spd_matrices_are_nan_and_leave_the_others(
+    n: int, batch: int, seed: int, bad: list[tuple[int, str]]
+) -> None:
+    rng = np.random.default_rng(seed)
+    A = spd_batch(seed, batch, n, 6.0)
+    clean = dekf.inverse_spd(A)
+    mixed = A.copy()
+    is_bad = np.zeros(batch, dtype=bool)
+    for position, kind in bad:
+        i = position % batch
+        lam = 10.0 ** rng.uniform(-2.0, 2.0, n)
+        if kind == "indefinite":  # one negative eigenvalue, anywhere, rotated
+            lam[rng.integers(n)] *= -1.0
+            U, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        else:  # a zero eigenvalue: exact zero row and column, permuted
+            lam[rng.integers(n)] = 0.0
+            U = np.eye(n)[rng.permutation(n)]
+        mixed[i] = dekf.symmetrize(U @ np.diag(lam) @ U.T)
+        is_bad[i] = True
+    X = dekf.inverse_spd(mixed)
+    assert np.all(np.isnan(X[is_bad]))
+    assert np.array_equal(X[~is_bad], clean[~is_bad])  # bit for bit

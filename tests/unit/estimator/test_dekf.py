@@ -459,3 +459,146 @@ def test_block_prediction_equals_the_general_form_and_is_exactly_symmetric(
     np.testing.assert_allclose(m2, m1, rtol=0, atol=1e-12)
     np.testing.assert_allclose(P2, P1, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(P2, np.swapaxes(P2, -1, -2))
+
+
+# --- (g) inverse_spd: both paths around the batch threshold, non-SPD input ------------------
+
+EPS = float(np.finfo(np.float64).eps)
+
+
+def random_spd(rng: np.random.Generator, batch: int, n: int, cond: float) -> FloatArray:
+    """(batch, n, n) exactly symmetric U diag(λ) Uᵀ, λ spanning [1, cond], times 10^[-3, 3]."""
+    U, _ = np.linalg.qr(rng.normal(size=(batch, n, n)))
+    lam = 10.0 ** rng.uniform(0.0, math.log10(cond), (batch, n))
+    lam[:, 0], lam[:, -1] = 1.0, cond  # condition number cond exactly (in exact arithmetic)
+    lam *= 10.0 ** rng.uniform(-3.0, 3.0, (batch, 1))
+    return dekf.symmetrize(U @ (lam[..., None] * np.swapaxes(U, -1, -2)))
+
+
+def assert_inverse(result: FloatArray, matrices: FloatArray, cond: float) -> None:
+    """Exactly symmetric, and each matrix within 10·κ·ε (max norm) of ``np.linalg.inv``."""
+    np.testing.assert_array_equal(result, np.swapaxes(result, -1, -2))
+    reference = np.linalg.inv(matrices)
+    err = np.abs(result - reference).max(axis=(-1, -2))
+    scale = np.abs(reference).max(axis=(-1, -2))
+    assert np.all(err <= 10.0 * cond * EPS * scale), float((err / (cond * EPS * scale)).max())
+
+
+@pytest.mark.parametrize("cond", [1e2, 1e8])
+@pytest.mark.parametrize("n", [4, 6])
+@pytest.mark.parametrize("batch", [63, 64, 65, 200])
+def test_inverse_spd_matches_numpy_around_the_batch_threshold(
+    batch: int, n: int, cond: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rng = np.random.default_rng(batch * 100 + n)
+    A = random_spd(rng, batch, n, cond)
+    lapack = dekf.symmetrize(np.linalg.inv(A))
+    if batch >= 64:  # the unrolled Cholesky: LAPACK is not called at all
+
+        def no_lapack(*_: object, **__: object) -> None:
+            raise AssertionError("np.linalg called for a batch >= 64")
+
+        monkeypatch.setattr(np.linalg, "inv", no_lapack)
+        monkeypatch.setattr(np.linalg, "cholesky", no_lapack)
+    X = dekf.inverse_spd(A)
+    monkeypatch.undo()
+    assert X.shape == A.shape
+    assert_inverse(X, A, cond)
+    if batch < 64:  # LAPACK's inverse, symmetrised
+        np.testing.assert_array_equal(X, lapack)
+    # leading axes are flattened: the same numbers, bit for bit
+    if batch % 4 == 0:
+        np.testing.assert_array_equal(
+            dekf.inverse_spd(A.reshape(4, -1, n, n)), X.reshape(4, -1, n, n)
+        )
+    # a mixed batch: every condition number from 1 to cond
+    mixed = np.stack([random_spd(rng, 1, n, c)[0] for c in np.geomspace(1.0, cond, batch)])
+    assert_inverse(dekf.inverse_spd(mixed), mixed, cond)
+
+
+def _bad_matrices(n: int, rng: np.random.Generator) -> dict[str, FloatArray]:
+    """Non-SPD matrices: the indefinite diag(1, −2, 3, …), the same rotated, two singular ones
+    (a zero pivot met mid-factorisation, and a zero last row/column)."""
+    indefinite = np.diag(np.arange(1.0, n + 1.0) * np.where(np.arange(n) == 1, -1.0, 1.0))
+    U, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    singular = np.eye(n) * 3.0
+    singular[:2, :2] = [[4.0, 2.0], [2.0, 1.0]]  # pivot 1 − 2·2/4 = 0 exactly
+    zero_last = np.diag(np.r_[np.ones(n - 1), 0.0])
+    return {
+        "indefinite": indefinite,
+        "indefinite_rotated": dekf.symmetrize(U @ indefinite @ U.T),
+        "singular": singular,
+        "zero_last": zero_last,
+    }
+
+
+@pytest.mark.parametrize("n", [4, 6])
+def test_inverse_spd_of_one_non_spd_matrix_is_nan(n: int) -> None:
+    for name, matrix in _bad_matrices(n, np.random.default_rng(n)).items():
+        alone = dekf.inverse_spd(matrix)  # (n, n): no batch axis
+        assert alone.shape == (n, n) and np.all(np.isnan(alone)), (name, alone)
+
+
+@pytest.mark.parametrize("n", [4, 6])
+@pytest.mark.parametrize("batch", [5, 63, 64, 200])
+def test_inverse_spd_non_spd_matrix_gives_nan_for_that_matrix_only(batch: int, n: int) -> None:
+    rng = np.random.default_rng(batch + n)
+    bad = _bad_matrices(n, rng)
+    A = random_spd(rng, batch, n, 1e6)
+    clean = dekf.inverse_spd(A)
+    where = rng.choice(batch, size=len(bad), replace=False)
+    mixed = A.copy()
+    for i, matrix in zip(where, bad.values(), strict=True):
+        mixed[i] = matrix
+    X = dekf.inverse_spd(mixed)
+    is_bad = np.zeros(batch, dtype=bool)
+    is_bad[where] = True
+    assert np.all(np.isnan(X[is_bad]))
+    # the other matrices are unaffected: the same bits as without the bad ones
+    np.testing.assert_array_equal(X[~is_bad], clean[~is_bad])
+    # and through the callers: the bad covariances' information is NaN, the rest unchanged
+    z, omega = dekf.information_form(np.ones((batch, n)), mixed)
+    assert np.all(np.isnan(omega[is_bad])) and np.all(np.isnan(z[is_bad]))
+    np.testing.assert_array_equal(omega[~is_bad], clean[~is_bad])
+    _, cov = dekf.state_form(z, omega)
+    assert np.all(np.isnan(cov[is_bad])) and np.all(np.isfinite(cov[~is_bad]))
+
+
+def test_inverse_spd_docstring_example_diag_1_minus2_3_4() -> None:
+    """NaN, not LAPACK's indefinite diag(1, −0.5, 1/3, 1/4), on both paths."""
+    P = np.diag([1.0, -2.0, 3.0, 4.0])
+    assert np.all(np.isnan(dekf.inverse_spd(P)))
+    assert np.all(np.isnan(dekf.inverse_spd(np.broadcast_to(P, (64, 4, 4)))))
+    np.testing.assert_allclose(np.linalg.inv(P).diagonal(), [1.0, -0.5, 1 / 3, 0.25])
+
+
+# --- (h) fusion: one weight matrix over one shared set of messages --------------------------
+
+
+def test_fusion_weight_matrix_over_shared_messages_hand_example() -> None:
+    # weights (R = 2, K = 2), messages (K, M = 1, n = 2): receiver r gets Σₖ W[r, k] message k
+    z = np.array([[[1.0, 2.0]], [[3.0, 6.0]]])
+    omega = np.array([[[[2.0, 0.0], [0.0, 2.0]]], [[[4.0, 1.0], [1.0, 4.0]]]])
+    W = np.array([[0.25, 0.75], [1.0, 0.0]])
+    z_f, omega_f = dekf.fuse(W, z, omega)
+    np.testing.assert_allclose(z_f, [[[2.5, 5.0]], [[1.0, 2.0]]])
+    np.testing.assert_allclose(omega_f, [[[[3.5, 0.75], [0.75, 3.5]]], [[[2.0, 0.0], [0.0, 2.0]]]])
+
+
+@pytest.mark.parametrize(("R", "K"), [(3, 3), (2, 5), (5, 2)])
+def test_fusion_weight_matrix_over_shared_messages_equals_row_by_row(R: int, K: int) -> None:
+    rng = np.random.default_rng(10 * R + K)
+    M, n = 3, 6
+    z = rng.normal(size=(K, M, n))
+    A = rng.normal(size=(K, M, n, n))
+    omega = dekf.symmetrize(A @ np.swapaxes(A, -1, -2) + np.eye(n))
+    W = rng.dirichlet(np.ones(K), size=R)  # rows sum to 1, W ≠ Wᵀ
+    z_f, omega_f = dekf.fuse(W, z, omega)
+    assert z_f.shape == (R, M, n) and omega_f.shape == (R, M, n, n)
+    for r in range(R):
+        np.testing.assert_allclose(z_f[r], np.einsum("k,kma->ma", W[r], z), rtol=1e-13)
+        np.testing.assert_allclose(omega_f[r], np.einsum("k,kmab->mab", W[r], omega), rtol=1e-13)
+        z_r, omega_r = dekf.fuse(W[r], z, omega)  # the companion's branch, one receiver
+        np.testing.assert_allclose(z_f[r], z_r, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(omega_f[r], omega_r, rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(omega_f, np.swapaxes(omega_f, -1, -2))

@@ -354,6 +354,97 @@ def test_convergence_hold_keeps_the_held_circle_while_sigma_is_large() -> None:
     np.testing.assert_allclose(diag.centre_velocity_ned_mps, [0.2, 0.2, 0.1], atol=1e-9)
 
 
+# Three targets, each with its own velocity: the mean (0.5, 0.533, −0.2) is none of the first's,
+# the last's, the per-axis median, max or min, nor the sum.
+MIXED_POSITION = np.array([[5.0, 0.0, 0.0], [40.0, 10.0, 0.0], [-10.0, 35.0, 0.0]])
+MIXED_VELOCITY = np.array([[1.0, -0.5, 0.0], [-0.2, 2.0, 0.3], [0.7, 0.1, -0.9]])
+HELD_CENTRE = np.array([100.0, -50.0, 0.0])
+
+
+def _mixed_step(
+    params: TrackerParams, sigma_m: FloatArray, velocity: FloatArray = MIXED_VELOCITY
+) -> tuple[TrackerState, StepDiagnostics]:
+    """One step of S rows (own message only) with the targets at MIXED_POSITION moving at
+    ``velocity`` (M, 3) and position σ ``sigma_m`` (S, M), the held circle at HELD_CENTRE."""
+    sig = np.atleast_2d(np.asarray(sigma_m, dtype=np.float64))
+    S, M = sig.shape
+    mean = np.broadcast_to(np.concatenate([MIXED_POSITION, velocity], axis=-1), (S, M, 6)).copy()
+    variance = np.concatenate([np.repeat(sig[..., None] ** 2 / 3.0, 3, -1), np.ones((S, M, 3))], -1)
+    cov = variance[..., None] * np.eye(6)
+    state = TrackerState(
+        mean=mean,
+        covariance=cov,
+        gamma_rad=np.ones(S),
+        gamma_rate_rad_s=np.full(S, 0.1),
+        held_centre_ned_m=np.broadcast_to(HELD_CENTRE, (S, 3)).copy(),
+        held_radius_m=np.full(S, 33.0),
+    )
+    z, omega = dekf.information_form(mean, cov)
+    msgs = InformationMessage(information_vector=z[:, None], information_matrix=omega[:, None])
+    none = np.zeros((S, 0))
+    position = np.broadcast_to(np.array([30.0, -40.0, -20.0]), (S, 3))
+    R = np.broadcast_to(euler_to_rotation(np.array([0.0, 0.0, 0.7])), (S, 3, 3))
+    new, _, _, diag = fuse_predict_control(
+        params, state, np.ones((S, 1)), msgs, none, none, none, np.zeros(S), position, R, 0.0
+    )
+    return new, diag
+
+
+def test_centre_velocity_is_the_mean_of_the_target_velocities() -> None:
+    """Eq. (16)'s q̄̂₂ is the mean of the estimated target velocities (all targets converged)."""
+    params = make_tracker_params(model=PAPER_MODEL, convergence_sigma_m=30.0)
+    small = np.array([5.0, 8.0, 12.0])  # σ (m): all converged
+    _, diag = _mixed_step(params, small)
+    assert bool(diag.converged[0])
+    mean_velocity = MIXED_VELOCITY.mean(axis=0)
+    np.testing.assert_allclose(diag.estimate_velocity_ned_mps[0], MIXED_VELOCITY, atol=1e-9)
+    np.testing.assert_allclose(diag.centre_velocity_ned_mps[0], mean_velocity, atol=1e-9)
+    for wrong in (MIXED_VELOCITY[0], MIXED_VELOCITY[-1], np.median(MIXED_VELOCITY, axis=0),
+                  MIXED_VELOCITY.max(axis=0), MIXED_VELOCITY.min(axis=0)):  # fmt: skip
+        assert np.abs(wrong - mean_velocity).max() > 0.1  # the data tell them apart
+    # The law sees only the mean: the same u with every target moving at the mean velocity …
+    _, diag_mean = _mixed_step(params, small, np.broadcast_to(mean_velocity, (3, 3)))
+    np.testing.assert_allclose(diag_mean.u_unsaturated, diag.u_unsaturated, rtol=0, atol=1e-9)
+    # … and one target 0.9 m/s faster north moves q̄̂₂ by 0.3 m/s, whichever target it is.
+    for j in range(3):
+        faster = MIXED_VELOCITY.copy()
+        faster[j, 0] += 0.9
+        _, diag_j = _mixed_step(params, small, faster)
+        np.testing.assert_allclose(
+            diag_j.centre_velocity_ned_mps[0], mean_velocity + np.array([0.3, 0.0, 0.0]), atol=1e-9
+        )
+        assert np.abs(diag_j.u_unsaturated - diag.u_unsaturated).max() > 0.05
+
+
+def test_convergence_needs_every_targets_sigma_below_the_threshold() -> None:
+    """The hold is released only when all targets' σ ≤ threshold (not any, first, last or mean);
+    each row of a batch decides for itself."""
+    params = make_tracker_params(model=PAPER_MODEL, convergence_sigma_m=30.0)
+    sigmas = np.array(
+        [
+            [10.0, 20.0, 28.0],  # all below: converged
+            [10.0, 34.0, 20.0],  # the middle one above (first, last, min, mean 21 below)
+            [34.0, 10.0, 20.0],  # the first above
+            [10.0, 20.0, 34.0],  # the last above
+            [31.0, 32.0, 33.0],  # all above
+        ]
+    )
+    new, diag = _mixed_step(params, sigmas)
+    np.testing.assert_allclose(diag.sigma_position_m, sigmas, rtol=1e-9)
+    np.testing.assert_array_equal(diag.converged, [True, False, False, False, False])
+    centre_now = MIXED_POSITION.mean(axis=0)
+    np.testing.assert_allclose(diag.centre_ned_m[0], centre_now, atol=1e-9)
+    np.testing.assert_allclose(new.held_centre_ned_m[0], centre_now, atol=1e-9)
+    np.testing.assert_allclose(diag.centre_velocity_ned_mps[0], MIXED_VELOCITY.mean(axis=0))
+    far = np.linalg.norm(MIXED_POSITION[:, :2] - centre_now[:2], axis=-1).max()
+    np.testing.assert_allclose(diag.radius_m[0], far + params.alpha_m)
+    for row in range(1, 5):  # held circle, no centre velocity
+        np.testing.assert_array_equal(diag.centre_ned_m[row], HELD_CENTRE)
+        np.testing.assert_array_equal(new.held_centre_ned_m[row], HELD_CENTRE)
+        assert float(diag.radius_m[row]) == 33.0
+        np.testing.assert_array_equal(diag.centre_velocity_ned_mps[row], 0.0)
+
+
 # --- predict_only ----------------------------------------------------------------------------
 
 

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from vehicle_sim.core import autopilot as ap
@@ -293,10 +294,23 @@ _floats = st.floats(allow_nan=True, allow_infinity=True, width=32)
 _op = st.one_of(
     st.tuples(st.just("arm"), st.booleans(), st.booleans()),
     st.tuples(st.just("mode"), st.integers(-1, 12)),
-    st.tuples(st.just("takeoff"), _floats),
+    st.tuples(st.just("takeoff"), st.one_of(st.floats(0.5, 60.0), _floats)),
     st.tuples(st.just("land")),
     st.tuples(st.just("rtl")),
+    # setpoints: well-formed ones (taken when flying in GUIDED), and anything at all
+    st.tuples(
+        st.just("rates"),
+        st.just(ap.ATTITUDE_MASK_RATES_THRUST),
+        st.floats(-2.0, 2.0),
+        st.floats(0.0, 1.0),
+    ),
     st.tuples(st.just("rates"), st.integers(0, 255), _floats, _floats),
+    st.tuples(
+        st.just("velocity"),
+        st.sampled_from([1, 8]),
+        st.sampled_from([3527, 1479, 2503]),
+        st.floats(-20.0, 20.0),
+    ),
     st.tuples(
         st.just("velocity"),
         st.sampled_from([1, 8, 0, 3]),
@@ -305,17 +319,52 @@ _op = st.one_of(
     ),
     st.tuples(st.just("tick"), st.floats(0.0, 5.0), st.floats(-60.0, 0.0)),
 )
+# Every sequence is played from four starts: on the ground as booted ("ground"), or after a
+# prefix that switches to GUIDED, arms and takes off to a drawn height ("taking_off"), climbs
+# there ("flying"), then sends a well-formed setpoint ("setpoint"): three of four plays begin in
+# the air, in every example.
+STARTS = ("ground", "taking_off", "flying", "setpoint")
 
 
-@settings(deadline=None)
-@given(st.lists(_op, max_size=40), st.sampled_from(["unicycle", "multirotor"]))
-def test_any_message_sequence_keeps_the_state_consistent(ops: list, model: str) -> None:
-    t = table(DISARM_DELAY=3)
+def _setpoint_for(model: str, level: float) -> tuple[Any, ...]:
+    """A setpoint the vehicle takes in GUIDED flight; ``level`` ∈ [0, 1] sets thrust / speed."""
+    if model == "unicycle":
+        return ("rates", ap.ATTITUDE_MASK_RATES_THRUST, 0.1, level)
+    return ("velocity", 1, ap.POSITION_MASK_VELOCITY, 20.0 * level - 10.0)
+
+
+def _prefix(start: str, model: str, height: float, level: float) -> list[tuple[Any, ...]]:
+    if start == "ground":
+        return []
+    ops: list[tuple[Any, ...]] = [("mode", int(ap.Mode.GUIDED)), ("arm", True, False),
+                                  ("takeoff", height)]  # fmt: skip
+    if start != "taking_off":
+        ops.append(("tick", 1.0, -height))  # at the takeoff height: takeoff complete
+    if start == "setpoint":
+        ops.append(_setpoint_for(model, level))
+    return ops
+
+
+def _play(
+    ops: list[tuple[Any, ...]], model: str, start: str, height: float = 20.0, level: float = 0.5
+) -> set[str]:
+    """Play ``ops`` on a vehicle booted on the ground, after the prefix of ``start`` (one of
+    :data:`STARTS`), checking the state after every message; returns the in-flight situations
+    met ("airborne", "rates", "velocity", "holding")."""
+    t = table(DISARM_DELAY=3, GUID_TIMEOUT=1.0)
+    v_min, v_max = t["HW_V_MIN"], t["HW_V_MAX"]
     s = ap.initial_state(airborne=False)
     now = 0.0
     position = GROUND.copy()
-    for op in ops:
+    met: set[str] = set()
+    prefix = _prefix(start, model, height, level)
+    for n, op in enumerate([*prefix, *ops]):
+        if prefix and n == len(prefix):  # the random part starts in the air
+            assert s.mode is ap.Mode.GUIDED and s.armed and not s.landed
+            assert s.takeoff_down_m == (-height if start == "taking_off" else None)
+            assert (s.setpoint is not None) == (start == "setpoint")
         kind = op[0]
+        taken: ap.Demand | None = None  # what a setpoint taken now must make the vehicle do
         if kind == "arm":
             s = ap.arm_disarm(s, t, arm=op[1], force=op[2], t_s=now).state
         elif kind == "mode":
@@ -327,16 +376,27 @@ def test_any_message_sequence_keeps_the_state_consistent(ops: list, model: str) 
         elif kind == "rtl":
             s = ap.return_to_launch(s, t_s=now).state
         elif kind == "rates":
-            s = ap.accept_attitude_target(
+            out = ap.accept_attitude_target(
                 s, t, vehicle_model=model, type_mask=op[1],  # type: ignore[arg-type]
                 body_rates_rad_s=(op[2], 0.0, op[3]), thrust=op[3], t_s=now,
-            ).state  # fmt: skip
+            )  # fmt: skip
+            s = out.state
+            if out.accepted:
+                surge = v_min + op[3] * (v_max - v_min)
+                taken = ap.Demand(ap.DemandKind.RATES, u=(surge, op[2], 0.0, op[3]))
         elif kind == "velocity":
-            s = ap.accept_position_target(
+            out = ap.accept_position_target(
                 s, vehicle_model=model, frame=op[1], type_mask=op[2],  # type: ignore[arg-type]
                 velocity_mps=(op[3], 0.0, 0.0), yaw_rad=op[3], yaw_rate_rad_s=op[3],
                 current_yaw_rad=0.0, t_s=now,
-            ).state  # fmt: skip
+            )  # fmt: skip
+            s = out.state
+            if out.accepted and op[2] != ap.POSITION_MASK_VELOCITY_YAW:  # (yaw: a P loop)
+                yaw_rate = op[3] if op[2] == ap.POSITION_MASK_VELOCITY_YAW_RATE else 0.0
+                taken = ap.Demand(
+                    ap.DemandKind.VELOCITY, velocity_ned_mps=(op[3], 0.0, 0.0),
+                    yaw_rate_rad_s=yaw_rate,
+                )  # fmt: skip
         else:
             now += op[1]
             position = np.array([0.0, 0.0, op[2] if not s.landed else 0.0])
@@ -344,9 +404,64 @@ def test_any_message_sequence_keeps_the_state_consistent(ops: list, model: str) 
         d = ap.demand(s, t, position_local_ned_m=position, yaw_rad=0.0)
         assert all(math.isfinite(x) for x in (*d.u, *d.velocity_ned_mps, d.yaw_rate_rad_s))
         assert s.mode in ap.Mode
+        # On the ground (or disarmed) the demand is GROUND; in the air it never is.
+        assert (d.kind is ap.DemandKind.GROUND) == (not s.armed or s.landed)
         if not s.armed:
             assert s.landed and d.kind is ap.DemandKind.GROUND and s.setpoint is None
+        if s.setpoint is not None:  # only taken, and kept, flying in GUIDED after the takeoff
+            assert s.mode is ap.Mode.GUIDED and s.armed and not s.landed
+            assert s.takeoff_down_m is None
+            # GUID_TIMEOUT: holding exactly when the last setpoint is older than the timeout
+            assert s.holding == (now - s.setpoint.t_s > t["GUID_TIMEOUT"])
+        if taken is not None:  # a setpoint just taken ends any hold and is flown at once
+            assert not s.holding and d == taken, (d, taken)
+        if s.takeoff_down_m is not None:  # to the takeoff height, climbing at most WPNAV_SPEED_UP
+            assert d.kind is ap.DemandKind.VELOCITY and d.velocity_ned_mps[:2] == (0.0, 0.0)
+            climb = max(-t["WPNAV_SPEED_UP"] / 100.0, s.takeoff_down_m - float(position[2]))
+            assert d.velocity_ned_mps[2] == climb
         if s.holding:
             assert s.mode is ap.Mode.GUIDED
+            assert d == ap.Demand(ap.DemandKind.VELOCITY)  # stopped: zero velocity and yaw rate
+            met.add("holding")
         if d.kind is ap.DemandKind.RATES:
             assert model == "unicycle" and s.mode is ap.Mode.GUIDED and 0.0 <= d.u[0] <= 10.0
+            met.add("rates")
+        if isinstance(s.setpoint, ap.VelocitySetpoint):
+            assert model == "multirotor"
+            if not s.holding:
+                assert d.velocity_ned_mps == s.setpoint.velocity_ned_mps
+                met.add("velocity")
+        if s.armed and not s.landed:
+            met.add("airborne")
+    return met
+
+
+@settings(deadline=None)
+@given(
+    st.lists(_op, max_size=40),
+    st.sampled_from(["unicycle", "multirotor"]),
+    st.floats(1.0, 60.0),
+    st.floats(0.0, 1.0),
+)
+def test_any_message_sequence_keeps_the_state_consistent(
+    ops: list[tuple[Any, ...]], model: str, height: float, level: float
+) -> None:
+    met = {start: _play(ops, model, start, height, level) for start in STARTS}
+    # In every example three plays begin in the air, one with a setpoint taken (and checked).
+    assert all("airborne" in met[start] for start in STARTS[1:])
+    assert ("rates" if model == "unicycle" else "velocity") in met["setpoint"]
+    for situation in ("airborne", "rates", "velocity", "holding"):  # --hypothesis-show-statistics
+        event(f"{situation}: {[s for s in STARTS if situation in met[s]]}")
+
+
+@pytest.mark.parametrize("model", ["unicycle", "multirotor"])
+def test_the_property_reaches_the_in_flight_checks(model: str) -> None:
+    """The checks of :func:`_play` in flight run: a setpoint taken after the takeoff prefix,
+    the GUID_TIMEOUT hold, a resumed setpoint; none taken while taking off or on the ground."""
+    setpoint = _setpoint_for(model, 0.8)
+    ops = [("tick", 0.5, -20.0), ("tick", 1.0, -20.0), setpoint]
+    flown = "rates" if model == "unicycle" else "velocity"
+    assert _play(ops, model, "setpoint") == {"airborne", "holding", flown}
+    assert _play(ops, model, "flying") == {"airborne", flown}  # no setpoint before the ticks
+    assert _play([setpoint], model, "taking_off") == {"airborne"}  # refused while taking off
+    assert _play([setpoint, *ops], model, "ground") == set()  # nothing is taken on the ground
