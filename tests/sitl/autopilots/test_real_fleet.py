@@ -17,7 +17,7 @@ One fleet per stack, in a private network namespace (``make test-autopilots``), 
 4. **Autopilot restart:** the companion reconnects, does not command the vehicle by itself, and
    engages again only when told (``track start``).
 
-Fleet time runs at ``SPEEDUP`` × the wall clock (the companions' host clock); waits are wall
+Fleet time runs at ``SPEEDUPS[stack]`` × the wall clock (the companions' host clock); waits are wall
 deadlines on conditions.
 """
 
@@ -53,7 +53,9 @@ from gcs.records import load_run_records, run_data_from_records
 pytestmark = [pytest.mark.autopilot, pytest.mark.timeout(1500)]
 
 N = 3
-SPEEDUP = 2.0
+#: Fleet seconds per wall second. PX4 fails over after COM_OF_LOSS_T = 0.5 wall seconds without
+#: offboard setpoints at any speedup (its rcS scales it): at 1× a busy machine's stalls stay clear.
+SPEEDUPS = {"arducopter": 2.0, "px4": 1.0}
 DT = 0.1
 TRACK_S = 200.0  # fleet seconds of tracking before the disturbances
 ENGAGE_WALL_S = 240.0
@@ -90,6 +92,7 @@ class RealFleet:
     """Autopilots, the targets-only simulator, companions and the test's Zenoh watcher."""
 
     stack: str
+    speedup: float
     directory: Path
     autopilots: AutopilotFleet
     hub: str
@@ -102,7 +105,7 @@ class RealFleet:
         argv = [
             sys.executable, "-m", "estimator", "--sysid", str(sysid), "--trackers", str(N),
             "--mavlink", self.autopilots.companion_url(sysid - 1), "--autostart",
-            "--speedup", repr(SPEEDUP), "--record", str(self.directory),
+            "--speedup", repr(self.speedup), "--record", str(self.directory),
             "--zenoh-listen", f"tcp/127.0.0.1:{self.zenoh_base + sysid}",
             "--zenoh-connect", self.hub,
         ]  # fmt: skip
@@ -119,7 +122,7 @@ class RealFleet:
 
     def fleet_t_to_unix(self, t_s: float, sysid: int = 1) -> float:
         epoch = self.status(sysid)["clock"]["epoch_unix_s"]
-        return float(epoch) + t_s / SPEEDUP
+        return float(epoch) + t_s / self.speedup
 
     def logs(self) -> str:
         parts = []
@@ -133,10 +136,11 @@ class RealFleet:
 
 @contextlib.contextmanager
 def _real_fleet(stack: str, build: AutopilotBuild, directory: Path) -> Iterator[RealFleet]:
-    plan = plan_fleet(build, N, directory, DEFAULT_ORIGIN, speedup=SPEEDUP)
+    speedup = SPEEDUPS[stack]
+    plan = plan_fleet(build, N, directory, DEFAULT_ORIGIN, speedup=speedup)
     zenoh = free_ports(1, socket.SOCK_STREAM)[0]
     with AutopilotFleet(plan) as autopilots:
-        fleet = RealFleet(stack, directory, autopilots, f"tcp/127.0.0.1:{zenoh}", zenoh)
+        fleet = RealFleet(stack, speedup, directory, autopilots, f"tcp/127.0.0.1:{zenoh}", zenoh)
         try:
             autopilots.start()
             fleet.sim = _spawn("sim", [
@@ -206,7 +210,7 @@ def _check_tracking(fleet: RealFleet, band: tuple[float, float]) -> dict[str, An
         # companion asks 1.2 wall seconds after the first (SPEEDUP× that in fleet time), and the
         # answer and the HEARTBEAT that shows OFFBOARD take up to about 2 s more.
         allowed = first_offboard if fleet.stack == "px4" else 0
-        assert allowed * DT <= 1.2 * SPEEDUP + 2.0, (s, allowed)
+        assert allowed * DT <= 1.2 * fleet.speedup + 2.0, (s, allowed)
         outside = [x["k"] for x in lines[allowed:] if not _in_offboard(fleet.stack, x["mode"])]
         # The step that sees the pilot's switch may still have sent one (the HEARTBEAT is
         # read at the step's start): none beyond that here, before any switch.
@@ -280,7 +284,7 @@ def _pilot_switch(fleet: RealFleet, sysid: int) -> None:
         kit.wait_for(sees_pilot, 10, "the companion to see the pilot", poll_s=0.0)
         # It never takes the vehicle back by itself: the mode stays the pilot's for 5 s of
         # fleet time (control: above, the vehicle was in GUIDED/OFFBOARD under the companion).
-        hold_until = time.monotonic() + 5.0 / SPEEDUP
+        hold_until = time.monotonic() + 5.0 / fleet.speedup
         while time.monotonic() < hold_until:
             gcs.heartbeats.pop(sysid, None)
             _pump(gcs, pilot, 0.1)
@@ -335,7 +339,7 @@ def _restart_autopilot(fleet: RealFleet, sysid: int) -> None:
                  "the companion to reconnect, idle")  # fmt: skip
     # Not commanding by itself: nothing is streamed for 10 s of fleet time...
     before = len(fleet.records(sysid))
-    time.sleep(10.0 / SPEEDUP)
+    time.sleep(10.0 / fleet.speedup)
     assert fleet.status(sysid).get("engagement") == "idle", fleet.status(sysid)
     idle_lines = fleet.records(sysid)[before:]
     assert all(not x["setpoint"] or x["setpoint"].get("hold") for x in idle_lines)
@@ -358,7 +362,7 @@ def test_three_companions_fly_a_real_stack(
             kit.wait_for(
                 lambda: min(int(fleet.status(s).get("k") or 0) for s in range(1, N + 1))
                 >= k0 + TRACK_S / DT,
-                TRACK_S / SPEEDUP * 3 + 60, f"{TRACK_S:g} s of tracking",
+                TRACK_S / fleet.speedup * 3 + 60, f"{TRACK_S:g} s of tracking",
             )  # fmt: skip
             metrics = _check_tracking(fleet, batch_band)
             print(stack, "RMSE t50_200", metrics["position_rmse_m"]["t50_200"], "band", batch_band)

@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.autopilot, pytest.mark.timeout(600)]
 
 REPO = Path(__file__).resolve().parents[3]
 DURATION_S = 30.0
-SPEEDUP = 2.0
+SPEEDUPS = {"arducopter": 2.0, "px4": 1.0}  # see test_real_fleet.py
 
 
 def _gcs(*args: str, env: dict[str, str] | None = None, timeout_s: float = 500) -> Any:
@@ -46,7 +46,7 @@ def test_up_flies_a_real_fleet_and_leaves_a_complete_run_folder(
     env = dict(os.environ, **{ENV_VARS[stack]: str(binary)})
     directory = tmp_path / "run"
     up = _gcs("up", "--autopilot", stack, "--vehicles", "3", "--no-monitor",
-              "--duration", repr(DURATION_S), "--speedup", repr(SPEEDUP),
+              "--duration", repr(DURATION_S), "--speedup", repr(SPEEDUPS[stack]),
               "--record", str(directory), env=env)  # fmt: skip
     assert up.returncode == 0, up.stdout + up.stderr[-4000:]
     assert "every companion tracks at t =" in up.stderr
