@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import importlib
 import itertools
 import json
@@ -607,7 +608,7 @@ def run_one(
         "exit_code": popen.returncode,
         "timed_out": timed_out,
         "wall_s": wall,
-        "run_folder": str(directory),
+        "run": directory.name,
         "log_tail": tail,
         "machine_before": before,
     }
@@ -617,7 +618,13 @@ def run_one(
         result["error"] = f"cannot read the run folder: {exc}"
         result["window"] = None
     window = result["window"]["unix_s"] if result.get("window") else None
-    result["cpu_percent_of_one_core"] = cpu_figures(sampler.samples, sampler.kinds, window)
+    cpu = cpu_figures(sampler.samples, sampler.kinds, window) if window else None
+    if cpu is None or cpu["intervals"] < 3:  # no window, or too short: the whole run
+        cpu = cpu_figures(sampler.samples, sampler.kinds, None)
+        cpu["over"] = "the whole run"
+    else:
+        cpu["over"] = "the tracking window"
+    result["cpu_percent_of_one_core"] = cpu
     result["sustained"] = sustained(result)
     return result
 
@@ -705,6 +712,35 @@ def print_run(stack: str, r: dict[str, Any]) -> None:
           f" m, final {_f(rm.get('final'), '.2f')} m; sustained: {r['sustained']}")  # fmt: skip
 
 
+def build_summary(build: AutopilotBuild) -> dict[str, Any]:
+    """The build by file name and SHA-256 (where it lives on this machine is no result)."""
+    files = {"binary": build.binary, "defaults": build.defaults}
+    out: dict[str, Any] = {"stack": build.stack}
+    for key, path in files.items():
+        if path is None:
+            out[key] = None
+            continue
+        digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+        out[key] = {"name": path.name, "sha256": digest}
+    return out
+
+
+def redact(value: Any, build: AutopilotBuild, runs: Path) -> Any:
+    """``value`` with the build's folders and the runs folder (paths of this machine) replaced
+    by ``<build>`` and ``<runs>`` in every string."""
+    names = {str(p.parent): "<build>" for p in (build.binary, build.defaults) if p is not None}
+    names[str(runs)] = "<runs>"
+    if isinstance(value, str):
+        for folder in sorted(names, key=len, reverse=True):
+            value = value.replace(folder, names[folder])
+        return value
+    if isinstance(value, dict):
+        return {k: redact(v, build, runs) for k, v in value.items()}
+    if isinstance(value, list):
+        return [redact(v, build, runs) for v in value]
+    return value
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     raw = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
@@ -754,11 +790,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print_run(build.stack, r)
                 tries.append(r)
                 load = other_load(r)
-                if load is None or load <= args.max_other_load or attempt == args.attempts:
+                if (load is not None and load <= args.max_other_load) or attempt == args.attempts:
                     break
-                again = f"(> {args.max_other_load:g}): running it again"
-                print(f"{PROG}: other work used {load:.0f} % of a core during the run {again}",
-                      file=sys.stderr)  # fmt: skip
+                limit = f"limit {args.max_other_load:g}"
+                print(f"{PROG}: other work used {_f(load, '.0f')} % of a core during the run "
+                      f"({limit}): running it again", file=sys.stderr)  # fmt: skip
             best = min(tries, key=lambda t: (other_load(t) is None, other_load(t) or 0.0))
             best["disturbed"] = (other_load(best) or 0.0) > args.max_other_load
             best["attempts"] = [attempt_summary(t) for t in tries]
@@ -785,10 +821,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     document = {
         "benchmark": "bench_stack",
         "autopilot": build.stack,
-        "build": {
-            "binary": str(build.binary),
-            "defaults": None if build.defaults is None else str(build.defaults),
-        },
+        "build": build_summary(build),
         "vehicles": args.vehicles,
         "seconds": args.seconds,
         "machine": {
@@ -807,11 +840,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             "companion_missed_fraction_max": SUSTAINED_MISSED,
         },
         "highest_speedup_sustained": highest,
-        "runs": [{k: v for k, v in r.items() if k != "run_folder" or keep} for r in results],
+        "runs": results,
     }
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(document, indent=2) + "\n")
+        args.out.write_text(json.dumps(redact(document, build, runs), indent=2) + "\n")
         print(f"{PROG}: wrote {args.out}")
     return 0 if results and all(r["exit_code"] == 0 for r in results) else 1
 
