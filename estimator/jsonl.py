@@ -1,4 +1,4 @@
-"""Append-only JSON Lines record files (DESIGN.md §6), cheap enough for a 10 Hz loop.
+"""Append-only JSON Lines record files (docs/design.md §6), cheap enough for a 10 Hz loop.
 
 A companion writes one record per filter step, with the fused messages' information matrices
 in it: ~7 kB a line. ``json.dumps`` takes ~130 µs for that (a tenth of the companion's CPU per

@@ -4,7 +4,7 @@ Zenoh (and MAVLink) deliver on their own threads; callbacks only ``put`` here an
 runtime reads at the start of its tick (STYLE.md "one way for the data to flow"):
 
 - :class:`StepMailbox`: DEKF and γ messages kept per (peer, k) for the last few steps, so peers
-  one or two steps apart still fuse (DESIGN.md §5);
+  one or two steps apart still fuse (docs/design.md §5);
 - :class:`LatestMailbox`: poses and status, the latest per peer with its age;
 - :class:`DropCounters`: why messages were dropped (wire reasons, "stale", "late", …).
 

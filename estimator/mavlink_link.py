@@ -52,7 +52,7 @@ __all__ = [
 _LOG = logging.getLogger(__name__)
 _M: Any = mavutil.mavlink
 
-#: AUTOPILOT_VERSION vendor/product ids of the Hullwatch simulator ("HW", "SI"; DESIGN.md §4).
+#: AUTOPILOT_VERSION vendor/product ids of the Hullwatch simulator ("HW", "SI"; docs/design.md §4).
 HULLWATCH_VENDOR_ID: Final = 0x4857
 HULLWATCH_PRODUCT_ID: Final = 0x5349
 COMPANION_COMPONENT: Final = 191  # MAV_COMP_ID_ONBOARD_COMPUTER

@@ -1,4 +1,4 @@
-"""Zenoh session helpers: the only module of Hullwatch that imports zenoh (DESIGN.md §5).
+"""Zenoh session helpers: the only module of Hullwatch that imports zenoh (docs/design.md §5).
 
 :class:`PeerBus` wraps one zenoh session with bytes-in/bytes-out calls; payloads are built and
 checked by :mod:`estimator.wire`. Endpoint defaults (one machine, no router):
@@ -161,7 +161,7 @@ def default_endpoints(
     host: str = DEFAULT_HOST,
     base_port: int = DEFAULT_BASE_PORT,
 ) -> ZenohOptions:
-    """The design's default endpoints for one process on one machine (DESIGN.md §5).
+    """The design's default endpoints for one process on one machine (docs/design.md §5).
 
     Raises
     ------

@@ -1,4 +1,4 @@
-"""Hullwatch wire formats: every Zenoh payload of the fleet (DESIGN.md §5).
+"""Hullwatch wire formats: every Zenoh payload of the fleet (docs/design.md §5).
 
 This module is the protocol a sensor driver, a simulator, a companion or a ground station speaks.
 It is pure (struct + numpy + json, no sockets, no zenoh), so ``vehicle_sim`` and ``gcs`` may
@@ -191,7 +191,7 @@ class MessageType(enum.IntEnum):
 
 
 class ClockKind(enum.IntEnum):
-    """Lockstep handshake kinds on ``…/clock`` (DESIGN.md §2)."""
+    """Lockstep handshake kinds on ``…/clock`` (docs/design.md §2)."""
 
     STEP = 1  # simulator: step k starts at fleet time t
     ACK = 2  # companion <sender>: step k done, setpoint with MAVLink seq sent
@@ -535,7 +535,7 @@ class TruthMessage:
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class ClockMessage:
-    """Lockstep handshake and fleet epoch on ``…/clock`` (DESIGN.md §2).
+    """Lockstep handshake and fleet epoch on ``…/clock`` (docs/design.md §2).
 
     STEP: the simulator (sender 0) starts step k at fleet time t_s. ACK: companion ``sender``
     finished step k and sent its setpoint with MAVLink sequence ``setpoint_sequence``. EPOCH:
@@ -1129,7 +1129,7 @@ def decode_reply(payload: bytes | bytearray | memoryview) -> CommandReply:
 
 
 # ----------------------------------------------------------------------------------------------
-# key expressions (DESIGN.md §5)
+# key expressions (docs/design.md §5)
 
 KEY_PREFIX: Final = "hullwatch"
 KeyKind = Literal["dekf", "gamma", "pose", "status", "ranges", "cmd"]

@@ -1,6 +1,6 @@
 """``hullwatch-gcs arm | disarm | mode | takeoff | land | rtl | track`` (issue 5 §3).
 
-MAVLink commands go to the simulator's command port (``udpout:127.0.0.1:18570``, DESIGN.md §4) as
+MAVLink commands go to the simulator's command port (``udpout:127.0.0.1:18570``, design §4) as
 the GCS (sysid 255) and wait for COMMAND_ACK; ``--all`` first discovers the vehicles from their
 heartbeats. ``track start|stop`` query each companion's ``…/uav/<sysid>/cmd`` queryable over
 Zenoh. Every failure is one line on stderr with a distinct exit code:

@@ -1,6 +1,6 @@
 """``hullwatch-gcs up``: the whole demo with one command (issue 5 §1).
 
-Starts, on loopback with Zenoh in peer mode and no router (DESIGN.md §4–§5):
+Starts, on loopback with Zenoh in peer mode and no router (docs/design.md §4–§5):
 
 1. one companion per UAV (``python -m estimator --autostart``), each listening on Zenoh port
    ``zenoh_port + sysid`` and connecting to the simulator's ``zenoh_port``;
@@ -56,7 +56,7 @@ _READY_WAIT_S = 30.0  # a companion must print "ready" within this (wall)
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Ports:
-    """The loopback ports of one ``up`` (DESIGN.md §4–§5 defaults)."""
+    """The loopback ports of one ``up`` (docs/design.md §4–§5 defaults)."""
 
     companion_base: int = 14540  # vehicle i's companion link: UDP base + i
     gcs: int = 14550  # the monitor's UDP port (the simulator's GCS target)

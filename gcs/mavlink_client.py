@@ -1,4 +1,4 @@
-"""The ground station's MAVLink adapter: the only pymavlink import of ``gcs`` (DESIGN.md §1, §4).
+"""The ground station's MAVLink adapter: the only pymavlink import of ``gcs`` (design §1, §4).
 
 :class:`MavlinkClient` opens a pymavlink connection from a URL users know (``udpin:``,
 ``udpout:``, ``udp:``, ``udpbcast:``, ``tcp:``, ``tcpin:``, or a serial device with a baud rate,

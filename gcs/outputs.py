@@ -1,7 +1,7 @@
 """Write a run folder's products: metrics.json, the figures (PNG) and CSV time series.
 
 Shared by ``batch`` and (later) ``report``, so both leave the same files with the same
-definitions (DESIGN.md §6).
+definitions (docs/design.md §6).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Read a run folder's records (DESIGN.md §6) into the batch runner's :class:`RunData`.
+"""Read a run folder's records (docs/design.md §6) into the batch runner's :class:`RunData`.
 
 Pure parsing and numpy: ``truth.jsonl`` (simulator) and ``companion-<sysid>.jsonl`` (one per
 companion) become one seed of a :class:`gcs.metrics.RunData`, aligned on fleet time: sample k is

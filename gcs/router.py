@@ -3,7 +3,7 @@
 No ``zenohd`` is packaged in the registries Hullwatch uses, but a zenoh session opened in router
 mode routes for its clients (NOTES.md). The router listens on one or more endpoints
 (``tcp/0.0.0.0:7447``, ``tls/0.0.0.0:7447`` …); companions, the simulator and the ground station
-connect to it in client mode (DESIGN.md §5). ``zenohd`` stays the production alternative: it
+connect to it in client mode (docs/design.md §5). ``zenohd`` stays the production alternative: it
 reads the same JSON5 config files.
 
 Security is zenoh's and comes from a config file (``--zenoh-config``): TLS endpoints, mutual TLS

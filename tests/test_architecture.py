@@ -1,4 +1,5 @@
-"""Import boundaries of the architecture (DESIGN.md §1), checked on the source, not by convention.
+"""Import boundaries of the architecture (docs/design.md §1), checked on the source, not by
+convention.
 
 - estimator imports neither vehicle_sim nor gcs;
 - vehicle_sim imports only estimator's pure core and its protocol modules (wire, peer_bus);

@@ -1,10 +1,10 @@
 """The simulator's MAVLink 2 adapter: sockets, per-link encoders, parsing, routing, streams.
 
-The only module of ``vehicle_sim`` that imports pymavlink (DESIGN.md §1, STYLE.md). Everything
+The only module of ``vehicle_sim`` that imports pymavlink (docs/design.md §1, STYLE.md). Everything
 leaving it is plain Python: :class:`Incoming` carries a message's type name and fields as a dict,
 so the runtime never sees a pymavlink object.
 
-Links (DESIGN.md §4): vehicle i (0-based) has
+Links (docs/design.md §4): vehicle i (0-based) has
 
 - a companion ("API") link: its own UDP socket (bound to ``companion_bind_base + i``, or an
   ephemeral port) sending to ``companion_host:companion_base + i``;
@@ -232,7 +232,7 @@ class StreamSchedule:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class EndpointConfig:
-    """Addresses and ports of all links (DESIGN.md §4 defaults)."""
+    """Addresses and ports of all links (docs/design.md §4 defaults)."""
 
     vehicles: int
     link: Literal["udp", "tcp"] = "udp"

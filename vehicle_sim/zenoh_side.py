@@ -53,7 +53,7 @@ _POSE_BACKLOG = 8192
 
 
 class TruthRecorder:
-    """Writes ``truth.jsonl`` (DESIGN.md §6), one line per step, flushed every ``flush_every``."""
+    """Writes ``truth.jsonl`` (design §6), one line per step, flushed every ``flush_every``."""
 
     def __init__(self, directory: Path, *, flush_every: int = 10) -> None:
         directory.mkdir(parents=True, exist_ok=True)

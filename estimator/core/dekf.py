@@ -10,7 +10,8 @@ them (correction, fusion) — the messages exchanged between trackers are exactl
 The prediction (lines 19–21) is done in the algebraically equal covariance form
 ``Ω_{k+1|k} = (F Ω_{k|k}⁻¹ Fᵀ + Q)⁻¹``: line 20 as written, ``W − W F (Ω + Fᵀ W F)⁻¹ Fᵀ W`` with
 ``W = Q⁻¹ ≈ 5·10⁶`` at Δt = 0.1 s, subtracts two nearly equal huge matrices and loses most of
-its digits (DESIGN.md §3). :func:`predict_information_literal` keeps the literal form for tests.
+its digits (docs/design.md §3). :func:`predict_information_literal` keeps the literal form
+for tests.
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ def correct(
     tracker_position_ned_m: FloatArray,
     range_sigma_m: float,
 ) -> tuple[FloatArray, FloatArray]:
-    """Correction, Algorithm 1 lines 6–11 (V read as R⁻¹ = 1/σ², DESIGN.md §3).
+    """Correction, Algorithm 1 lines 6–11 (V read as R⁻¹ = 1/σ², docs/design.md §3).
 
     Parameters
     ----------
@@ -182,7 +183,7 @@ def metropolis_weights(adjacency: BoolArray) -> FloatArray:
     """Metropolis weights π[i, n] = 1/(1 + max(dᵢ, dₙ)) on edges, π[i, i] = 1 − Σₙ π[i, n].
 
     ``adjacency`` (..., N, N) is symmetric with a False diagonal (self loops are ignored).
-    The result is symmetric and doubly stochastic (DESIGN.md §3).
+    The result is symmetric and doubly stochastic (docs/design.md §3).
     """
     adj = np.asarray(adjacency, dtype=bool).copy()
     n = adj.shape[-1]
@@ -201,7 +202,7 @@ def metropolis_row(own_degree: int, peer_degrees: FloatArray, missing_peers: int
     The full Metropolis row over the live neighbours is ``1/(1 + max(dᵢ, dₙ))`` per neighbour
     and the rest on self. A neighbour whose message for step k is missing has an unknown degree;
     it is assumed equal to ``own_degree``, its weight dropped, and the row renormalised over
-    the messages present (DESIGN.md §3).
+    the messages present (docs/design.md §3).
     """
     peers = np.asarray(peer_degrees, dtype=np.float64)
     w_peers = 1.0 / (1.0 + np.maximum(float(own_degree), peers))

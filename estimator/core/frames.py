@@ -1,4 +1,4 @@
-"""Flat-earth conversion between geodetic coordinates and the fleet NED frame (DESIGN.md §2).
+"""Flat-earth conversion between geodetic coordinates and the fleet NED frame (docs/design.md §2).
 
 The fleet frame is NED (x north, y east, z down, metres) about the scenario's origin. Positions
 are linearised at the origin with the WGS-84 local radii of curvature at the origin latitude:

@@ -1,7 +1,7 @@
 """Cooperative pursuit: consensus on γ (eq. 11–14), pursuit error (eq. 15), control law (eq. 16–17).
 
 All functions are batched over leading axes and use the fleet NED frame; the body frame is FRD
-and ε is in body FRD, unconverted (DESIGN.md §2). ``rotation`` is R(p₂), body → NED.
+and ε is in body FRD, unconverted (docs/design.md §2). ``rotation`` is R(p₂), body → NED.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def gamma_acceleration(
 ) -> FloatArray:
     """Eq. (14): γ̈ = −k_γ e_γ + ê_pᵀ Rᵀ r′(γ) [/ ‖r′(γ)‖²] + v̇_c.
 
-    With ``normalised`` (the default reading, DESIGN.md §3) the coupling term is divided by
+    With ``normalised`` (the default reading, docs/design.md §3) the coupling term is divided by
     ‖r′‖² = r², which makes V = ½‖ê_p‖² + ½ r² e_γ² a Lyapunov function (V̇ = −ê_pᵀK_pê_p −
     k_γ r² e_γ²) and keeps the loop stable at a 10 Hz control rate.
     """

@@ -1,6 +1,6 @@
 """Target motion and measurement models (paper eq. 2–4) in the fleet NED frame.
 
-Two models (DESIGN.md §3):
+Two models (docs/design.md §3):
 
 * ``"paper"`` — the paper's 6-state 3-D constant-velocity model, state
   ``[north, east, down, v_north, v_east, v_down]``.
@@ -8,7 +8,7 @@ Two models (DESIGN.md §3):
   state ``[north, east, v_north, v_east]``.
 
 The continuous model eq. (2) ``q̇ = A q + w`` is discretised exactly: ``F = expm(A Δt)`` and the
-white-noise-acceleration covariance ``Q = q̃ [[Δt³/3, Δt²/2], [Δt²/2, Δt]] ⊗ I`` (DESIGN.md §3).
+white-noise-acceleration covariance ``Q = q̃ [[Δt³/3, Δt²/2], [Δt²/2, Δt]] ⊗ I`` (docs/design.md §3).
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class TargetModel:
         return F
 
     def process_noise(self, dt_s: float, q_tilde: float) -> FloatArray:
-        """Q_t: white-noise acceleration of intensity q̃ (m²/s³), DESIGN.md §3."""
+        """Q_t: white-noise acceleration of intensity q̃ (m²/s³), docs/design.md §3."""
         _check_dt(dt_s)
         if not (np.isfinite(q_tilde) and q_tilde > 0):
             raise ValueError("q_tilde must be finite and > 0 (W = Q⁻¹ must exist)")

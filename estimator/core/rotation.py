@@ -1,6 +1,6 @@
 """Rotation math shared by the simulator and the companions.
 
-Conventions (DESIGN.md §2): body frame FRD, fleet frame NED, attitude as ZYX Euler angles
+Conventions (docs/design.md §2): body frame FRD, fleet frame NED, attitude as ZYX Euler angles
 ``[φ, θ, ψ]`` (roll, pitch, yaw) with ``R = Rz(ψ) Ry(θ) Rx(φ)`` mapping body → NED. Attitude is
 integrated as a rotation matrix, ``Ṙ = R S(ω)`` with the exponential map per step, because rows
 4–6 of the paper's eq. (1) (the Euler-rate form) are singular at θ = ±90°.

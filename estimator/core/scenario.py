@@ -4,7 +4,7 @@ Pure (no file I/O here: the shells read the file with :mod:`tomllib` and pass th
 :func:`load_scenario` is the one convenience that reads a path). Unknown keys, wrong types and
 non-physical values raise :class:`ScenarioError` with one line naming the key.
 
-The defaults are the paper's Section IV in the fleet NED frame (DESIGN.md §2–3).
+The defaults are the paper's Section IV in the fleet NED frame (docs/design.md §2–3).
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ class FilterConfig:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ControlConfig:
-    """Pursuit and consensus law (eq. 9–17); open values from DESIGN.md §3."""
+    """Pursuit and consensus law (eq. 9–17); open values from docs/design.md §3."""
 
     epsilon_body_m: Vec3 = (-1.0, -1.0, 0.0)
     omega_bar_rad_s: float = 0.1
@@ -300,7 +300,7 @@ def paper_scenario(case: CaseName = "spread", trackers: int = 3, **overrides: An
     return Scenario(name=case, trackers=trackers, vessels=_paper_vessels(case), **overrides)
 
 
-# --- initial states (DESIGN.md §3) -------------------------------------------------------
+# --- initial states (docs/design.md §3) -------------------------------------------------------
 
 #: The paper's p₀ = [x, y, h, φ, θ, ψ] (third entry read as height) and γ(0).
 PAPER_TRACKERS: tuple[tuple[tuple[float, ...], float], ...] = (

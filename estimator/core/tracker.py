@@ -175,7 +175,7 @@ def initial_tracker_state(
     prior_covariance: FloatArray,
     gamma0_rad: FloatArray,
 ) -> TrackerState:
-    """Algorithm 1 lines 1–4 plus γ(0), γ̇(0) = ω̄ (DESIGN.md §3).
+    """Algorithm 1 lines 1–4 plus γ(0), γ̇(0) = ω̄ (docs/design.md §3).
 
     ``prior_mean`` (..., M, n) and ``prior_covariance`` (..., M, n, n) broadcast against
     ``gamma0_rad`` (...). The first held circle is the one around the prior means.
@@ -296,7 +296,7 @@ def fuse_predict_control(
     )
     u = guidance.saturate(u_raw, params.u_min, params.u_max)
 
-    # γ dynamics (eq. 14), semi-implicit Euler; the literal form needs substeps (DESIGN.md §3),
+    # γ dynamics (eq. 14), semi-implicit Euler; the literal form needs substeps (docs/design.md §3),
     # counted per element so a row never depends on the rest of the batch.
     normalised = params.gamma_dynamics == "normalised"
     if normalised:

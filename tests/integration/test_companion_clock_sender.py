@@ -1,4 +1,4 @@
-"""Lockstep is paced by the simulator only (DESIGN.md §2): a STEP on ``…/clock`` from any other
+"""Lockstep is paced by the simulator only (docs/design.md §2): a STEP on ``…/clock`` from any other
 sender — the companion's own sysid, a peer's, a stray process's — is dropped and counted
 (``clock_sender``), so the companion's k never jumps to it, while the real simulator's STEPs keep
 it stepping (the control). Without the check one forged STEP k = 10⁷ is obeyed within a second:

@@ -1,4 +1,4 @@
-"""``--epoch auto`` with autopilots other than the simulator (DESIGN.md §2 "Fleet time"): the
+"""``--epoch auto`` with autopilots other than the simulator (docs/design.md §2 "Fleet time"): the
 first companion announces its epoch on ``…/clock``, a later one adopts it, so both number their
 filter steps alike and fuse each other's messages of the same k. Without the announcement the
 second companion's epoch would be its own first Unix second, seconds later: its k would lag by

@@ -93,7 +93,7 @@ def test_once_json(sim: SimProcess) -> None:
     for v in vehicles:
         assert v["mode"] == "STABILIZE" and v["armed"] is False
         assert v["autopilot"] == "ArduPilot"
-        # Default home is ArduPilot SITL's (DESIGN.md §2); vehicles 5 m apart to the east.
+        # Default home is ArduPilot SITL's (docs/design.md §2); vehicles 5 m apart to the east.
         assert v["lat_deg"] == pytest.approx(-35.363262, abs=1e-5)
         assert v["height_m"] == pytest.approx(0.0, abs=0.1)
         assert 0.0 <= v["loss_fraction"] < 0.05

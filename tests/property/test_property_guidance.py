@@ -1,7 +1,7 @@
 """Hypothesis properties of the pursuit law (estimator.core.guidance).
 
 V = ½‖ê_p‖² + ½ r² e_γ² is a Lyapunov function of the normalised eq. (14) with the law of
-eq. (16), unsaturated: V̇ = −ê_pᵀ K_p ê_p − k_γ r² e_γ² ≤ 0 (DESIGN.md §3). ė_p is computed
+eq. (16), unsaturated: V̇ = −ê_pᵀ K_p ê_p − k_γ r² e_γ² ≤ 0 (docs/design.md §3). ė_p is computed
 here from the unicycle kinematics (ṗ = R[v, 0, 0]ᵀ, Ṙ = R S(ω)) and the moving reference point
 (ṗ_d = r′(γ) γ̇ + q̄̇), not from the code's own formulas.
 """

@@ -1,6 +1,6 @@
 """A small ArduCopter-like autopilot: modes, arming, navigation commands, setpoints, failsafe.
 
-Pure state machine (DESIGN.md §4): every function takes the current :class:`AutopilotState`, the
+Pure state machine (design §4): every function takes the current :class:`AutopilotState`, the
 :class:`ParameterTable` and the sim time ``t_s`` and returns a new state plus the command result
 and the STATUSTEXT events to send; nothing here reads a clock or touches a socket. Positions are
 in the vehicle's *local* NED frame, whose origin is its home (so home is ``[0, 0, 0]`` and the

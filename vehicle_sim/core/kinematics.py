@@ -1,7 +1,7 @@
 """The paper's tracker kinematics, eq. (1): a 3-D unicycle driven by surge speed and body rates.
 
 Input ``u = [v, p, q, r]``: surge speed v (m/s, along body x) and body rates p, q, r (rad/s).
-In NED (DESIGN.md §2) rows 1–3 of eq. (1) are ``ṗ = R · [v, 0, 0]ᵀ`` (the paper's third row is
+In NED (docs/design.md §2) rows 1–3 of eq. (1) are ``ṗ = R · [v, 0, 0]ᵀ`` (the paper's third row is
 the height rate ḣ = sin θ · v = −ḋ); rows 4–6 are the ZYX Euler rates, integrated here as a
 rotation (``Ṙ = R S(ω)``, exponential map) so that θ = ±90° is harmless.
 """

@@ -6,7 +6,7 @@ norm and vertical separately), the velocity relaxes toward it with a first-order
 constant τ, the resulting acceleration is clipped by norm, and the yaw rate is clipped. It also
 reports the roll and pitch a multirotor needs to produce the horizontal acceleration.
 
-Tilt sign convention (body FRD, ZYX Euler angles, DESIGN.md §2): positive pitch is nose up and
+Tilt sign convention (body FRD, ZYX Euler angles, docs/design.md §2): positive pitch is nose up and
 positive roll is right wing down. Thrust points along −z_body, so accelerating forward needs a
 nose-down (negative) pitch and accelerating to the right needs a positive roll:
 ``pitch = −atan(a_forward / g)``, ``roll = atan(a_right · cos(pitch) / g)``, where

@@ -124,7 +124,7 @@ class ConstantVelocityVessel:
 
     Sampled exactly on a uniform grid of step Δt: per horizontal axis,
     ``[x, v]⁺ = [[1, Δt], [0, 1]] [x, v] + w`` with ``w ~ N(0, q̃ [[Δt³/3, Δt²/2], [Δt²/2, Δt]])``
-    (the design's Q, DESIGN.md §3). The down axis carries no noise (a surface vessel stays on
+    (the design's Q, docs/design.md §3). The down axis carries no noise (a surface vessel stays on
     its plane; use ``initial_position_ned_m[2] = 0`` and ``initial_velocity_ned_mps[2] = 0`` for
     z = 0). The initial state is the state at the grid's first time.
 

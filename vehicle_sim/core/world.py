@@ -1,6 +1,6 @@
 """The simulated world: N vehicles, M vessels and the vehicles' range sensors, stepped with Δt.
 
-Pure (DESIGN.md §1): the world state is an immutable value; :func:`step_world` advances it by
+Pure (docs/design.md §1): the world state is an immutable value; :func:`step_world` advances it by
 one physics step given each vehicle's :class:`~vehicle_sim.core.autopilot.Demand` (held over the
 step), batched over vehicles — no Python loop over vehicles on the hot path. Positions are in
 the fleet NED frame about the scenario origin; each vehicle's home (its local origin) is a fleet
@@ -257,7 +257,7 @@ def build_world(
 ) -> tuple[WorldConfig, WorldState]:
     """The world of ``scenario`` with ``vehicles`` UAVs (sysids 1…N).
 
-    ``airborne``: the scenario's ``paper_safe`` initial states (DESIGN.md §3); otherwise every
+    ``airborne``: the scenario's ``paper_safe`` initial states (docs/design.md §3); otherwise every
     vehicle sits at its home. Random vessels are sampled on ``steps`` steps (default: the
     scenario's).
     """
@@ -571,7 +571,7 @@ def measure(
 
 
 def truth_record(state: WorldState, config: WorldConfig) -> dict[str, Any]:
-    """One line of ``truth.jsonl`` (DESIGN.md §6) for this step."""
+    """One line of ``truth.jsonl`` (docs/design.md §6) for this step."""
     attitude = state.attitude_rad
     return {
         "t_s": round(state.t_s, 9),

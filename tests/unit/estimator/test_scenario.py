@@ -88,7 +88,7 @@ def test_paper_defaults() -> None:
         paper_scenario("diverge")  # type: ignore[arg-type]
 
 
-# --- initial states (DESIGN.md §3) -----------------------------------------------------------
+# --- initial states (docs/design.md §3) -----------------------------------------------------------
 
 
 def test_initial_tracker_states_paper() -> None:
