@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from estimator.core import cli_values
+from estimator.core.frames import GeodeticOrigin
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from gcs.processes import Launcher as _Launcher
 from gcs.processes import StopFlag as _Stop
@@ -257,18 +258,10 @@ def run(args: argparse.Namespace) -> int:
     if conflict is not None:
         print(f"{_PROG}: error: {conflict}", file=sys.stderr)
         return EXIT_FAILURE
-    directory: Path = args.record or _default_folder()
-    if directory.is_dir() and any(
-        (directory / name).exists() for name in ("truth.jsonl", "mavlink.tlog", MANIFEST_FILE)
-    ):
-        print(f"{_PROG}: error: {directory} already holds a run; choose another --record DIR",
-              file=sys.stderr)  # fmt: skip
-        return EXIT_USAGE
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"{_PROG}: error: cannot create {directory}: {exc.strerror}", file=sys.stderr)
-        return EXIT_FAILURE
+    folder = run_folder(args)
+    if isinstance(folder, int):
+        return folder
+    directory = folder
     manifest: dict[str, Any] = {
         "program": "hullwatch-gcs up",
         "case": None if args.scenario is not None else (args.case or "spread"),
@@ -292,14 +285,8 @@ def run(args: argparse.Namespace) -> int:
         },
         "wall_s": None,
     }
-    if args.scenario is not None:
-        try:
-            shutil.copyfile(args.scenario, directory / "scenario.toml")
-        except OSError as exc:
-            print(f"{_PROG}: error: cannot copy {args.scenario}: {exc.strerror}", file=sys.stderr)
-            return EXIT_FAILURE
-        manifest["scenario_file"] = "scenario.toml"
-    _write_manifest(directory, manifest)
+    if not save_manifest(args, directory, manifest):
+        return EXIT_FAILURE
 
     stop = _Stop()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -355,7 +342,7 @@ def run(args: argparse.Namespace) -> int:
             "--zenoh-listen", hub,
         ]  # fmt: skip
         if args.origin is not None:
-            sim_argv.append(f"--origin={_origin_text(args.origin)}")
+            sim_argv.append(f"--origin={origin_text(args.origin)}")
         if args.lockstep:
             sim_argv.append("--lockstep")
         else:
@@ -423,7 +410,40 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
-def _origin_text(origin: Any) -> str:
+def run_folder(args: argparse.Namespace) -> Path | int:
+    """The run folder (``--record DIR`` or a new ``runs/<timestamp>/``), created; or the exit
+    code after one line: it already holds a run, or it cannot be created."""
+    directory: Path = args.record or _default_folder()
+    if directory.is_dir() and any(
+        (directory / name).exists() for name in ("truth.jsonl", "mavlink.tlog", MANIFEST_FILE)
+    ):
+        print(f"{_PROG}: error: {directory} already holds a run; choose another --record DIR",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_USAGE
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"{_PROG}: error: cannot create {directory}: {exc.strerror}", file=sys.stderr)
+        return EXIT_FAILURE
+    return directory
+
+
+def save_manifest(args: argparse.Namespace, directory: Path, manifest: dict[str, Any]) -> bool:
+    """Copy ``--scenario`` into the folder (``scenario.toml``) and write ``run.json``; False
+    after one line if the copy failed."""
+    if args.scenario is not None:
+        try:
+            shutil.copyfile(args.scenario, directory / "scenario.toml")
+        except OSError as exc:
+            print(f"{_PROG}: error: cannot copy {args.scenario}: {exc.strerror}", file=sys.stderr)
+            return False
+        manifest["scenario_file"] = "scenario.toml"
+    _write_manifest(directory, manifest)
+    return True
+
+
+def origin_text(origin: GeodeticOrigin) -> str:
+    """``LAT,LON,ALT`` for a child's ``--origin=`` (exact floats)."""
     return f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
 
 
@@ -431,7 +451,7 @@ def _shared_world_options(args: argparse.Namespace) -> list[str]:
     """The companions' --origin and --target-model, as given to ``up``."""
     out: list[str] = []
     if args.origin is not None:
-        out.append(f"--origin={_origin_text(args.origin)}")
+        out.append(f"--origin={origin_text(args.origin)}")
     if args.target_model != "auto":
         out += ["--target-model", args.target_model]
     return out

@@ -20,13 +20,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import shutil
 import signal
 import socket
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 from estimator.core.scenario import Scenario, ScenarioError
@@ -35,7 +33,7 @@ from estimator.wire import StatusMessage, WireError, decode_sample, key_all
 from gcs.autopilots import AutopilotError, AutopilotFleet, plan_fleet, resolve_autopilot
 from gcs.processes import Launcher, StopFlag, wait_ready
 from gcs.records import RecordError
-from gcs.report import MANIFEST_FILE, RunSettings, summary, write_report
+from gcs.report import RunSettings, summary, write_report
 
 __all__ = ["recorder_urls", "run_stack"]
 
@@ -103,13 +101,16 @@ def _refuse_hullwatch_options(args: argparse.Namespace) -> str | None:
     return None
 
 
-def _origin_text(origin: Any) -> str:
-    return f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
-
-
 def run_stack(args: argparse.Namespace) -> int:
     """``up --autopilot arducopter|px4``; returns the exit code."""
-    from gcs.launch import _default_folder, _scenario, _world_args, _write_manifest
+    from gcs.launch import (
+        _scenario,
+        _world_args,
+        _write_manifest,
+        origin_text,
+        run_folder,
+        save_manifest,
+    )
 
     refused = _refuse_hullwatch_options(args)
     if refused:
@@ -133,19 +134,12 @@ def run_stack(args: argparse.Namespace) -> int:
     if conflict is not None:
         print(f"{_PROG}: error: {conflict}", file=sys.stderr)
         return EXIT_FAILURE
-    directory: Path = args.record or _default_folder()
-    if directory.is_dir() and any(
-        (directory / name).exists() for name in ("truth.jsonl", "mavlink.tlog", MANIFEST_FILE)
-    ):
-        print(f"{_PROG}: error: {directory} already holds a run; choose another --record DIR",
-              file=sys.stderr)  # fmt: skip
-        return EXIT_USAGE
+    folder = run_folder(args)
+    if isinstance(folder, int):
+        return folder
+    directory = folder
     try:
-        directory.mkdir(parents=True, exist_ok=True)
         plan = plan_fleet(build, n, directory, scenario.origin, speedup=speedup)
-    except OSError as exc:
-        print(f"{_PROG}: error: cannot create {directory}: {exc.strerror}", file=sys.stderr)
-        return EXIT_FAILURE
     except AutopilotError as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -174,14 +168,8 @@ def run_stack(args: argparse.Namespace) -> int:
         "engaged_at_t_s": None,
         "wall_s": None,
     }
-    if args.scenario is not None:
-        try:
-            shutil.copyfile(args.scenario, directory / "scenario.toml")
-        except OSError as exc:
-            print(f"{_PROG}: error: cannot copy {args.scenario}: {exc.strerror}", file=sys.stderr)
-            return EXIT_FAILURE
-        manifest["scenario_file"] = "scenario.toml"
-    _write_manifest(directory, manifest)
+    if not save_manifest(args, directory, manifest):
+        return EXIT_FAILURE
 
     stop = StopFlag()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -190,7 +178,7 @@ def run_stack(args: argparse.Namespace) -> int:
     py = sys.executable
     hub = f"tcp/127.0.0.1:{args.zenoh_port}"
     world = _world_args(args, n)
-    origin = [f"--origin={_origin_text(scenario.origin)}"]  # "=": a latitude may be negative
+    origin = [f"--origin={origin_text(scenario.origin)}"]  # "=": a latitude may be negative
     code = EXIT_OK
     bus: PeerBus | None = None
     started = time.monotonic()
