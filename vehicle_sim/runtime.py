@@ -839,20 +839,7 @@ class Simulator:
     def _publish_ranges(self, sysid: int, k: int, t: float, ranges: Any) -> None:
         """One vehicle's ranges; a range the wire cannot carry is dropped, never raised."""
         assert self.zenoh is not None
-        try:
-            left_out = self.zenoh.publish_ranges(
-                sysid, k=k, t_s=t, target_ids=self.config.vessel_ids, range_m=ranges
-            )
-        except ValueError as exc:  # WireError included
-            self._drop(sysid, "dropped_range_bound", f"ranges at k = {k} not published: {exc}")
-            return
-        if left_out:
-            self._drop(
-                sysid,
-                "dropped_range_bound",
-                f"{left_out} range(s) at k = {k} beyond {MAX_RANGE_M:g} m left out",
-                left_out,
-            )
+        _publish_ranges_guarded(self.zenoh, self._drop, sysid, k, t, self.config.vessel_ids, ranges)
 
     def _emit_truth(self) -> None:
         """Truth of step k (world still at t_k): published and recorded once per step."""
@@ -1033,6 +1020,31 @@ class Simulator:
             except Exception as exc:  # closing must not mask the reason we stop
                 logger.warning("zenoh close: %s", exc)
             self.zenoh = None
+
+
+def _publish_ranges_guarded(
+    zenoh: ZenohSide,
+    drop: Callable[..., None],
+    sysid: int,
+    k: int,
+    t: float,
+    target_ids: Any,
+    ranges: Any,
+) -> None:
+    """One vehicle's ranges on Zenoh; what the wire cannot carry is dropped and counted
+    (``dropped_range_bound``), never raised."""
+    try:
+        left_out = zenoh.publish_ranges(sysid, k=k, t_s=t, target_ids=target_ids, range_m=ranges)
+    except ValueError as exc:  # WireError included
+        drop(sysid, "dropped_range_bound", f"ranges at k = {k} not published: {exc}")
+        return
+    if left_out:
+        drop(
+            sysid,
+            "dropped_range_bound",
+            f"{left_out} range(s) at k = {k} beyond {MAX_RANGE_M:g} m left out",
+            left_out,
+        )
 
 
 def _param_name(raw: Any) -> str:
@@ -1251,19 +1263,10 @@ class TargetsOnly:
                     uniform[i : i + 1],
                     [self.sensor],
                 )[0]
-            left_out = self.zenoh.publish_ranges(
-                sysid, k=k, t_s=t, target_ids=self.vessel_ids, range_m=ranges
-            )
-        except ValueError as exc:  # WireError included
-            self._drop(sysid, "dropped_range_bound", f"ranges at k = {k} not published: {exc}")
+        except ValueError as exc:
+            self._drop(sysid, "dropped_range_bound", f"ranges at k = {k} not measured: {exc}")
             return
-        if left_out:
-            self._drop(
-                sysid,
-                "dropped_range_bound",
-                f"{left_out} range(s) at k = {k} beyond {MAX_RANGE_M:g} m left out",
-                left_out,
-            )
+        _publish_ranges_guarded(self.zenoh, self._drop, sysid, k, t, self.vessel_ids, ranges)
 
     def _step(self, k: int, t: float, poses: dict[int, list[PoseMessage]]) -> None:
         n, m = len(self.sysids), len(self.vessel_ids)
