@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 PY := $(BIN)/python
 STAMP := $(VENV)/.hullwatch-installed
 
-.PHONY: install demo paper lint typecheck test test-fast test-integration test-slow test-autopilots bench clean
+.PHONY: install demo paper lint typecheck test test-fast test-integration test-slow test-faults test-autopilots bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,9 +35,10 @@ lint: install
 typecheck: install
 	$(BIN)/mypy
 
-FAST := not integration and not sitl and not slow
-INTEGRATION := integration and not sitl and not slow
-SLOW := (sitl or slow) and not autopilot
+FAST := not integration and not sitl and not slow and not faults
+INTEGRATION := integration and not sitl and not slow and not faults
+SLOW := (sitl or slow) and not autopilot and not faults
+FAULTS := faults and not autopilot
 AUTOPILOT := autopilot
 
 # Real ArduCopter SITL / PX4 SIH (tests/sitl/autopilots) open ports on every interface and PX4
@@ -49,13 +50,13 @@ NETNS := unshare --net --mount
 NETNS_SETUP := ip link set lo up && mount -t tmpfs hullwatch-tmp /tmp
 NETNS_PYTEST := TMPDIR=/var/tmp exec $(PY) -m pytest -q -p no:cacheprovider
 
-# The test command of the README: four timed stages (pytest's exit 5, "no tests collected",
+# The test command of the README: five timed stages (pytest's exit 5, "no tests collected",
 # fails a stage like any error). The autopilot stage runs in the private namespace when it can
 # be made (root); otherwise its tests run outside it and skip, with the reason.
 test: install
-	@for stage in fast integration slow autopilot; do \
+	@for stage in fast integration slow faults autopilot; do \
 	  case $$stage in fast) m="$(FAST)";; integration) m="$(INTEGRATION)";; \
-	    slow) m="$(SLOW)";; autopilot) m="$(AUTOPILOT)";; esac; \
+	    slow) m="$(SLOW)";; faults) m="$(FAULTS)";; autopilot) m="$(AUTOPILOT)";; esac; \
 	  start=$$(date +%s); \
 	  if [ $$stage != autopilot ]; then \
 	    $(PY) -m pytest -q -p no:cacheprovider -m "$$m"; rc=$$?; \
@@ -77,6 +78,9 @@ test-integration: install
 
 test-slow: install
 	$(PY) -m pytest -q -m "$(SLOW)"
+
+test-faults: install
+	$(PY) -m pytest -q -m "$(FAULTS)"
 
 # The real-autopilot tests alone, in their private network namespace (root: unshare --net).
 test-autopilots: install
