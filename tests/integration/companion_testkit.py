@@ -303,6 +303,20 @@ class StatusWatcher:
             items = self._history.get(self.sysid if sysid is None else sysid)
             return dict(items[-1][1]) if items else {}
 
+    def wait_steps(self, steps: int, wall_s: float = 60.0, sysid: int | None = None) -> int:
+        """Wait until the companion's step k has gone ``steps`` past its current one (a span of
+        fleet time, however slowly a busy machine steps); the k reached."""
+        wait_for(lambda: self.latest(sysid).get("k") is not None, wall_s, "a first step")
+        target = int(self.latest(sysid)["k"]) + steps
+        wait_for(lambda: int(self.latest(sysid).get("k", 0)) >= target, wall_s, f"k ≥ {target}")
+        return int(self.latest(sysid)["k"])
+
+    def wait_statuses(self, count: int, wall_s: float = 60.0, sysid: int | None = None) -> None:
+        """Wait for ``count`` more statuses (one per 0.4 s of the companion's loop): proof that
+        it kept running, for a companion that does not step."""
+        target = len(self.history(sysid)) + count
+        wait_for(lambda: len(self.history(sysid)) >= target, wall_s, f"{count} more statuses")
+
     def command(self, text: str, sysid: int | None = None) -> tuple[bool, str]:
         """Send ``text`` to the companion's queryable; (accepted, reason)."""
         key = key_cmd(self.fleet_name, self.sysid if sysid is None else sysid)

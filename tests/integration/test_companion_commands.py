@@ -81,12 +81,9 @@ def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Fleet, S
         fleet.stop_all()
 
 
-def test_status_at_2_hz_idle_until_track_start(running: tuple[Fleet, StatusWatcher]) -> None:
+def test_status_streams_idle_until_track_start(running: tuple[Fleet, StatusWatcher]) -> None:
     fleet, watcher = running
-    time.sleep(1.6)
-    stamps = [t for t, _ in watcher.history()]
-    recent = [t for t in stamps if t > stamps[-1] - 1.5]
-    assert len(recent) >= 3  # ≥ 2 Hz
+    watcher.wait_statuses(3, wall_s=20)  # a periodic status (every 0.4 s of the loop)
     status = watcher.latest()
     assert status["engagement"] == "idle"
     assert status["live"] == [1]
@@ -180,6 +177,9 @@ def test_malformed_payloads_are_dropped_and_counted(running: tuple[Fleet, Status
 def test_a_pilot_taking_over_stops_the_companion(running: tuple[Fleet, StatusWatcher]) -> None:
     fleet, watcher = running
     wait_for(lambda: watcher.latest().get("engagement") == "streaming", 10, "streaming")
+    streaming = watcher.latest()["counters"].get("setpoints", 0)
+    watcher.wait_steps(5)  # control: while engaged the setpoint counter moves
+    assert watcher.latest()["counters"].get("setpoints", 0) > streaming
     assert fleet.gcs_bind is not None
     gcs = mavutil.mavlink_connection(
         f"udpout:127.0.0.1:{fleet.gcs_bind}", source_system=255, source_component=190
@@ -191,9 +191,9 @@ def test_a_pilot_taking_over_stops_the_companion(running: tuple[Fleet, StatusWat
     finally:
         gcs.close()
     assert "left GUIDED" in fleet.companions[1].output()
-    time.sleep(1.0)  # no more setpoints: the last one streamed stays the last one
+    watcher.wait_steps(10)  # a setpoint in flight at the takeover is counted by now
     sent = watcher.latest()["counters"].get("setpoints")
-    time.sleep(1.0)
+    watcher.wait_steps(10)  # 1 s of fleet time: no more setpoints
     assert watcher.latest()["counters"].get("setpoints") == sent
     accepted, _ = watcher.command("track start")  # the operator asks again: GUIDED, stream
     assert accepted

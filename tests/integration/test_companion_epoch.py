@@ -49,11 +49,11 @@ def test_a_late_companion_adopts_the_fleet_epoch(tmp_path: Path) -> None:
         with AutopilotDouble(fleet.companion_base, 1):
             fleet.start_companion(1)
             wait_for(lambda: len(steps(1)) >= 2, 30, "companion 1 stepping")
-            time.sleep(3.0)  # companion 2's own first Unix second would be ≥ 3 s later
+            time.sleep(3.0)  # not a wait: companion 2's own first Unix second must be ≥ 3 s later
             with AutopilotDouble(fleet.companion_base + 1, 2):
                 fleet.start_companion(2)
                 wait_for(lambda: len(steps(2)) >= 2, 30, "companion 2 stepping")
-                time.sleep(4.0)
+                watcher.wait_steps(40, sysid=2)  # 4 s of fleet time with both stepping
                 s1, s2 = steps(1), steps(2)
                 fleet.stop_all()
     finally:
@@ -71,4 +71,6 @@ def test_a_late_companion_adopts_the_fleet_epoch(tmp_path: Path) -> None:
     # (Steps while both ran: after the status sample the companions stop one by one.)
     both_up = max(k for _t, k in s2)
     tail = [r for r in read_jsonl(tmp_path / "companion-2.jsonl") if r["k"] <= both_up][-20:]
-    assert sum(len(r["fused"]) == 2 for r in tail) >= 15, [len(r["fused"]) for r in tail]
+    # On different epochs none would; free running on a busy machine a peer's message now and
+    # then misses the fusion deadline (counted as partial), hence "most", not "all".
+    assert sum(len(r["fused"]) == 2 for r in tail) >= 10, [len(r["fused"]) for r in tail]

@@ -5,6 +5,7 @@ the figures). Against the ArduPilot-like double, whose boot clock can run slow o
 
 from __future__ import annotations
 
+import contextlib
 import re
 import time
 from pathlib import Path
@@ -85,11 +86,19 @@ def test_companions_on_different_clocks_warn_about_each_other(
                 )
 
             wait_for(offsets_known, 30, "both companions' peer offsets")
-            time.sleep(2.0)  # let the averages settle (the figures are checked, not the time)
-            seen = {
-                s: float(_clock(watcher, s)["peer_step_offset"][str(peer)])  # type: ignore[index]
-                for s, peer in ((1, 2), (2, 1))
-            }
+
+            def measured() -> dict[int, float]:
+                return {
+                    s: float(_clock(watcher, s)["peer_step_offset"][str(peer)])  # type: ignore[index]
+                    for s, peer in ((1, 2), (2, 1))
+                }
+
+            # The averages settle within a few status periods (a deadline, not a fixed wait).
+            want = {1: -float(epoch_gap_s) * 10, 2: float(epoch_gap_s) * 10}
+            with contextlib.suppress(AssertionError):
+                wait_for(lambda: all(abs(measured()[s] - want[s]) < 1.0 for s in (1, 2)), 15,
+                         "settled offsets")  # fmt: skip
+            seen = measured()
             if epoch_gap_s:
                 assert seen[1] == pytest.approx(-20.0, abs=2.0), seen  # 2 is 20 steps behind
                 assert seen[2] == pytest.approx(20.0, abs=2.0), seen

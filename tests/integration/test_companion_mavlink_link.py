@@ -102,9 +102,12 @@ def test_only_the_autopilot_component_of_its_sysid_is_kept(
     fake.heartbeat(1, 1)
     seen = poll_until(link, lambda s: any(m.name == "HEARTBEAT" for m in s))
     assert all((m.src_system, m.src_component) == (1, 1) for m in seen)
-    time.sleep(0.1)
-    link.poll()
+    deadline = time.monotonic() + 5.0  # the three others may still be in the socket
+    while link.counters.get("other_source", 0) < 3 and time.monotonic() < deadline:
+        seen += link.poll()
+        link.wait(0.02)
     assert link.counters.get("other_source", 0) == 3
+    assert all((m.src_system, m.src_component) == (1, 1) for m in seen)
 
 
 def test_identification_by_heartbeat_and_autopilot_version(

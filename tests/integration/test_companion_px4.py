@@ -14,9 +14,7 @@ here. Real ``python -m estimator`` processes; the test's own Zenoh peer is the r
 from __future__ import annotations
 
 import contextlib
-import itertools
 import math
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -96,13 +94,15 @@ def test_px4_arm_takeoff_amsl_stream_then_offboard(tmp_path: Path) -> None:
     with _companion_on_px4(tmp_path, "velocity") as (fleet, watcher, px4):
         offboard_s = _wait_offboard(fleet, px4)
         start_ned = list(px4.ned)
-        time.sleep(2.5)
+        watcher.wait_steps(25)  # 2.5 s of fleet time in OFFBOARD, however slow the machine
         status = watcher.latest()
         with px4.lock:
             commands = list(px4.commands)
-            setpoints = list(px4.setpoints)
             modes = list(px4.modes)
-            end_ned, end_s, mode_now = list(px4.ned), time.monotonic(), px4.mode
+            end_ned, mode_now = list(px4.ned), px4.mode
+        fleet.stop_all()  # the records and the double's log are complete from here on
+        with px4.lock:
+            setpoints = list(px4.setpoints)
         log = _log(fleet)
     assert "autopilot is px4" in log, log
 
@@ -134,34 +134,33 @@ def test_px4_arm_takeoff_amsl_stream_then_offboard(tmp_path: Path) -> None:
     after_first = [round(c.t - times[0], 2) for c in requests]
     print(f"OFFBOARD requests {after_first} s after the first setpoint, {len(rejected)} refused")
 
-    # In OFFBOARD: streaming at ≥ 10 Hz, no failsafe, and the vehicle flies the setpoints.
+    # In OFFBOARD: streaming (one setpoint per 0.1 s filter step), no failsafe, and the vehicle
+    # flies the setpoints. Counted against the companion's own step records, not the wall clock,
+    # so a busy machine that steps late still passes and a companion that skips setpoints fails.
     assert mode_now == OFFBOARD and not [m for m in modes if m[2] == "failsafe"], modes
     assert status.get("engagement") == "streaming", status
-    # One setpoint per 0.1 s filter step. Free running on an autopilot whose 10 Hz telemetry is
-    # not aligned with the steps, a step is skipped now and then (its stamp jitters across a
-    # half-step boundary), hence "≥ 90 % of the steps" and the median interval, not a count of 20.
-    window = [t for t in times if t >= end_s - 2.0]
-    gaps = sorted(b - a for a, b in itertools.pairwise(window))
-    assert len(window) >= 18, f"{len(window)} setpoints in the last 2 s"
-    assert 0.095 <= gaps[len(gaps) // 2] <= 0.105 and gaps[-1] < 0.35, gaps
     moved = math.dist(start_ned[:2], end_ned[:2])
     assert moved > 0.5, (start_ned, end_ned)
     streamed = [
         r for r in read_jsonl(tmp_path / f"companion-{SYSID}.jsonl")
         if r["engagement"] == "streaming" and r["setpoint"].get("hold") is False
     ]  # fmt: skip
-    assert len(streamed) >= 20, len(streamed)
+    assert len(streamed) >= 25, len(streamed)
     assert "velocity_ned_mps" in streamed[-1]["setpoint"]
+    # Every streamed step reached the autopilot once (loopback UDP loses nothing; the last one
+    # may be in flight when the companion stops).
+    assert len(streamed) - 1 <= len(setpoints) <= len(streamed), (len(setpoints), len(streamed))
 
 
 @pytest.mark.timeout(60)
 def test_px4_pilot_leaving_offboard_stops_the_companion(tmp_path: Path) -> None:
     with _companion_on_px4(tmp_path, "velocity") as (fleet, watcher, px4):
         _wait_offboard(fleet, px4)
-        time.sleep(1.0)
+        watcher.wait_steps(10)
         switch_s = px4.pilot_switch(POSCTL)
         wait_for(lambda: watcher.latest().get("engagement") == "pilot", 5, "engagement pilot")
-        time.sleep(1.5)
+        # The companion goes on stepping for 1.5 s of fleet time: it could send, and must not.
+        watcher.wait_steps(15)
         status = watcher.latest()
         with px4.lock:
             times = [s[0] for s in px4.setpoints]
@@ -189,7 +188,7 @@ def test_px4_refuses_the_rates_profile_in_one_line(tmp_path: Path) -> None:
     with _companion_on_px4(tmp_path, "rates") as (fleet, watcher, px4):
         wait_for(lambda: "rates" in watcher.latest().get("reason", ""), 10, "the refusal")
         accepted, reply = watcher.command("track start")
-        time.sleep(2.0)
+        watcher.wait_statuses(5)  # 2 s of the companion's loop in which it could have armed
         status = watcher.latest()
         with px4.lock:
             commands = [c.command for c in px4.commands]
@@ -223,10 +222,10 @@ def test_px4_reboot_returns_to_idle_and_engages_again_only_on_track_start(tmp_pa
         with Px4Double(fleet.companion_base + SYSID - 1, SYSID, **HOME) as rebooted:
             wait_for(lambda: "rebooted" in watcher.latest().get("reason", ""), 10, "reset")
             k_reset = watcher.latest()["k"]
-            time.sleep(3.0)
-            status = watcher.latest()
             # Steps go on (idle) on the same fleet epoch: k does not start again from 0.
-            assert status["k"] >= k_reset + 20, (k_reset, status["k"])
+            assert k_reset >= k_before, (k_before, k_reset)
+            watcher.wait_steps(30)  # 3 s of fleet time in which an autostart companion would arm
+            status = watcher.latest()
             with rebooted.lock:
                 early = [c.command for c in rebooted.commands]
                 early_setpoints = len(rebooted.setpoints)

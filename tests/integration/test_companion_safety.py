@@ -254,7 +254,9 @@ def test_no_unix_time_refuses_to_engage_with_one_line(tmp_path: Path) -> None:
         assert not accepted, reason
         assert "\n" not in reason and reason.strip() == reason
         assert "unix time" in reason.lower() and "SYSTEM_TIME" in reason, reason
-        time.sleep(3.0)  # the vehicle is airborne in GUIDED: an engaged companion would stream
+        # 3 s of the companion's loop: the vehicle is airborne in GUIDED, an engaged companion
+        # would stream.
+        watcher.wait_statuses(7, sysid=1)
         accepted_again, reason_again = watcher.command("track start", 1)
         status = watcher.latest(1)
         log = companion.output()

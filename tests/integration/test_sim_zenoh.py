@@ -79,7 +79,10 @@ def test_ranges_truth_and_record(tmp_path: Path) -> None:
             with contextlib.suppress(queue.Empty):
                 got.append(ranges.get(timeout=0.5))
         assert sum(m.k in truths for _, m in got) >= 8, "ranges/truth did not arrive"
-        time.sleep(1.0)  # ≥ 20 s of sim time recorded
+        # ≥ 10 s of sim time recorded (the truth record follows the published truth).
+        deadline = time.monotonic() + 30
+        while max(truths, default=0) < 110 and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         bus.close()
         out = sim.stop()
@@ -140,7 +143,8 @@ def test_lockstep_waits_for_companions_and_reproduces_eq1() -> None:
 
         bus.subscribe(key_clock(fleet), on_clock)
         bus.subscribe(key_truth(fleet), on_truth)
-        # Nothing steps before the companions are live.
+        # Nothing steps before the companions are live (control: below, with their liveliness
+        # tokens declared, it steps at once).
         time.sleep(1.0)
         assert steps.empty() and not truths
         tokens = [bus.declare_token(key_alive(fleet, s)) for s in (1, 2)]
@@ -178,11 +182,14 @@ def test_lockstep_waits_for_companions_and_reproduces_eq1() -> None:
                 )
                 clock.put(encode(ack, fleet))
         assert k_seen >= 40
-        time.sleep(0.3)
-        # One companion stops acknowledging: the simulator holds until its step timeout (3 s).
-        before = max(truths)
-        time.sleep(1.5)
-        assert max(truths) <= before + 1
+        # Nobody acknowledges step k_seen + 1: the simulator publishes it, then holds until
+        # its step timeout (3 s). Above, every acknowledged step was followed by the next one.
+        deadline = time.monotonic() + 10
+        while max(truths) < k_seen + 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert max(truths) == k_seen + 1
+        time.sleep(1.5)  # well inside the 3 s timeout: no further step
+        assert max(truths) == k_seen + 1
     finally:
         for c in comps:
             c.close()
