@@ -1384,6 +1384,10 @@ class Companion:
             "armed": self._armed,
             "link_stale": self.link.stale,
             "k": self._last_k,
+            # The vehicle's latest pose in the fleet frame (the monitor's top view).
+            "position_ned_m": None
+            if self._pose.position_ned_m is None
+            else [float(x) for x in self._pose.position_ned_m],
             "live": list(self.live()),
             "neighbours": list(self.neighbours(self.live())),
             "dropped": self.dropped(),
@@ -1404,7 +1408,15 @@ class Companion:
                     {
                         "id": int(tid),
                         "position_ned_m": diag.estimate_position_ned_m[j].tolist(),
+                        "velocity_ned_mps": diag.estimate_velocity_ned_mps[j].tolist(),
                         "sigma_position_m": float(diag.sigma_position_m[j]),
+                        # Horizontal position covariance [P_nn, P_ne, P_ee] (m²): the
+                        # monitor's 2σ ellipses.
+                        "covariance_ne_m2": [
+                            float(diag.estimate_covariance[j][0, 0]),
+                            float(diag.estimate_covariance[j][0, 1]),
+                            float(diag.estimate_covariance[j][1, 1]),
+                        ],
                     }
                     for j, tid in enumerate(self.target_ids)
                 ],

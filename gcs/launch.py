@@ -328,7 +328,9 @@ def run(args: argparse.Namespace) -> int:
             launcher.spawn(
                 "monitor",
                 [py, "-m", "gcs", "monitor", "--mavlink", f"udpin:127.0.0.1:{ports.gcs}",
-                 "--fleet", scenario.fleet, "--zenoh-connect", hub],
+                 "--fleet", scenario.fleet, "--zenoh-connect", hub,
+                 f"--origin={origin_text(args.origin or scenario.origin)}",
+                 "--plot", str(directory / "top_view.png")],
                 to_terminal=True,
                 essential=False,
             )  # fmt: skip

@@ -216,7 +216,8 @@ def run_stack(args: argparse.Namespace) -> int:
             return code
         if not args.no_monitor:
             monitor_argv = [py, "-m", "gcs", "monitor", "--fleet", scenario.fleet,
-                            "--zenoh-connect", hub]  # fmt: skip
+                            "--zenoh-connect", hub, *origin,
+                            "--plot", str(folder / "top_view.png")]  # fmt: skip
             for url in plan.gcs_urls:
                 monitor_argv += ["--mavlink", url]
             launcher.spawn("monitor", monitor_argv, to_terminal=True, essential=False)

@@ -71,6 +71,7 @@ MAV_AUTOPILOT_ARDUPILOTMEGA: Final = 3
 MAV_AUTOPILOT_INVALID: Final = 8
 MAV_AUTOPILOT_PX4: Final = 12
 _MAV_TYPE_GCS: Final = 6
+_ADSB_COMP: Final = 156  # MAV_COMP_ID_ADSB
 _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: Final = 1
 _MAV_MODE_FLAG_SAFETY_ARMED: Final = 128
 _MAV_RESULT_IN_PROGRESS: Final = 5
@@ -780,6 +781,7 @@ class MavlinkClient:
         self._pending: dict[tuple[int, int], _Pending] = {}
         self.counters = _Counters()
         self._last_heartbeat_sent_s: float | None = None
+        self._adsb: dict[int, Any] = {}  # ADSB_VEHICLE packers by reporting sysid
         self._closed = False
         self._links: list[_Link] = []
         self._outputs: list[_Link] = []
@@ -972,6 +974,43 @@ class MavlinkClient:
             return
         self._last_heartbeat_sent_s = now
         self._send(lambda mav: mav.heartbeat_send(_MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def send_traffic(self, reports: Iterable[Any]) -> int:
+        """Send each :class:`gcs.traffic.TrafficReport` as ADSB_VEHICLE to the outputs (not the
+        vehicles' links: the traffic is for the ground stations behind ``--out``), as from
+        component MAV_COMP_ID_ADSB of the report's vehicle; returns how many frames were
+        written."""
+        self._check_open()
+        if not self._outputs:
+            return 0
+        written = 0
+        for r in reports:
+            packer = self._adsb.get(r.source_sysid)
+            if packer is None:  # one per vehicle: each has its own sequence numbers
+                packer = _M.MAVLink(None, srcSystem=r.source_sysid, srcComponent=_ADSB_COMP)
+                self._adsb[r.source_sysid] = packer
+            msg = packer.adsb_vehicle_encode(
+                r.icao_address,
+                round(r.lat_deg * 1e7),
+                round(r.lon_deg * 1e7),
+                1,  # ADSB_ALTITUDE_TYPE_GEOMETRIC
+                round(r.altitude_m * 1000.0),
+                round(r.heading_deg * 100.0) % 36000,
+                min(round(r.speed_mps * 100.0), 65535),
+                max(-32768, min(round(r.climb_mps * 100.0), 32767)),
+                r.callsign.encode("ascii")[:8],
+                18,  # ADSB_EMITTER_TYPE_SERVICE_SURFACE
+                1,  # tslc: updated within the last second
+                r.flags,
+                0,
+            )
+            raw = bytes(msg.pack(packer))
+            for out in self._outputs:
+                if out.write(raw):
+                    written += 1
+                else:
+                    self.counters.add("traffic_drops")
+        return written
 
     def request_streams(self, sysid: int, rate_hz: int) -> None:
         """REQUEST_DATA_STREAM(ALL, rate) to a vehicle (ArduPilot streams nothing until asked)."""

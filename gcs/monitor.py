@@ -61,6 +61,7 @@ from gcs.mavlink_client import (
     VehicleView,
     autopilot_name,
 )
+from gcs.monitor_map import MapOutputs, map_options
 
 __all__ = ["DEFAULT_MONITOR_URL", "ZenohFeed", "register", "render", "run", "snapshot"]
 
@@ -120,6 +121,7 @@ def register(subparsers: Any) -> None:
         metavar="HZ",
         help="ask each new vehicle for its streams at HZ (ArduPilot needs it; 0: never)",
     )
+    map_options(p)
     p.add_argument(
         "--check-config",
         action="store_true",
@@ -638,13 +640,22 @@ def _snap(
     )
 
 
+def _map_update(maps: MapOutputs, client: MavlinkClient, feed: ZenohFeed | None) -> None:
+    statuses, truth, _invalid = feed.read() if feed is not None else ({}, None, 0)
+    maps.update(time.monotonic(), client, {s: st.body for s, st in statuses.items()}, truth)
+
+
 def _loop(
     args: argparse.Namespace, client: MavlinkClient, feed: ZenohFeed | None, stop: _Stop
 ) -> int:
     asked: set[tuple[int, int]] = set()
+    maps = MapOutputs(
+        origin=args.origin, traffic_on=args.traffic and bool(args.out), plot=args.plot, prog=_PROG
+    )
     start = time.monotonic()
     if args.once:
         _collect(client, args.request_streams, asked, start + args.window)
+        _map_update(maps, client, feed)
         snap = _snap(args, client, feed)
         if not snap["vehicles"]:
             down = [
@@ -669,6 +680,7 @@ def _loop(
             _collect(
                 client, args.request_streams, asked, min(time.monotonic() + args.interval, end)
             )
+            _map_update(maps, client, feed)
             print(json.dumps(_snap(args, client, feed), allow_nan=False), flush=True)
         return EXIT_OK
     console = Console()
@@ -677,6 +689,7 @@ def _loop(
             _collect(
                 client, args.request_streams, asked, min(time.monotonic() + args.interval, end)
             )
+            _map_update(maps, client, feed)
             live.update(render(_snap(args, client, feed)), refresh=True)
     if not console.is_terminal:
         console.line()  # rich leaves a piped last frame unterminated: end it

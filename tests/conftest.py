@@ -30,9 +30,9 @@ _FOLDER_MARKERS = {
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Every test under tests/integration, tests/sitl, tests/slow carries its folder's marker
-    (tests/sitl/autopilots: sitl and autopilot; tests/faults: faults), so the CI stages (-m) split by folder even
-    where a file forgot its pytestmark."""
+    """Every test under tests/integration, tests/sitl, tests/slow, tests/faults carries its
+    folder's marker (tests/sitl/autopilots: sitl and autopilot), so the CI stages (-m) split by
+    folder even where a file forgot its pytestmark."""
     for item in items:
         try:  # folders below tests/ only: a checkout under ~/sitl/ must not mark every test
             parts = item.path.relative_to(_TESTS).parts[:-1]

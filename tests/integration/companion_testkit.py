@@ -103,6 +103,7 @@ class Fleet:
     companion_zenoh_base: int
     tcp_base: int | None = None
     gcs_bind: int | None = None
+    gcs_target: int | None = None  # where the simulator sends its GCS stream
     sim: Proc | None = None
     companions: dict[int, Proc] = field(default_factory=dict)
     stopped: list[Proc] = field(default_factory=list)
@@ -124,7 +125,7 @@ class Fleet:
 
     def start_sim(self, extra: Sequence[str] = ()) -> Proc:
         gcs_bind, gcs_target = free_ports(2)
-        self.gcs_bind = gcs_bind
+        self.gcs_bind, self.gcs_target = gcs_bind, gcs_target
         args = [
             sys.executable,
             "-m",
