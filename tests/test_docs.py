@@ -56,17 +56,37 @@ def _relative(target: str) -> bool:
 def test_there_are_documents_and_links() -> None:
     assert ROOT / "README.md" in DOCUMENTS and len(DOCUMENTS) >= 5
     assert sum(len(_links(p)) for p in DOCUMENTS) >= 20
-    assert _links_missing(ROOT / "docs" / "protocol.md", ["no-such-file.md"]) == ["no-such-file.md"]
+    protocol = ROOT / "docs" / "protocol.md"
+    wrong = ["no-such-file.md", "design.md#no-such-heading", "#no-such-heading"]
+    assert _links_missing(protocol, [*wrong, "design.md#5-zenoh-contract", "#mavlink"]) == wrong
+    assert _slug("Metric definitions (`metrics.json`)") == "metric-definitions-metricsjson"
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = heading.strip().lower().replace("`", "")
+    text = re.sub(r"[^\w\- ]", "", text)
+    return text.replace(" ", "-")
+
+
+def _anchors(path: Path) -> set[str]:
+    text = _FENCE.sub("", path.read_text())
+    return {_slug(m) for m in re.findall(r"^#{1,6}\s+(.+?)\s*#*$", text, re.MULTILINE)}
 
 
 def _links_missing(path: Path, targets: list[str]) -> list[str]:
     missing = []
     for target in targets:
-        if not _relative(target):
+        if not _relative(target) and not target.startswith("#"):
             continue
-        file = target.split("#", 1)[0].split("?", 1)[0]
-        resolved = (path.parent / file).resolve()
-        if file and not resolved.exists() and resolved not in WRITTEN_ELSEWHERE:
+        file, _, anchor = target.partition("#")
+        file = file.split("?", 1)[0]
+        resolved = (path.parent / file).resolve() if file else path.resolve()
+        if resolved in WRITTEN_ELSEWHERE and not resolved.exists():
+            continue
+        exists = resolved.exists()
+        checkable = exists and bool(anchor) and resolved.suffix == ".md"
+        if not exists or (checkable and anchor not in _anchors(resolved)):
             missing.append(target)
     return missing
 

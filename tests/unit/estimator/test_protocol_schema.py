@@ -392,3 +392,29 @@ def test_the_schema_states_the_bounds_the_code_enforces() -> None:
     assert stated[("CLOCK", "kind")] == [k.value for k in wire.ClockKind]
     assert stated[("STATUS", "L")] == wire.MAX_STATUS_BYTES
     assert stated[("REPLY", "L")] == wire.MAX_REASON_BYTES
+
+
+@pytest.mark.parametrize("sample", list(SAMPLES))
+def test_decoder_accepts_every_value_the_schema_allows(sample: str) -> None:
+    """The other side of the refusals: each enum value of a scalar field is accepted."""
+    schema = _schema_of(sample)
+    values = schema_decode(schema, _encode(sample, SAMPLES[sample]()))
+    for field in schema["fields"]:
+        if "enum" not in field or field.get("count") or field["type"] == "bytes":
+            continue
+        for value in field["enum"]:
+            decoded = _decode(
+                schema["name"], schema_encode(schema, {**values, field["name"]: value})
+            )
+            assert int(getattr(decoded, field["attribute"])) == value
+    for field in schema["fields"]:
+        if field["type"] == "bytes" and "enum" in field:
+            for text in field["enum"]:
+                raw = text.encode("utf-8")
+                assert (
+                    _decode(
+                        schema["name"],
+                        schema_encode(schema, {**values, "L": len(raw), field["name"]: raw}),
+                    )
+                    == text
+                )
