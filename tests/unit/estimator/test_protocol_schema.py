@@ -277,6 +277,8 @@ def test_encoder_output_is_the_schema_layout(sample: str) -> None:
         elif "attribute" in field:
             expected = _attribute_value(field, message)
             assert _same(field, values[field["name"]], expected), field["name"]
+    counts = {f["name"]: values[f["name"]] for f in schema["fields"] if f.get("count")}
+    assert len(payload) == eval(schema["size_bytes"], {"__builtins__": {}}, counts)
     # and the other way: what the schema writes is what the encoder wrote, and it decodes
     assert schema_encode(schema, values) == payload
     _decode(schema["name"], schema_encode(schema, values))
