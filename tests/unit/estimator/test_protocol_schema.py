@@ -420,3 +420,14 @@ def test_decoder_accepts_every_value_the_schema_allows(sample: str) -> None:
                     )
                     == text
                 )
+
+
+def test_the_worked_example_in_protocol_md_is_what_the_encoder_writes() -> None:
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    block = text.split("Those 52 bytes, in hex", 1)[1].split("```text", 1)[1].split("```", 1)[0]
+    documented = bytes.fromhex(block)
+    message = wire.RangesMessage(
+        sender=1, k=120, t_s=12.0, target_ids=np.array([1, 2]), range_m=np.array([84.2, 61.7])
+    )
+    assert documented == wire.encode_ranges(message, "default")
+    assert len(documented) == eval(MESSAGES["RANGES"]["size_bytes"], {"__builtins__": {}}, {"M": 2})
