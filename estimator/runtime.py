@@ -1,4 +1,4 @@
-"""The companion's imperative shell: one loop on fleet time (issue 4 §3–§5).
+"""The companion's imperative shell: one loop on fleet time.
 
 Per filter step k (fleet time t = k·Δt; in ``--lockstep`` the simulator's STEP k):
 
@@ -154,7 +154,7 @@ _HOST_POSE_MAX_AGE_S = 0.5  # host clock: a step needs a pose at most this old (
 _PEER_OFFSET_WARN_STEPS = 2.0  # a peer whose messages run this many steps off: clocks disagree
 
 
-Engagement = Phase  # engagement phases (issue 4 §3; the machine is estimator.core.engagement)
+Engagement = Phase  # engagement phases (the machine is estimator.core.engagement)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -905,7 +905,7 @@ class Companion:
 
     def _join_from_peers(self, p: _Pending) -> None:
         """A late starter adopts a neighbour's message of step k as its own (its estimate) and
-        the mean of the neighbours' (γ, γ̇) of step k (issue 4 §5)."""
+        the mean of the neighbours' (γ, γ̇) of step k."""
         dekf, gammas = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
         sources = [s for s in p.neighbours if s in dekf]
         if not sources:
@@ -1179,7 +1179,7 @@ class Companion:
         setpoint: dict[str, Any] = {}
         can_send = self.link.can_send() and (not stale or self.options.lockstep)
         if self.profile == "velocity":
-            # v_NED = R_virtual [v, 0, 0]ᵀ, yaw rate = ψ̇ of the virtual attitude (issue 4 §3).
+            # v_NED = R_virtual [v, 0, 0]ᵀ, yaw rate = ψ̇ of the virtual attitude.
             velocity = law_rotation[:, 0] * v
             yaw_rate = float(euler_rates(rotation_to_euler(law_rotation), np.asarray(rates))[2])
             half = so3_exp(np.asarray(rates) * (0.5 * dt))

@@ -1,4 +1,4 @@
-"""In-process batch runner: the whole closed loop, no sockets (issue 2 §3).
+"""In-process batch runner: the whole closed loop, no sockets.
 
 N trackers fly the pursuit law from their own DEKF estimates, sense every 2 s and fuse with
 their neighbours over the communication graph, for S Monte-Carlo seeds at once. It calls the
@@ -285,7 +285,7 @@ def _fly(
         if vehicle_model == "unicycle":
             position, rotation = unicycle_step(position, rotation, u, dt, limits)
         else:
-            # Companion `velocity` profile (issue 4 §3): a virtual attitude integrated from the
+            # Companion `velocity` profile: a virtual attitude integrated from the
             # law's (p, q, r); v_NED = R_virtual [v, 0, 0]; yaw rate = ψ̇ of the virtual attitude.
             v_sp = virtual_rotation[..., :, 0] * u[..., 0:1]
             yaw_rate = euler_rates(rotation_to_euler(virtual_rotation), u[..., 1:4])[..., 2]

@@ -1,4 +1,4 @@
-"""Figures of a batch run (issue 2 §3): inputs (Fig. 4), average estimation error (Fig. 5–6)
+"""Figures of a batch run: inputs (Fig. 4), average estimation error (Fig. 5–6)
 and a top view per case.
 
 Each function selects matplotlib's Agg backend before importing pyplot, so it works on a

@@ -1,4 +1,5 @@
-"""Run metrics of the closed loop (issue 2 §3 "Definitions", design §6 ``metrics.json``).
+"""Run metrics of the closed loop (docs/design.md §6 ``metrics.json``; the definitions are in
+docs/results/estimation.md).
 
 Pure: numpy only, no clocks or I/O except :func:`write_time_series_csv`, which writes the
 file it is given. Every metric is a function of one :class:`RunData`, the arrays a run leaves
@@ -202,7 +203,7 @@ def _squared_error_m2(run: RunData, *, horizontal: bool) -> FloatArray:
 
 
 def rmse_series(run: RunData) -> FloatArray:
-    """Average estimation error RMSE(t) in 3-D (issue 2 §3; the paper's Fig. 5–6).
+    """Average estimation error RMSE(t) in 3-D (the paper's Fig. 5–6).
 
     ``RMSE(t) = sqrt(mean_{seeds, trackers, targets} ‖q̂₁ − q₁‖²)`` at every sample.
 
@@ -307,7 +308,8 @@ def _mean_or_none(values: FloatArray) -> float | None:
 
 
 def compute_run_metrics(run: RunData) -> dict[str, Any]:
-    """One ``runs[]`` entry of ``metrics.json`` (design §6) with issue 2 §3's definitions.
+    """One ``runs[]`` entry of ``metrics.json`` (design §6), as docs/results/estimation.md
+    defines it.
 
     - ``position_rmse_m.t50_200`` / ``t0_200``: mean of RMSE(t) (:func:`rmse_series`) over
       50 ≤ t ≤ 200 s / over t ≤ 200 s; ``t50_200_p05`` / ``t50_200_p95``: 5th / 95th

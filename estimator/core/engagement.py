@@ -1,4 +1,4 @@
-"""Engagement of one vehicle as a pure state machine (issue 4 §3).
+"""Engagement of one vehicle as a pure state machine.
 
 The companion engages its vehicle — GUIDED (ArduPilot, the Hullwatch simulator) or OFFBOARD
 (PX4), arm, takeoff, stream setpoints — and stops for good when a pilot (or a failsafe) takes the
@@ -497,7 +497,7 @@ def _left_ours(state: EngagementState) -> bool:
 
 
 def _pilot(state: EngagementState, reason: str, out: list[Action]) -> EngagementState:
-    """Stop commanding at once and for good (issue 4 §3: never fight the pilot)."""
+    """Stop commanding at once and for good (never fight the pilot)."""
     if state.system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY):
         reason += " (failsafe)"
     state = _set(state, Phase.PILOT, reason, out)

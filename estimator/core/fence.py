@@ -1,4 +1,4 @@
-"""The companion's geofence: a vertical cylinder about the fleet origin (issue 4 §3 "Safety").
+"""The companion's geofence: a vertical cylinder about the fleet origin.
 
 Inside the fence a setpoint passes unchanged (the velocity profile brakes near the floor and
 the ceiling). Outside it (beyond the radius, below the minimum or above the maximum height) no

@@ -350,7 +350,7 @@ def fuse_predict_control(
 
 
 def predict_only(params: TrackerParams, state: TrackerState, steps: int) -> TrackerState:
-    """One n·Δt prediction with no fusion (a companion that missed n > 1 steps, issue 4 §4)."""
+    """One n·Δt prediction with no fusion (a companion that missed n > 1 steps)."""
     if steps < 1:
         raise ValueError("steps must be >= 1")
     dt = params.dt_s * steps

@@ -1,4 +1,4 @@
-"""End to end (issue 4 §6): free running at speedup 5 — the companions step on the fleet time
+"""End to end: free running at speedup 5 — the companions step on the fleet time
 of their autopilots' SYSTEM_TIME, fuse what arrived by a deadline inside each step — and the
 run's metrics fall inside the batch runner's 5–95 % range over 20 seeds."""
 

@@ -1,4 +1,4 @@
-"""End to end (issue 4 §6): ``hullwatch-sim --lockstep`` with 3 unicycle UAVs and 3 companion
+"""End to end: ``hullwatch-sim --lockstep`` with 3 unicycle UAVs and 3 companion
 processes (``rates`` profile), spreading case, ``paper_safe`` airborne start, 200 s of fleet
 time. From the records: RMSE t50_200 within 5 % of the batch runner for the same seed and
 initial state, targets inside the circle in ≥ 95 % of the samples after 50 s, phase error

@@ -1,4 +1,4 @@
-"""End to end (issue 4 §6, §5): in a lockstep run one companion is killed at t ≈ 100 s; the
+"""End to end: in a lockstep run one companion is killed at t ≈ 100 s; the
 other two see its liveliness token go, re-slot to π/2 apart and keep tracking; a restarted
 companion rejoins — estimates from a neighbour, γ from the neighbours' mean — and the three
 re-slot to 2π/3."""

@@ -1,4 +1,4 @@
-"""End to end (issue 4 §6): three multirotors on the ground, served over ``--link tcp`` as
+"""End to end: three multirotors on the ground, served over ``--link tcp`` as
 ArduPilot SITL serves them, with a 40 s arming readiness delay; three companions with the
 ``velocity`` profile and ``--autostart`` take the path a real ArduCopter takes — GUIDED, arm
 (refused until the autopilot is ready), NAV_TAKEOFF within 5 s, stream setpoints once within

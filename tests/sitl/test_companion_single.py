@@ -1,4 +1,4 @@
-"""One companion on one autopilot (issue 4 §7): a single UAV flown by a single companion tracks
+"""One companion on one autopilot: a single UAV flown by a single companion tracks
 with the batch runner's single-tracker accuracy (RMSE t50_200 within 5 % for the same seed).
 
 The autopilot is the Hullwatch simulator: no ArduPilot or PX4 SITL binary can be installed on

@@ -1,5 +1,5 @@
-"""The ``velocity`` profile reproduces the batch runner's multirotor branch number for number
-(issue 4 §3): in lockstep, three airborne multirotors flown by companions that integrate a
+"""The ``velocity`` profile reproduces the batch runner's multirotor branch number for number:
+in lockstep, three airborne multirotors flown by companions that integrate a
 virtual attitude from the law's (p, q, r) and command v_NED = R_virtual·[v, 0, 0]ᵀ with
 yaw rate ψ̇_virtual follow the batch runner's trajectories to centimetres at first."""
 

@@ -1,4 +1,4 @@
-"""Issue 2 §4: the paper preset, 50 seeds, closed loop, one parameter set for every case and N."""
+"""The paper preset, 50 seeds, closed loop, one parameter set for every case and N."""
 
 from __future__ import annotations
 

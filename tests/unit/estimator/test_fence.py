@@ -1,4 +1,4 @@
-"""The geofence caps both setpoint profiles (issue 4 §3 "Safety")."""
+"""The geofence caps both setpoint profiles."""
 
 from __future__ import annotations
 

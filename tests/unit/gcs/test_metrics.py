@@ -1,4 +1,4 @@
-"""Run metrics (issue 2 §3 "Definitions") on synthetic runs with hand-computed answers."""
+"""Run metrics on synthetic runs with hand-computed answers."""
 
 from __future__ import annotations
 
