@@ -23,6 +23,8 @@ __all__ = ["FleetClock", "HostClock", "RateLimiter", "step_of"]
 
 #: Unix times before 2001-09-09 are taken as "no clock" (an autopilot without GPS time).
 _MIN_UNIX_S = 1_000_000_000.0
+#: A change of the autopilot's Unix − boot offset beyond this is a time jump [s].
+_JUMP_S = 0.5
 
 
 def step_of(t_s: float, dt_s: float) -> int:
@@ -46,6 +48,7 @@ class FleetClock:
         self._boot_offset_s: float | None = None  # fleet t − boot time
         self.latest_t_s: float | None = None
         self.jumps = 0
+        self.last_jump_s: float | None = None  # the latest SYSTEM_TIME step [s]
 
     @property
     def has_time(self) -> bool:
@@ -68,8 +71,9 @@ class FleetClock:
         if self.epoch_unix_s is None:
             self.epoch_unix_s = math.floor(unix_s)
         offset = unix_s - self.epoch_unix_s - time_boot_ms * 1e-3
-        if self._boot_offset_s is not None and abs(offset - self._boot_offset_s) > 0.5:
-            self.jumps += 1  # reboot or a GPS time step: follow it
+        if self._boot_offset_s is not None and abs(offset - self._boot_offset_s) > _JUMP_S:
+            self.jumps += 1  # a GPS time step: follow it (a reboot resets the clock first)
+            self.last_jump_s = offset - self._boot_offset_s
         self._boot_offset_s = offset
         t = unix_s - self.epoch_unix_s
         self.latest_t_s = t if self.latest_t_s is None else max(self.latest_t_s, t)
@@ -123,6 +127,8 @@ class HostClock:
         self._wall = wall
         self.latest_t_s: float | None = None
         self.jumps = 0
+        self.last_jump_s: float | None = None  # the latest SYSTEM_TIME step [s]
+        self._system_offset_s: float | None = None  # the autopilot's Unix − boot time
         self.skew = ClockSkew(window_s=skew_window_s)
 
     @property
@@ -151,7 +157,16 @@ class HostClock:
         return t
 
     def on_system_time(self, time_unix_usec: int, time_boot_ms: int) -> bool:
-        """The autopilot's Unix time is not used (its boot time is, through the stamps)."""
+        """The autopilot's Unix time does not make fleet time (its boot time feeds the skew
+        through the stamps); a step of it against its boot time is counted in :attr:`jumps`."""
+        unix_s = time_unix_usec * 1e-6
+        if not math.isfinite(unix_s) or unix_s < _MIN_UNIX_S:
+            return True
+        offset = unix_s - time_boot_ms * 1e-3
+        if self._system_offset_s is not None and abs(offset - self._system_offset_s) > _JUMP_S:
+            self.jumps += 1
+            self.last_jump_s = offset - self._system_offset_s
+        self._system_offset_s = offset
         return True
 
     def fleet_time_of_boot_ms(self, time_boot_ms: int) -> float | None:
@@ -163,6 +178,7 @@ class HostClock:
     def reset(self) -> None:
         """Forget the autopilot's clock (after a reconnect it may have rebooted)."""
         self.skew = ClockSkew(window_s=self.skew.window_s, reboots=self.skew.reboots)
+        self._system_offset_s = None
 
 
 class RateLimiter:

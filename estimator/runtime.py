@@ -755,8 +755,16 @@ class Companion:
             self._armed = bool(int(f["base_mode"]) & _FLAG_ARMED)
         elif name == "SYSTEM_TIME":
             self._last_system_time = (int(f["time_unix_usec"]), int(f["time_boot_ms"]))
-            if self.fleet_clock is not None:
-                self.fleet_clock.on_system_time(*self._last_system_time)
+            clock = self.fleet_clock
+            if clock is not None:
+                jumps = clock.jumps
+                clock.on_system_time(*self._last_system_time)
+                if clock.jumps > jumps and clock.last_jump_s is not None:
+                    follows = "fleet time follows it" if isinstance(clock, FleetClock) else (
+                        "fleet time stays on this computer's clock")  # fmt: skip
+                    _LOG.warning("sysid %d: the autopilot's Unix time (SYSTEM_TIME) jumped "
+                                 "%+.1f s against its boot time; %s", self.sysid,
+                                 clock.last_jump_s, follows)  # fmt: skip
         elif name == "GPS_GLOBAL_ORIGIN":
             if f["latitude"] == 0 and f["longitude"] == 0:
                 return  # not set yet

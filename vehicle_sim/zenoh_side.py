@@ -15,6 +15,7 @@ the runtime reads them from its loop.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -53,31 +54,67 @@ _POSE_BACKLOG = 8192
 
 
 class TruthRecorder:
-    """Writes ``truth.jsonl`` (design §6), one line per step, flushed every ``flush_every``."""
+    """Appends to ``truth.jsonl`` (design §6), one line per step, flushed every ``flush_every``.
+
+    A simulator restarted into the same folder appends; a last line cut short by a kill is cut
+    off first. A failed write (a full disk) stops the recording with one warning line, and the
+    simulator keeps running (:attr:`failed` says why).
+    """
 
     def __init__(self, directory: Path, *, flush_every: int = 10) -> None:
         directory.mkdir(parents=True, exist_ok=True)
         self.path = directory / "truth.jsonl"
-        self._file: IO[str] | None = self.path.open("w", encoding="utf-8")
+        _cut_torn_tail(self.path)
+        self._file: IO[str] | None = self.path.open("a", encoding="utf-8")
         self._flush_every = flush_every
-        self._pending = 0
+        self._buffer: list[str] = []
+        self.lines = 0
+        self.failed: str | None = None
 
     def write(self, record: dict[str, Any]) -> None:
         """Append one record."""
         if self._file is None:
             return
-        self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
-        self._pending += 1
-        if self._pending >= self._flush_every:
+        self._buffer.append(json.dumps(record, separators=(",", ":")) + "\n")
+        self.lines += 1
+        if len(self._buffer) >= self._flush_every:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._file is None or not self._buffer:
+            return
+        text = "".join(self._buffer)
+        self._buffer.clear()
+        try:
+            self._file.write(text)
             self._file.flush()
-            self._pending = 0
+        except OSError as exc:
+            self.failed = exc.strerror or str(exc)
+            logger.warning(
+                "%s: recording stopped: %s (%d lines written)", self.path, self.failed, self.lines
+            )
+            file, self._file = self._file, None
+            with contextlib.suppress(OSError):
+                file.close()
 
     def close(self) -> None:
         """Flush and close (idempotent)."""
+        self._flush()
         if self._file is not None:
-            self._file.flush()
-            self._file.close()
-            self._file = None
+            file, self._file = self._file, None
+            with contextlib.suppress(OSError):
+                file.close()
+
+
+def _cut_torn_tail(path: Path) -> None:
+    """Cut a last line without its newline (a write cut short by a kill) off ``path``."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return
+    if data and not data.endswith(b"\n"):
+        with path.open("r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
 
 
 class ZenohSide:

@@ -5,7 +5,8 @@ its AUTOPILOT_VERSION ids, which makes a companion take the simulator's fleet ep
 stand-in answers like an autopilot that is *not* the simulator (ArduPilot's MAV_AUTOPILOT id,
 no AUTOPILOT_VERSION): it streams HEARTBEAT, SYSTEM_TIME (the machine's Unix time, or none),
 ATTITUDE and GLOBAL_POSITION_INT of a vehicle hovering at a fixed place, 10 Hz; ``clock_rate``
-makes its boot clock run slower or faster than the wall clock (a SITL that cannot keep up).
+makes its boot clock run slower or faster than the wall clock (a SITL that cannot keep up);
+``unix_offset_s`` puts its Unix time off the machine's (set it while running: a GPS time step).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ class AutopilotDouble:
         lon_deg: float = 10.0,
         height_m: float = 30.0,
         clock_rate: float = 1.0,
+        unix_offset_s: float = 0.0,
     ) -> None:
         self.conn = mavutil.mavlink_connection(
             f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1
@@ -43,6 +45,7 @@ class AutopilotDouble:
         self.height_mm = round(height_m * 1000)
         self.boot = time.monotonic()
         self.clock_rate = clock_rate  # its boot clock's seconds per wall second (a slow SITL)
+        self.unix_offset_s = unix_offset_s  # its Unix clock minus the machine's [s]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self.received: list[str] = []
@@ -63,7 +66,7 @@ class AutopilotDouble:
             boot_ms = int((time.monotonic() - self.boot) * 1000 * self.clock_rate)
             if n % 10 == 0:
                 mav.heartbeat_send(_QUADROTOR, _ARDUPILOTMEGA, 1 | 128, _GUIDED, 4)
-            unix_us = int(time.time() * 1e6) if self.unix_time else 0
+            unix_us = int((time.time() + self.unix_offset_s) * 1e6) if self.unix_time else 0
             mav.system_time_send(unix_us, boot_ms)
             mav.attitude_send(boot_ms, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0)
             mav.global_position_int_send(boot_ms, self.lat_e7, self.lon_e7, self.height_mm,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from estimator.clock import FleetClock, RateLimiter, step_of
+from estimator.clock import FleetClock, HostClock, RateLimiter, step_of
 
 EPOCH = 1_767_225_600.0
 
@@ -48,6 +48,17 @@ def test_a_time_jump_is_followed_and_counted() -> None:
     clock.on_system_time(round((EPOCH + 50.0) * 1e6), 11_000)  # GPS time stepped 39 s
     assert clock.jumps == 1
     assert clock.fleet_time_of_boot_ms(11_000) == pytest.approx(50.0)
+    assert clock.last_jump_s == pytest.approx(39.0)
+
+
+def test_on_the_host_clock_a_system_time_jump_is_counted_but_not_followed() -> None:
+    clock = HostClock(EPOCH, wall=lambda: EPOCH + 20.0)
+    clock.on_system_time(round((EPOCH + 10.0) * 1e6), 10_000)
+    clock.on_system_time(round((EPOCH + 11.3) * 1e6), 11_000)  # 0.3 s: jitter, not a jump
+    assert clock.jumps == 0
+    clock.on_system_time(round((EPOCH + 2.0) * 1e6), 12_000)  # stepped back 10 s
+    assert clock.jumps == 1 and clock.last_jump_s == pytest.approx(-10.0, abs=0.31)
+    assert clock.now_t_s() == pytest.approx(20.0)
 
 
 def test_invalid_epochs_are_rejected() -> None:

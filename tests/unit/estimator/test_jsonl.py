@@ -50,3 +50,23 @@ def test_a_restarted_writer_appends(tmp_path: Path) -> None:
     assert [json.loads(x)["k"] for x in path.read_text().splitlines()] == [0, 1, 2, 3, 4, 5]
     with pytest.raises(ValueError):
         JsonlWriter(path, flush_every=0)
+
+
+def test_a_torn_last_line_is_cut_before_appending(tmp_path: Path) -> None:
+    path = tmp_path / "r.jsonl"
+    path.write_bytes(b'{"k":1}\n{"k":2}\n{"k":')  # a write cut short by a kill
+    writer = JsonlWriter(path)
+    writer.write({"k": 3})
+    writer.close()
+    assert [json.loads(x)["k"] for x in path.read_text().splitlines()] == [1, 2, 3]
+
+
+def test_a_full_disk_stops_the_recording_with_one_warning(caplog: pytest.LogCaptureFixture) -> None:
+    writer = JsonlWriter(Path("/dev/full"), flush_every=1)  # every write: ENOSPC
+    with caplog.at_level("WARNING", logger="estimator.jsonl"):
+        for k in range(5):
+            writer.write({"k": k})
+        writer.close()
+    assert writer.failed is not None and "space" in writer.failed.lower()
+    assert len(caplog.records) == 1, caplog.records
+    assert "recording stopped" in caplog.records[0].getMessage()
