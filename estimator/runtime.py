@@ -1550,7 +1550,8 @@ class Companion:
                     msg = self._steps.get_nowait()
                 except queue.Empty:
                     break
-                if self._lockstep_k is None or msg.k > self._lockstep_k:
+                behind = self._lockstep_k is not None and msg.k < self._lockstep_k - _STEP_WINDOW
+                if self._lockstep_k is None or msg.k > self._lockstep_k or behind:  # (a restart)
                     self._lockstep_k, self._lockstep_since_s = msg.k, self._clock()
             stamp = self._pose.stamp()
             if self._lockstep_k is None and self._last_k is None and stamp is not None:
@@ -1559,7 +1560,7 @@ class Companion:
                 if self._clock() - self._started_s > 0.3:
                     self._lockstep_k, self._lockstep_since_s = k_pose, self._clock()
             k = self._lockstep_k
-            if k is None or (self._last_k is not None and k <= self._last_k):
+            if k is None or self._done_already(k):
                 return None
             t = k * dt
             if self._pose_ready(t):
@@ -1575,7 +1576,7 @@ class Companion:
             # with the latest pose (extrapolated to k·Δt in _begin_step).
             t_now = clock.now_t_s()
             k = host_step(t_now, dt)
-            if self._last_k is not None and k <= self._last_k:
+            if self._done_already(k):
                 return None
             stamp = self._pose.stamp()
             if stamp is None or stamp < t_now - _HOST_POSE_MAX_AGE_S:
@@ -1585,9 +1586,15 @@ class Companion:
         if stamp is None:
             return None
         k = step_of(stamp, dt)
-        if self._last_k is not None and k <= self._last_k:
+        if self._done_already(k):
             return None
         return k, k * dt
+
+    def _done_already(self, k: int) -> bool:
+        """Step k is the last one or shortly before it. Far before it, fleet time went back (a
+        restarted simulator): the step runs, and :meth:`_begin_step` starts over from it."""
+        last = self._last_k
+        return last is not None and last - _STEP_WINDOW <= k <= last
 
     def _wall_to_next_step_s(self) -> float | None:
         """Host clock: wall seconds until the next step begins (the loop's longest sleep)."""

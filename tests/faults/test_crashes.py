@@ -122,11 +122,14 @@ def test_a_restarted_simulator_is_a_reboot_engagement_idles_until_track_start(
         fleet.start_sim([*SIM_ARGS, "--duration", "900"])
         wait_for(streaming(watcher, sysids), WALL_S, "both companions streaming")
         truth = fleet.directory / "truth.jsonl"
-        wait_for(lambda: record_count(truth)() >= 40, WALL_S, "the simulator's first records")
+        # Past the peers' step window (50 steps), so that the restart takes fleet time back.
+        wait_for(lambda: record_count(truth)() >= 80, WALL_S, "the simulator's first records")
 
         assert fleet.sim is not None
         kill(fleet.sim)
         before = RecordSnapshot.take(truth)
+        old = {s: RecordSnapshot.take(fleet.directory / f"companion-{s}.jsonl") for s in sysids}
+        last_k = {s: records(old[s].path)[-1]["k"] for s in sysids}
         restart_sim(fleet, [*SIM_ARGS, "--duration", "900"])
 
         # The companions see their autopilots reboot: IDLE, and no setpoints, autostart or not.
@@ -148,12 +151,17 @@ def test_a_restarted_simulator_is_a_reboot_engagement_idles_until_track_start(
         wait_growth({s: _counter(watcher, s) for s in sysids}, 30, WALL_S, "setpoints again")
 
         assert before.kept_by(truth.read_bytes()), "the restart rewrote truth.jsonl"
+        for s in sysids:  # the companions stepped on the new run's time, from its start
+            assert old[s].kept_by(old[s].path.read_bytes()), s
+            new = [r["k"] for r in records(old[s].path)[old[s].lines :]]
+            assert new and min(new) < last_k[s] - 50, (s, last_k[s], new[:5])
         again = records(truth)
         assert len(again) > before.lines and again[before.lines]["t_s"] < again[0]["t_s"] + 5
         for s in sysids:
             assert fleet.companions[s].stop(10) == 0, fleet.logs()
             log = fleet.companions[s].output()
             assert log.count("idle (autopilot rebooted") == 1, log  # one reboot, seen once
+            assert log.count("fleet time went back") == 1, log
         assert fleet.sim.stop(10) == 0, fleet.logs()
         _all_records_parse(fleet.directory)
     except BaseException:
