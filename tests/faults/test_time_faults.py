@@ -140,7 +140,7 @@ def test_autopilot_clocks_300_ms_apart_and_a_jump_followed_on_the_autopilot_cloc
 
         for s in (1, 2):
             assert fleet.companions[s].stop(10) == 0
-        after = [r for r in _check_records(files[1]) if r["k"] > last_k]
+        after = [r for r in _check_records(files[1]) if r["k"] >= last_k]
         gaps = [b["k"] - a["k"] for a, b in itertools.pairwise(after)]
         assert max(gaps) == pytest.approx(100, abs=5), gaps  # k followed the 10 s jump
         jumped = after[gaps.index(max(gaps)) + 1 :]
