@@ -98,6 +98,7 @@ def _row(
     metric_sysids: Sequence[int] = SYSIDS,
     truth: bool = True,
     expected_steps: int | None = None,
+    record_dirs: dict[int, Path] | None = None,
 ) -> dict[str, object]:
     """Wait for the run's end, stop everything, and count."""
     if truth:
@@ -127,7 +128,7 @@ def _row(
         )
     records_lost = 0
     for s in SYSIDS:
-        path = fleet.directory / f"companion-{s}.jsonl"
+        path = (record_dirs or {}).get(s, fleet.directory) / f"companion-{s}.jsonl"
         ks = {int(r["k"]) for r in records(path)} if path.exists() else set()
         if expected_steps is not None:
             records_lost += sum(1 for k in range(expected_steps) if k not in ks)
@@ -272,7 +273,7 @@ def disk_full(seed: int, workdir: Path) -> dict[str, object]:
         try:
             _start(fleet, seed, {1: ["--record", str(full)]})
             row = _row("disk_full", fleet, watcher, metric_sysids=(2, 3),
-                       expected_steps=_lockstep_steps())  # fmt: skip
+                       expected_steps=_lockstep_steps(), record_dirs={1: full})  # fmt: skip
             lines = [
                 x for x in fleet.companions[1].output().splitlines() if "recording stopped" in x
             ]

@@ -11,6 +11,7 @@ setpoints until the operator's ``track start`` (docs/design.md §2, estimator/co
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -39,15 +40,13 @@ FREEZE_S = 5.0
 WALL_S = 30.0  # deadline of each wait (a busy machine); the runs take a few seconds each
 
 
-def _counter(watcher: StatusWatcher, sysid: int):  # type: ignore[no-untyped-def]
+def _counter(watcher: StatusWatcher, sysid: int) -> Callable[[], int]:
     return lambda: setpoints(watcher, sysid)
 
 
 def _all_records_parse(directory: Path) -> dict[str, int]:
-    out = {}
-    for path in sorted(directory.glob("*.jsonl")):
-        out[path.name] = len(records(path))
-    return out
+    """Records per file; raises on any bad line but a torn last one."""
+    return {path.name: len(records(path)) for path in sorted(directory.glob("*.jsonl"))}
 
 
 def test_a_killed_or_frozen_companion_does_not_stop_the_others(tmp_path: Path) -> None:
@@ -85,9 +84,9 @@ def test_a_killed_or_frozen_companion_does_not_stop_the_others(tmp_path: Path) -
         # control: its counter grew up to the stop), then resumes after SIGCONT.
         with frozen(fleet.companions[3]):
             frozen_at = time.monotonic()
-            grown = wait_growth({s: _counter(watcher, s) for s in (1, 2)}, 20, WALL_S, "1, 2")
+            wait_growth({s: _counter(watcher, s) for s in (1, 2)}, 20, WALL_S, "1 and 2")
             held = setpoints(watcher, 3)  # read after a status in flight at the stop came in
-            grown = wait_growth({s: _counter(watcher, s) for s in (1, 2)}, 40, WALL_S, "1, 2")
+            grown = wait_growth({s: _counter(watcher, s) for s in (1, 2)}, 40, WALL_S, "1 and 2")
             wait_for(lambda: time.monotonic() - frozen_at >= FREEZE_S, FREEZE_S + 1, "5 s")
             assert setpoints(watcher, 3) == held, "a frozen companion's status kept coming"
             assert min(grown.values()) >= 40, grown
