@@ -10,6 +10,7 @@ setpoints until the operator's ``track start`` (docs/design.md §2, estimator/co
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -37,6 +38,8 @@ pytestmark = [pytest.mark.faults, pytest.mark.timeout(150)]
 
 SYSIDS = (1, 2, 3)
 FREEZE_S = 5.0
+#: Why a companion went IDLE when its simulated autopilot came back (engagement.Reconnected).
+REBOOT = re.compile(r"autopilot (rebooted|back after a silence)")
 WALL_S = 30.0  # deadline of each wait (a busy machine); the runs take a few seconds each
 
 
@@ -136,8 +139,8 @@ def test_a_restarted_simulator_is_a_reboot_engagement_idles_until_track_start(
             return all(watcher.latest(s).get("engagement") == "idle" for s in sysids)
 
         wait_for(idle, WALL_S, "both companions idle after the reboot")
-        for s in sysids:
-            assert "reboot" in str(watcher.latest(s).get("reason")), watcher.latest(s)
+        for s in sysids:  # (a slow restart is seen as a silence first: the same reconnect)
+            assert REBOOT.match(str(watcher.latest(s).get("reason"))), watcher.latest(s)
         wait_for(lambda: record_count(truth)() >= before.lines + 40, WALL_S, "the new truth")
         held = {s: setpoints(watcher, s) for s in sysids}
         assert idle() and {s: setpoints(watcher, s) for s in sysids} == held
@@ -159,7 +162,7 @@ def test_a_restarted_simulator_is_a_reboot_engagement_idles_until_track_start(
         for s in sysids:
             assert fleet.companions[s].stop(10) == 0, fleet.logs()
             log = fleet.companions[s].output()
-            assert log.count("idle (autopilot rebooted") == 1, log  # one reboot, seen once
+            assert len(re.findall(r"idle \(" + REBOOT.pattern, log)) == 1, log  # seen once
             assert log.count("fleet time went back") == 1, log
         assert fleet.sim.stop(10) == 0, fleet.logs()
         _all_records_parse(fleet.directory)
