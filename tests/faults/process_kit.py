@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -234,5 +235,12 @@ def small_tmpfs(where: Path, size: str = "1m") -> Iterator[Path]:
 
 
 def can_mount_tmpfs() -> bool:
-    """True where a tmpfs can be mounted (root on Linux)."""
-    return sys.platform.startswith("linux") and os.geteuid() == 0
+    """True where a tmpfs can be mounted (root on Linux, and a kernel that lets us: tried)."""
+    if not sys.platform.startswith("linux") or os.geteuid() != 0:
+        return False
+    with tempfile.TemporaryDirectory(prefix="tmpfs-probe-") as tmp:
+        probe = ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", tmp]
+        if subprocess.run(probe, check=False, capture_output=True).returncode != 0:
+            return False
+        subprocess.run(["umount", tmp], check=False)
+    return True
