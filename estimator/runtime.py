@@ -755,8 +755,16 @@ class Companion:
             self._armed = bool(int(f["base_mode"]) & _FLAG_ARMED)
         elif name == "SYSTEM_TIME":
             self._last_system_time = (int(f["time_unix_usec"]), int(f["time_boot_ms"]))
-            if self.fleet_clock is not None:
-                self.fleet_clock.on_system_time(*self._last_system_time)
+            clock = self.fleet_clock
+            if clock is not None:
+                jumps = clock.jumps
+                clock.on_system_time(*self._last_system_time)
+                if clock.jumps > jumps and clock.last_jump_s is not None:
+                    follows = "fleet time follows it" if isinstance(clock, FleetClock) else (
+                        "fleet time stays on this computer's clock")  # fmt: skip
+                    _LOG.warning("sysid %d: the autopilot's Unix time (SYSTEM_TIME) jumped "
+                                 "%+.1f s against its boot time; %s", self.sysid,
+                                 clock.last_jump_s, follows)  # fmt: skip
         elif name == "GPS_GLOBAL_ORIGIN":
             if f["latitude"] == 0 and f["longitude"] == 0:
                 return  # not set yet
@@ -1554,7 +1562,8 @@ class Companion:
                     msg = self._steps.get_nowait()
                 except queue.Empty:
                     break
-                if self._lockstep_k is None or msg.k > self._lockstep_k:
+                behind = self._lockstep_k is not None and msg.k < self._lockstep_k - _STEP_WINDOW
+                if self._lockstep_k is None or msg.k > self._lockstep_k or behind:  # (a restart)
                     self._lockstep_k, self._lockstep_since_s = msg.k, self._clock()
             stamp = self._pose.stamp()
             if self._lockstep_k is None and self._last_k is None and stamp is not None:
@@ -1563,7 +1572,7 @@ class Companion:
                 if self._clock() - self._started_s > 0.3:
                     self._lockstep_k, self._lockstep_since_s = k_pose, self._clock()
             k = self._lockstep_k
-            if k is None or (self._last_k is not None and k <= self._last_k):
+            if k is None or self._done_already(k):
                 return None
             t = k * dt
             if self._pose_ready(t):
@@ -1579,7 +1588,7 @@ class Companion:
             # with the latest pose (extrapolated to k·Δt in _begin_step).
             t_now = clock.now_t_s()
             k = host_step(t_now, dt)
-            if self._last_k is not None and k <= self._last_k:
+            if self._done_already(k):
                 return None
             stamp = self._pose.stamp()
             if stamp is None or stamp < t_now - _HOST_POSE_MAX_AGE_S:
@@ -1589,9 +1598,15 @@ class Companion:
         if stamp is None:
             return None
         k = step_of(stamp, dt)
-        if self._last_k is not None and k <= self._last_k:
+        if self._done_already(k):
             return None
         return k, k * dt
+
+    def _done_already(self, k: int) -> bool:
+        """Step k is the last one or shortly before it. Far before it, fleet time went back (a
+        restarted simulator): the step runs, and :meth:`_begin_step` starts over from it."""
+        last = self._last_k
+        return last is not None and last - _STEP_WINDOW <= k <= last
 
     def _wall_to_next_step_s(self) -> float | None:
         """Host clock: wall seconds until the next step begins (the loop's longest sleep)."""
