@@ -250,6 +250,7 @@ class Simulator:
         self.counters: dict[str, int] = {}
         self.stop_event = threading.Event()
         self._busy_fraction = 0.0
+        self._stepped_with_companions = False  # lockstep: some step was acknowledged
         self._truth_due = False
         self.epoch_unix_s = scenario.epoch_unix_s
         self._home_geodetic = ned_to_geodetic(self.config.home_ned_m, self.config.origin)
@@ -911,8 +912,30 @@ class Simulator:
         while not self.stop_event.is_set() and self._clock() < until:
             self._pump(min(0.02, max(0.0, until - self._clock())))
 
-    def _wait_acks(self, k: int) -> None:
+    def _hold_while_alone(self, k: int, t_s: float) -> None:
+        """Lockstep with every companion gone (all crashed, or their router restarting): hold
+        at step k until one is live again, then publish STEP k anew (the first went to nobody).
+        Stepping on alone would run the world unpaced with no one flying the vehicles."""
         assert self.zenoh is not None
+        expected = set(self.config.sysids)
+        if self.zenoh.live_sysids() & expected:
+            return
+        self._count("lockstep_holds")
+        logger.warning("lockstep: no companion is live; holding at step %d until one is", k)
+        while not self.stop_event.is_set() and not self.zenoh.live_sysids() & expected:
+            self._pump(0.05)
+        if self.stop_event.is_set():
+            return
+        self._settle()
+        live = self.zenoh.live_sysids() & expected
+        self.zenoh.await_companions(live)
+        logger.warning("lockstep: companions %s are back; step %d again", sorted(live), k)
+        self.zenoh.publish_step(k=k, t_s=t_s)
+
+    def _wait_acks(self, k: int, t_s: float) -> None:
+        assert self.zenoh is not None
+        if self._stepped_with_companions:
+            self._hold_while_alone(k, t_s)
         deadline = self._clock() + self.options.lockstep_step_timeout_s
         while not self.stop_event.is_set():
             live = self.zenoh.awaited_sysids() & set(self.config.sysids)
@@ -923,6 +946,7 @@ class Simulator:
                 if s not in acks or acks[s] % 256 not in self.vehicles[s - 1].setpoint_seqs
             ]
             if not missing:
+                self._stepped_with_companions = self._stepped_with_companions or bool(live)
                 self.zenoh.forget_acks_before(k + 1)
                 return
             if self._clock() >= deadline:
@@ -993,7 +1017,7 @@ class Simulator:
             if lockstep:
                 assert self.zenoh is not None
                 self.zenoh.publish_step(k=self.world.k, t_s=self.world.t_s)
-                self._wait_acks(self.world.k)
+                self._wait_acks(self.world.k, self.world.t_s)
             elif limiter is not None:
                 waited = self._setpoint_window(started, limiter.period_s)
             self.end_step()
