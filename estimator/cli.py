@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -149,7 +150,6 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="fleet epoch: auto (default), scenario, or Unix seconds",
     )
-    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE")
     p.add_argument("--record", type=Path, default=None, metavar="DIR")
     p.add_argument("--takeoff-height", type=_positive, default=None, metavar="M")
     p.add_argument("--fence-radius", type=_positive, default=1000.0, metavar="M")
@@ -164,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FRACTION",
         help="free running: fuse after this fraction of a step (default 0.5)",
     )
+    cli_values.add_signing_arguments(p)
     add_zenoh_arguments(
         p.add_argument_group("zenoh"),
         listen_help="default tcp/127.0.0.1:<7448+sysid>",
@@ -179,8 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _read_key(path: Path) -> bytes:
-    return cli_values.signing_key(path.read_bytes(), str(path))
+def _read_key(args: argparse.Namespace) -> bytes | None:
+    return cli_values.signing_key_from_args(args, read_bytes=Path.read_bytes, environ=os.environ)
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -216,7 +217,7 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
         autostart=args.autostart,
         lockstep=args.lockstep,
         epoch=args.epoch,
-        signing_key=_read_key(args.signing_key) if args.signing_key is not None else None,
+        signing_key=_read_key(args),
         record_dir=args.record,
         takeoff_height_m=args.takeoff_height,
         fence_radius_m=args.fence_radius,

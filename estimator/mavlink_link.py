@@ -15,7 +15,9 @@ runtime. It
 - sends its own HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, component 191) when asked (1 Hz, by the
   runtime's limiter), commands whose COMMAND_ACK is tracked without blocking, and setpoints of
   both profiles, returning the MAVLink sequence number each one carried (lockstep ACKs name it);
-- signs with a 32-byte key when configured, and reopens the connection after it drops.
+- signs with a 32-byte key when configured, rejecting unsigned, wrongly signed and replayed
+  input and counting each reason (``unsigned``, ``bad_signature``, ``replayed``;
+  :mod:`estimator.core.signing`), and reopens the connection after it drops.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ from typing import Any, Final
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # after MAVLINK20 is set
+
+from estimator.core import signing
 
 __all__ = [
     "ATTITUDE_MASK_RATES_THRUST",
@@ -55,6 +59,7 @@ _M: Any = mavutil.mavlink
 #: AUTOPILOT_VERSION vendor/product ids of the Hullwatch simulator ("HW", "SI"; docs/design.md §4).
 HULLWATCH_VENDOR_ID: Final = 0x4857
 HULLWATCH_PRODUCT_ID: Final = 0x5349
+_SIGNING_EPOCH_S: Final = 1_420_070_400  # signing timestamps count from 2015-01-01 UTC
 COMPANION_COMPONENT: Final = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 AUTOPILOT_COMPONENT: Final = 1
 ATTITUDE_MASK_RATES_THRUST: Final = 128  # ignore attitude: body rates + thrust
@@ -135,6 +140,24 @@ class _StreamRequest:
     acks: dict[int, int] = field(default_factory=dict)  # message id -> MAV_RESULT
 
 
+def _check_signatures(mav: Any, key: bytes, count: Callable[[str], None]) -> None:
+    """Have pymavlink's parser ``mav`` check signatures with :func:`signing.check_frame`, which
+    tells a wrong signature from a replay (both counted here, by reason)."""
+
+    def check(msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        now_10us = int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
+        local_10us = max(int(mav.signing.timestamp), now_10us)
+        result = signing.check_frame(msgbuf, key, mav.signing.stream_timestamps, local_10us)
+        if result.verdict != "ok":
+            count(result.verdict)
+            return False
+        mav.signing.stream_timestamps[result.stream] = result.timestamp_10us
+        mav.signing.timestamp = max(mav.signing.timestamp, result.timestamp_10us)
+        return True
+
+    mav.check_signature = check
+
+
 def _fields(msg: Any) -> dict[str, Any]:
     return {name: getattr(msg, name) for name in msg.get_fieldnames()}
 
@@ -152,7 +175,8 @@ class MavlinkLink:
     baud : int
         Serial baud rate.
     signing_key : bytes, optional
-        32-byte MAVLink 2 signing key; unsigned or wrongly signed input is then rejected.
+        32-byte MAVLink 2 signing key; unsigned, wrongly signed and replayed input is then
+        rejected and counted (``counters["unsigned" | "bad_signature" | "replayed"]``).
     clock : callable
         Monotonic time source.
     stale_after_s : float
@@ -216,6 +240,7 @@ class MavlinkLink:
             raise LinkError(f"cannot open MAVLink {self.url}: {exc}") from None
         if self._key is not None:
             conn.setup_signing(self._key, sign_outgoing=True, allow_unsigned_callback=None)
+            _check_signatures(conn.mav, self._key, self._count)
         self._conn = conn
         self._opened_s = self._clock()
 
@@ -317,7 +342,10 @@ class MavlinkLink:
             name = msg.get_type()
             if name == "BAD_DATA":
                 reason = str(getattr(msg, "reason", ""))
-                self._count("bad_signature" if "signature" in reason else "bad_data")
+                if "signature" not in reason:
+                    self._count("bad_data")
+                elif not signing.is_signed(bytes(getattr(msg, "data", b""))):
+                    self._count("unsigned")  # signed ones were counted by _check_signatures
                 continue
             if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != AUTOPILOT_COMPONENT:
                 self._count("other_source")

@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -142,13 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
     )
     p.add_argument("--record", type=Path, default=None, metavar="DIR", help="write truth.jsonl")
-    p.add_argument(
-        "--signing-key",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="32-byte MAVLink 2 signing key (raw 32 bytes or 64 hex characters)",
-    )
+    cli_values.add_signing_arguments(p)
     p.add_argument(
         "--readiness-delay",
         type=_non_negative_float,
@@ -196,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _read_key(path: Path) -> bytes:
-    return cli_values.signing_key(path.read_bytes(), str(path))
+def _read_key(args: argparse.Namespace) -> bytes | None:
+    return cli_values.signing_key_from_args(args, read_bytes=Path.read_bytes, environ=os.environ)
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -240,7 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         scenario = _scenario(args)
-        key = _read_key(args.signing_key) if args.signing_key is not None else None
+        key = _read_key(args)
         home = home_line_ned_m(args.home, scenario.origin, args.vehicles)
         endpoint = EndpointConfig(
             vehicles=args.vehicles,

@@ -19,7 +19,8 @@ a rate above 1/Δt (10 Hz) is capped at one message per step.
 
 Each (vehicle, link) has its own :class:`pymavlink` encoder: its own sequence numbers and, with
 a signing key, its own signing link id. With a key every link signs what it sends and rejects
-unsigned or wrongly signed input.
+unsigned, wrongly signed and replayed input, counted as ``dropped_unsigned``,
+``dropped_bad_signature`` and ``dropped_replayed`` (:mod:`estimator.core.signing`).
 """
 
 from __future__ import annotations
@@ -30,11 +31,13 @@ import logging
 import select
 import socket
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from estimator.core import signing
 
 __all__ = [
     "COMPANION_DEFAULT_RATES_HZ",
@@ -265,7 +268,14 @@ def _signing_now() -> int:
     return int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
 
 
-def _new_mav(srcsystem: int, srccomponent: int, key: bytes | None, link_id: int) -> Any:
+def _new_mav(
+    srcsystem: int,
+    srccomponent: int,
+    key: bytes | None,
+    link_id: int,
+    count: Callable[[str], None] | None = None,
+) -> Any:
+    """An encoder (``count`` None) or a parser whose rejected signatures go to ``count``."""
     mav = mavlink2.MAVLink(_NullFile(), srcSystem=srcsystem, srcComponent=srccomponent)
     mav.robust_parsing = True
     if key is not None:
@@ -274,7 +284,25 @@ def _new_mav(srcsystem: int, srccomponent: int, key: bytes | None, link_id: int)
         mav.signing.allow_unsigned_callback = None
         mav.signing.link_id = link_id
         mav.signing.timestamp = _signing_now()
+        if count is not None:
+            _check_signatures(mav, key, count)
     return mav
+
+
+def _check_signatures(mav: Any, key: bytes, count: Callable[[str], None]) -> None:
+    """Check signatures with :func:`signing.check_frame` (wrong key vs replay, both counted)."""
+
+    def check(msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        local_10us = max(int(mav.signing.timestamp), _signing_now())
+        result = signing.check_frame(msgbuf, key, mav.signing.stream_timestamps, local_10us)
+        if result.verdict != "ok":
+            count(f"dropped_{result.verdict}")
+            return False
+        mav.signing.stream_timestamps[result.stream] = result.timestamp_10us
+        mav.signing.timestamp = max(mav.signing.timestamp, result.timestamp_10us)
+        return True
+
+    mav.check_signature = check
 
 
 @dataclass
@@ -354,14 +382,14 @@ class Endpoint:
             self._companion.append(
                 _UdpSocket(
                     sock=sock,
-                    parser=_new_mav(0, 0, self._key, 0),
+                    parser=_new_mav(0, 0, self._key, 0, self._count),
                     fixed_targets=[(c.companion_host, c.companion_base_port + i)],
                 )
             )
         gcs_targets = [c.gcs_target] if c.gcs_target is not None else []
         self._gcs = _UdpSocket(
             sock=self._udp(c.gcs_bind),
-            parser=_new_mav(0, 0, self._key, 0),
+            parser=_new_mav(0, 0, self._key, 0, self._count),
             fixed_targets=gcs_targets,
         )
 
@@ -558,7 +586,7 @@ class Endpoint:
                 return
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            parser = _new_mav(0, 0, self._key, 0)
+            parser = _new_mav(0, 0, self._key, 0, self._count)
             self._tcp_clients[vehicle].append(_TcpClient(sock, parser, address[:2]))
             logger.info("vehicle %d: TCP client %s:%d", vehicle + 1, *address[:2])
 
@@ -599,7 +627,8 @@ class Endpoint:
         if name == "BAD_DATA":
             reason = str(getattr(msg, "reason", ""))
             if "signature" in reason:
-                self._count("dropped_bad_signature")
+                if not signing.is_signed(bytes(getattr(msg, "data", b""))):
+                    self._count("dropped_unsigned")  # signed ones: counted by the check
             elif "CRC" in reason:
                 self._count("dropped_bad_crc")
             elif "length" in reason:

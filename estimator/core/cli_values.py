@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from pathlib import Path
 
 from estimator.core.frames import GeodeticOrigin
+from estimator.core.signing import PASSPHRASE_ENV, key_from_passphrase
 
 
 def real(text: str, *, minimum: float | None = None, strict: bool = False) -> float:
@@ -92,3 +94,53 @@ def signing_key(data: bytes, source: str) -> bytes:
         except ValueError:
             pass
     raise ValueError(f"{source}: a signing key must be 32 raw bytes or 64 hex characters")
+
+
+def add_signing_arguments(parser: argparse.ArgumentParser) -> None:
+    """The "MAVLink signing" group: ``--signing-key FILE`` or ``--signing-passphrase TEXT``.
+
+    Without either, the passphrase is read from the environment variable
+    ``HULLWATCH_SIGNING_PASSPHRASE`` (if set), which keeps it out of ``ps``; read the result
+    with :func:`signing_key_from_args`.
+    """
+    group = parser.add_argument_group(
+        "MAVLink signing",
+        "sign every MAVLink 2 message and reject unsigned, wrongly signed and replayed ones "
+        f"(default: off, or the passphrase in ${PASSPHRASE_ENV})",
+    )
+    exclusive = group.add_mutually_exclusive_group()
+    exclusive.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="32-byte signing key file (raw 32 bytes or 64 hex characters)",
+    )
+    exclusive.add_argument(
+        "--signing-passphrase",
+        default=None,
+        metavar="TEXT",
+        help="derive the key as MAVProxy and QGroundControl do (SHA-256 of TEXT); visible in "
+        f"ps: prefer ${PASSPHRASE_ENV}",
+    )
+
+
+def signing_key_from_args(
+    args: argparse.Namespace,
+    *,
+    read_bytes: Callable[[Path], bytes],
+    environ: Mapping[str, str],
+) -> bytes | None:
+    """The key of :func:`add_signing_arguments`: the file, the passphrase, the environment, or
+    None. Raises ValueError (one line) for a bad file or an empty passphrase."""
+    if args.signing_key is not None:
+        return signing_key(read_bytes(args.signing_key), str(args.signing_key))
+    if args.signing_passphrase is not None:
+        return key_from_passphrase(args.signing_passphrase)
+    from_env = environ.get(PASSPHRASE_ENV)
+    if from_env is not None:
+        try:
+            return key_from_passphrase(from_env)
+        except ValueError:
+            raise ValueError(f"${PASSPHRASE_ENV} is set but empty") from None
+    return None
