@@ -23,7 +23,7 @@ from estimator.peer_bus import (
     BusError,
     add_zenoh_arguments,
     default_endpoints,
-    to_zenoh_config,
+    describe,
     zenoh_options_from_args,
 )
 from estimator.runtime import Companion, CompanionOptions
@@ -247,15 +247,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.check_config:
         try:
-            to_zenoh_config(options.zenoh)  # reads and checks the config file
+            zenoh_summary = describe(options.zenoh)  # reads and checks the config file
         except BusError as exc:
             print(f"{_PROG}: error: {exc}", file=sys.stderr)
             return 2
-        z = options.zenoh
         print(
             f"{_PROG}: config ok: sysid {options.sysid}, MAVLink {options.mavlink_url}, fleet "
-            f"{options.scenario.fleet!r}, zenoh {z.mode}, listen {', '.join(z.listen) or '-'}, "
-            f"connect {', '.join(z.connect) or '-'}"
+            f"{options.scenario.fleet!r}, zenoh {zenoh_summary}"
         )
         return 0
     try:

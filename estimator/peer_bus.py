@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import re
@@ -46,6 +47,7 @@ __all__ = [
     "ZenohOptions",
     "config_value",
     "default_endpoints",
+    "describe",
     "to_zenoh_config",
     "validate_endpoint",
 ]
@@ -107,8 +109,9 @@ class ZenohOptions:
     listen, connect : tuple of str
         Endpoints (see :func:`validate_endpoint`). Empty: leave the config file's / zenoh's.
     config_file : str, optional
-        A zenoh JSON5 config loaded first (TLS, authentication, access control); the other
-        options are then inserted over it.
+        A zenoh JSON5 config loaded first (TLS, authentication, access control, and any other
+        zenoh setting). The options below override it only where ``explicit`` names them or
+        where the file leaves the setting unset (:func:`to_zenoh_config`).
     multicast_scouting : bool
         UDP multicast discovery; off by default (explicit endpoints, loopback).
     lease_ms : int, optional
@@ -116,6 +119,11 @@ class ZenohOptions:
         default (10 s).
     connect_retry_ms : int
         Fixed retry period for connect endpoints that are not up yet (reconnect ~0.5 s).
+    explicit : frozenset of str, optional
+        The fields the user gave on the command line (``mode``, ``listen``, ``connect``,
+        ``multicast_scouting``, ``lease_ms``, ``connect_retry_ms``): these override the config
+        file; the others are the program's defaults, used only where the file is silent. None
+        (the default): every field is explicit.
     """
 
     mode: Literal["peer", "client", "router"] = "peer"
@@ -125,6 +133,7 @@ class ZenohOptions:
     multicast_scouting: bool = False
     lease_ms: int | None = 1000
     connect_retry_ms: int = 500
+    explicit: frozenset[str] | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -152,6 +161,22 @@ class ZenohOptions:
             or self.connect_retry_ms < 10
         ):
             raise ValueError(f"connect_retry_ms={self.connect_retry_ms!r} must be an integer >= 10")
+        if self.explicit is not None:
+            unknown = set(self.explicit) - set(_SETTING_FIELDS)
+            if unknown:
+                raise ValueError(f"explicit names unknown options {sorted(unknown)}")
+            object.__setattr__(self, "explicit", frozenset(self.explicit))
+
+
+#: ZenohOptions field -> the zenoh config key it sets.
+_SETTING_FIELDS: Final = {
+    "mode": "mode",
+    "multicast_scouting": "scouting/multicast/enabled",
+    "connect_retry_ms": "connect/retry",
+    "listen": "listen/endpoints",
+    "connect": "connect/endpoints",
+    "lease_ms": "transport/link/tx/lease",
+}
 
 
 def default_endpoints(
@@ -206,9 +231,9 @@ def to_zenoh_config(options: ZenohOptions) -> zenoh.Config:
         raise BusError(f"zenoh config file {options.config_file}: {_one_line(exc)}") from None
     settings: list[tuple[str, str]] = [
         ("mode", json.dumps(options.mode)),
-        ("scouting/multicast/enabled", json.dumps(options.multicast_scouting)),
+        ("multicast_scouting", json.dumps(options.multicast_scouting)),
         (
-            "connect/retry",
+            "connect_retry_ms",
             json.dumps(
                 {
                     "period_init_ms": options.connect_retry_ms,
@@ -219,17 +244,49 @@ def to_zenoh_config(options: ZenohOptions) -> zenoh.Config:
         ),
     ]
     if options.listen:
-        settings.append(("listen/endpoints", json.dumps(list(options.listen))))
+        settings.append(("listen", json.dumps(list(options.listen))))
     if options.connect:
-        settings.append(("connect/endpoints", json.dumps(list(options.connect))))
+        settings.append(("connect", json.dumps(list(options.connect))))
     if options.lease_ms is not None:
-        settings.append(("transport/link/tx/lease", str(options.lease_ms)))
-    for key, value in settings:
+        settings.append(("lease_ms", str(options.lease_ms)))
+    if options.config_file is not None and options.explicit is not None:
+        file_text = _read_text(options.config_file)
+        settings = [
+            (name, value)
+            for name, value in settings
+            if name in options.explicit or not _file_sets(config, name, file_text)
+        ]
+    for name, value in settings:
+        key = _SETTING_FIELDS[name]
         try:
             config.insert_json5(key, value)
         except zenoh.ZError as exc:
             raise BusError(f"zenoh config {key}={value}: {_one_line(exc)}") from None
     return config
+
+
+def _read_text(path: str) -> str:
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.read()
+    except OSError as exc:
+        raise BusError(f"zenoh config file {path}: {_one_line(exc)}") from None
+
+
+def _file_sets(config: zenoh.Config, name: str, file_text: str) -> bool:
+    """Whether the loaded config file sets the key of field ``name``.
+
+    Unset, ``mode``, ``scouting/multicast/enabled`` and ``connect/retry`` read back as null
+    and ``connect/endpoints`` as []; ``listen/endpoints`` and the lease hold zenoh's defaults,
+    so a value other than the default counts as set, and so does a lease named in the file
+    (a file that writes zenoh's own 10 s lease keeps it).
+    """
+    key = _SETTING_FIELDS[name]
+    value = json.loads(config.get_json(key))
+    default = json.loads(zenoh.Config().get_json(key))
+    if value != default:
+        return True
+    return name == "lease_ms" and re.search(r"\blease\b", file_text) is not None
 
 
 def config_value(options: ZenohOptions, key: str) -> object:
@@ -649,7 +706,8 @@ def add_zenoh_arguments(
 ) -> None:
     """``--zenoh-mode``, ``--zenoh-listen``, ``--zenoh-connect`` (both repeatable) and
     ``--zenoh-config``; read them back with :func:`zenoh_options_from_args`."""
-    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                        help="zenoh mode (default: the config file's, else peer)")  # fmt: skip
     parser.add_argument("--zenoh-listen", type=endpoint_argument, action="append", default=None,
                         metavar="ENDPOINT", help=listen_help)  # fmt: skip
     parser.add_argument("--zenoh-connect", type=endpoint_argument, action="append", default=None,
@@ -658,10 +716,43 @@ def add_zenoh_arguments(
 
 
 def zenoh_options_from_args(args: argparse.Namespace, defaults: ZenohOptions) -> ZenohOptions:
-    """The options of :func:`add_zenoh_arguments`, endpoints not given taken from ``defaults``."""
-    return ZenohOptions(
-        mode=args.zenoh_mode,
+    """The options of :func:`add_zenoh_arguments`; what the command line does not give comes
+    from ``defaults``, and then, with ``--zenoh-config``, only where the file is silent."""
+    given = {
+        "mode": args.zenoh_mode is not None,
+        "listen": bool(args.zenoh_listen),
+        "connect": bool(args.zenoh_connect),
+    }
+    return dataclasses.replace(
+        defaults,
+        mode=args.zenoh_mode if args.zenoh_mode is not None else defaults.mode,
         listen=tuple(args.zenoh_listen) if args.zenoh_listen else defaults.listen,
         connect=tuple(args.zenoh_connect) if args.zenoh_connect else defaults.connect,
         config_file=args.zenoh_config,
+        explicit=frozenset(name for name, yes in given.items() if yes),
+    )
+
+
+def describe(options: ZenohOptions) -> str:
+    """What zenoh will use, the config file applied: mode, endpoints, scouting, lease (one line).
+
+    Raises
+    ------
+    BusError
+        If the config cannot be built (one line).
+    """
+    config = to_zenoh_config(options)
+    mode = json.loads(config.get_json("mode")) or "peer"
+    listen = json.loads(config.get_json("listen/endpoints"))
+    if isinstance(listen, dict):
+        listen = listen.get(mode, [])
+    connect = json.loads(config.get_json("connect/endpoints"))
+    if isinstance(connect, dict):
+        connect = connect.get(mode, [])
+    multicast = json.loads(config.get_json("scouting/multicast/enabled"))
+    lease_ms = json.loads(config.get_json("transport/link/tx/lease"))
+    return (
+        f"{mode}, listen {', '.join(listen) or '-'}, connect {', '.join(connect) or '-'}, "
+        f"multicast scouting {'off' if multicast is False else 'on'}, lease {lease_ms} ms"
+        + (f", config {options.config_file}" if options.config_file else "")
     )

@@ -35,7 +35,7 @@ from rich.table import Table
 from rich.text import Text
 
 from estimator.core import cli_values
-from estimator.peer_bus import BusError, PeerBus, to_zenoh_config
+from estimator.peer_bus import BusError, PeerBus, describe
 from estimator.wire import (
     StatusMessage,
     TruthMessage,
@@ -574,12 +574,10 @@ def _check_config(args: argparse.Namespace) -> int:
     where = "off"
     if not args.no_zenoh:
         try:
-            options = build_zenoh_options(args)
-            to_zenoh_config(options)
+            where = describe(build_zenoh_options(args))
         except (BusError, ValueError) as exc:
             print(f"{_PROG}: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        where = f"peer, listen {', '.join(options.listen)}, connect {', '.join(options.connect)}"
     outs = f", out {', '.join(args.out)}" if args.out else ""
     print(f"{_PROG}: config ok: MAVLink {_source(args)}{outs}, fleet {args.fleet!r}, zenoh {where}")
     return EXIT_OK

@@ -336,11 +336,14 @@ def resolve(
     if config_file is not None:
         _check_file("zenoh config file", config_file)
     try:
+        given = {"mode": True, "listen": bool(listen), "connect": bool(connect)}
         options = ZenohOptions(
             mode="router",
             listen=tuple(listen),
             connect=tuple(connect),
             config_file=config_file,
+            # The file's scouting, lease and retry settings stand; the mode is always router.
+            explicit=frozenset(name for name, yes in given.items() if yes),
         )
         listen_eff = _endpoint_list(config_value(options, "listen/endpoints"), "listen endpoints")
         connect_eff = _endpoint_list(

@@ -23,7 +23,7 @@ from estimator.peer_bus import (
     BusError,
     ZenohOptions,
     add_zenoh_arguments,
-    to_zenoh_config,
+    describe,
     zenoh_options_from_args,
 )
 from vehicle_sim.core.pose_check import DEFAULT_MAX_POSE_DISTANCE_M, LIMIT_MAX_POSE_DISTANCE_M
@@ -318,9 +318,10 @@ def _check_config(options: SimOptions, args: argparse.Namespace) -> int:
 
     Host names are not looked up: in a container they resolve only on the fleet's network.
     """
+    zenoh_summary = "off"
     if options.zenoh is not None:
         try:
-            to_zenoh_config(options.zenoh)
+            zenoh_summary = describe(options.zenoh)
         except BusError as exc:
             print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
             return 2
@@ -348,15 +349,7 @@ def _check_config(options: SimOptions, args: argparse.Namespace) -> int:
                 f"{c.companion_base_port + i} (from {c.companion_bind_host}:{bind}), GCS "
                 f"udpin:{gcs_target} (from {c.gcs_bind[0]}:{c.gcs_bind[1]})"
             )
-    if options.zenoh is None:
-        print("zenoh: off")
-    else:
-        z = options.zenoh
-        print(
-            f"zenoh: {z.mode}, listen {', '.join(z.listen) or '-'}, connect "
-            f"{', '.join(z.connect) or '-'}"
-            + (f", config {z.config_file}" if z.config_file else "")
-        )
+    print(f"zenoh: {zenoh_summary}")
     return 0
 
 
