@@ -104,6 +104,7 @@ from estimator.wire import (
     key_alive_all,
     key_all,
     key_clock,
+    key_clock_uav,
     key_cmd,
     key_dekf,
     key_gamma,
@@ -431,12 +432,15 @@ class Companion:
         )
         self._pub_pose: Publisher = bus.publisher(key_pose(fleet, me), remote_only=True)
         self._pub_status: Publisher = bus.publisher(key_status(fleet, me))
-        self._pub_clock: Publisher = bus.publisher(key_clock(fleet), drop_if_congested=False)
+        self._pub_clock: Publisher = bus.publisher(
+            key_clock_uav(fleet, me), drop_if_congested=False
+        )  # ACKs and epochs on the own key; the simulator's STEPs and epochs on key_clock
         bus.subscribe(key_all(fleet, "dekf"), self._on_dekf)
         bus.subscribe(key_all(fleet, "gamma"), self._on_gamma)
         bus.subscribe(key_all(fleet, "pose"), self._on_pose)
         bus.subscribe(key_ranges(fleet, me), self._on_ranges)
         bus.subscribe(key_clock(fleet), self._on_clock)
+        bus.subscribe(key_all(fleet, "clock"), self._on_clock)  # peers' epochs
         bus.declare_queryable(key_cmd(fleet, me), self._on_cmd)
         bus.watch_liveliness(key_alive_all(fleet), self._on_alive)
         bus.declare_token(key_alive(fleet, me))  # last: the simulator waits for it

@@ -104,6 +104,7 @@ __all__ = [
     "key_alive_all",
     "key_all",
     "key_clock",
+    "key_clock_uav",
     "key_cmd",
     "key_dekf",
     "key_gamma",
@@ -1132,8 +1133,10 @@ def decode_reply(payload: bytes | bytearray | memoryview) -> CommandReply:
 # key expressions (docs/design.md §5)
 
 KEY_PREFIX: Final = "hullwatch"
-KeyKind = Literal["dekf", "gamma", "pose", "status", "ranges", "cmd"]
-KEY_KINDS: Final[tuple[KeyKind, ...]] = ("dekf", "gamma", "pose", "status", "ranges", "cmd")
+KeyKind = Literal["dekf", "gamma", "pose", "status", "ranges", "cmd", "clock"]
+KEY_KINDS: Final[tuple[KeyKind, ...]] = (
+    "dekf", "gamma", "pose", "status", "ranges", "cmd", "clock"
+)  # fmt: skip
 
 
 def _sysid(sysid: int) -> int:
@@ -1186,6 +1189,15 @@ def key_truth(fleet: str) -> str:
 def key_clock(fleet: str) -> str:
     """``hullwatch/<fleet>/clock``."""
     return f"{KEY_PREFIX}/{validate_fleet(fleet)}/clock"
+
+
+def key_clock_uav(fleet: str, sysid: int) -> str:
+    """A companion's own clock key: its lockstep ACKs and the epochs it announces.
+
+    Only the simulator (sender 0) publishes on :func:`key_clock`; with one key per sender an
+    access-control policy can let companions speak on the clock without letting them STEP.
+    """
+    return _uav_key(fleet, sysid, "clock")
 
 
 def key_alive(fleet: str, sysid: int) -> str:

@@ -35,6 +35,7 @@ from estimator.wire import (
     TruthMessage,
     WireError,
     decode,
+    decode_sample,
     encode,
     key_alive_all,
     key_all,
@@ -122,6 +123,7 @@ class ZenohSide:
             self._truth = self.bus.publisher(key_truth(fleet))
             self._clock = self.bus.publisher(key_clock(fleet), drop_if_congested=False)
             self.bus.subscribe(key_clock(fleet), self._on_clock)
+            self.bus.subscribe(key_all(fleet, "clock"), self._on_clock)  # companions' ACKs
             self.bus.watch_liveliness(key_alive_all(fleet), self._on_alive)
             if subscribe_poses:
                 self.bus.subscribe(key_all(fleet, "pose"), self._on_pose)
@@ -155,7 +157,7 @@ class ZenohSide:
 
     def _on_clock(self, key: str, payload: bytes) -> None:
         try:
-            message = decode(payload, fleet=self.fleet, expected_type=ClockMessage)
+            message = decode_sample(key, payload, fleet=self.fleet, expected_type=ClockMessage)
         except WireError as exc:
             with self._lock:
                 self._count(f"clock_{exc.reason}")

@@ -19,6 +19,7 @@ from estimator.wire import (
     ClockMessage,
     WireError,
     decode,
+    key_all,
     key_clock,
 )
 
@@ -41,6 +42,7 @@ def test_a_late_companion_adopts_the_fleet_epoch(tmp_path: Path) -> None:
                 epochs[msg.sender].add(msg.epoch_unix_s)
 
     watcher.bus.subscribe(key_clock("default"), on_clock)
+    watcher.bus.subscribe(key_all("default", "clock"), on_clock)  # companions' own clock keys
 
     def steps(sysid: int) -> list[tuple[float, int]]:
         return [(t, int(b["k"])) for t, b in watcher.history(sysid) if b.get("k") is not None]
