@@ -14,6 +14,7 @@ While every allowed publisher's messages arrive (the control), none of these eve
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -30,9 +31,13 @@ from estimator.peer_bus import BusError, PeerBus, ZenohOptions
 from estimator.wire import (
     ClockKind,
     ClockMessage,
+    StatusMessage,
+    WireError,
+    decode_sample,
     encode,
     key_alive,
     key_alive_all,
+    key_all,
     key_clock,
     key_clock_uav,
     key_pose,
@@ -63,43 +68,53 @@ def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
     assert predicate(), f"timed out after {timeout_s} s waiting for {what}"
 
 
+@contextlib.contextmanager
+def _router(directory: Path, config_text: str) -> Iterator[str]:
+    """``hullwatch-gcs router`` with ``config_text`` on a free port, its dictionary written
+    beside it under the name the example reads; yields its endpoint."""
+    (directory / "router-acl.json5").write_text(config_text)
+    write_dictionary(directory / "fleet-users.txt", USERS)
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    log_path = directory / "router.log"
+    log = log_path.open("w")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs.router", "--listen", endpoint,
+         "--zenoh-config", "router-acl.json5"],
+        cwd=directory, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    try:
+        _wait(
+            lambda: "listening on" in log_path.read_text() or proc.poll() is not None, 15, "router"
+        )
+        assert proc.poll() is None, log_path.read_text()
+        assert "security: usrpwd" in log_path.read_text()
+        yield endpoint
+    finally:
+        _stop(proc)
+        log.close()
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5)
+
+
 @pytest.fixture(params=["acl", "acl-off"])
 def router(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """The router on a free port with the shipped config (the control: the same file with
+    """The router with the shipped config (the control: the same file with
     ``access_control.enabled`` false); yields its endpoint."""
     text = EXAMPLE.read_text()
     if request.param == "acl-off":
         assert text.count("enabled: true") == 1
         text = text.replace("enabled: true", "enabled: false")
-    (tmp_path / "router-acl.json5").write_text(text)
-    write_dictionary(tmp_path / "fleet-users.txt", USERS)  # the name the example reads
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-    log = (tmp_path / "router.log").open("w+")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "gcs.router", "--listen", endpoint,
-         "--zenoh-config", "router-acl.json5"],
-        cwd=tmp_path, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-    )  # fmt: skip
-    try:
-        _wait(
-            lambda: (
-                "listening on" in (tmp_path / "router.log").read_text() or proc.poll() is not None
-            ),
-            15,
-            "the router",
-        )
-        assert proc.poll() is None, (tmp_path / "router.log").read_text()
-        assert "security: usrpwd" in (tmp_path / "router.log").read_text()
+    with _router(tmp_path, text) as endpoint:
         yield endpoint
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-        log.close()
 
 
 def _session(tmp_path: Path, endpoint: str, user: str | None, mode: str = "client") -> PeerBus:
@@ -210,3 +225,86 @@ def test_each_process_publishes_only_its_own_keys(
     finally:
         for bus in sessions.values():
             bus.close()
+
+
+def _client_file(directory: Path, endpoint: str, user: str) -> Path:
+    config = secure_config(
+        "client", user=user, password=USERS[user], mtls=False, connect=[endpoint]
+    )
+    return write_config(directory / f"{user}.json5", config)
+
+
+@pytest.mark.timeout(120)
+def test_a_lockstep_fleet_flies_through_the_access_controlled_router(tmp_path: Path) -> None:
+    """The simulator and two companions, each with its own user, in lockstep through the
+    router with the shipped rules: ranges, DEKF exchange, ACKs and liveliness all pass."""
+    from sim_testkit import free_port_block, free_ports
+
+    base = free_port_block(2)
+    gcs_bind, gcs_target = free_ports(2)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    procs: list[subprocess.Popen[bytes]] = []
+    statuses: dict[int, dict[str, object]] = {}
+    lock = threading.Lock()
+
+    def on_status(key: str, payload: bytes) -> None:
+        try:
+            msg = decode_sample(key, payload, fleet="default", expected_type=StatusMessage)
+        except WireError:
+            return
+        with lock:
+            statuses[msg.sender] = dict(msg.body)
+
+    def status(sysid: int) -> dict[str, object]:
+        with lock:
+            return statuses.get(sysid, {})
+
+    with _router(tmp_path, EXAMPLE.read_text()) as endpoint:
+        zenoh_args = ["--zenoh-mode", "client", "--zenoh-connect", endpoint]
+        commands = [
+            ["vehicle_sim", "--vehicles", "2", "--companion-port", str(base),
+             "--companion-bind-port", "0", "--gcs-bind", f"127.0.0.1:{gcs_bind}",
+             "--gcs-target", f"127.0.0.1:{gcs_target}", "--start", "airborne", "--lockstep",
+             *zenoh_args, "--zenoh-config", str(_client_file(tmp_path, endpoint, "sim"))],
+            *[
+                ["estimator", "--sysid", str(s), "--mavlink", f"udpin:127.0.0.1:{base + s - 1}",
+                 "--trackers", "2", "--autostart", "--lockstep", *zenoh_args,
+                 "--zenoh-config", str(_client_file(tmp_path, endpoint, f"uav{s}"))]
+                for s in (1, 2)
+            ],
+        ]  # fmt: skip
+        gcs = _session(tmp_path, endpoint, "gcs")
+        try:
+            gcs.subscribe(key_all("default", "status"), on_status)
+            for i, command in enumerate(commands):
+                with (tmp_path / f"proc-{i}.log").open("wb") as log:
+                    procs.append(
+                        subprocess.Popen(
+                            [sys.executable, "-m", *command],
+                            cwd=ROOT,
+                            env=env,
+                            stdout=log,
+                            stderr=subprocess.STDOUT,
+                        )
+                    )
+            for sysid in (1, 2):
+                _wait(
+                    lambda s=sysid: (
+                        status(s).get("engagement") == "streaming"
+                        and int(status(s).get("k") or 0) >= 20
+                    ),  # type: ignore[call-overload]
+                    90,
+                    f"companion {sysid} streaming in lockstep (logs in {tmp_path})",
+                )
+            for sysid in (1, 2):
+                body = status(sysid)
+                assert body["live"] == [1, 2], body
+                counters: dict[str, int] = body["counters"]  # type: ignore[assignment]
+                # Peers' DEKF messages arrive: most steps fuse both (partial only at the start).
+                assert counters.get("fused_partial", 0) <= counters["steps"] // 2, body
+        finally:
+            gcs.close()
+            for proc in procs:
+                _stop(proc)
+    logs = "".join(p.read_text() for p in sorted(tmp_path.glob("proc-*.log")))
+    assert "Traceback" not in logs, logs
