@@ -23,13 +23,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+from estimator.core import cli_values
 from estimator.peer_bus import (
     BusError,
     PeerBus,
@@ -173,6 +176,12 @@ def _mavlink_options(p: argparse.ArgumentParser) -> None:
         metavar="URL",
         help=f"pymavlink URL of the command port (default {DEFAULT_COMMAND_URL})",
     )
+    cli_values.add_signing_arguments(p)
+
+
+def signing_key(args: argparse.Namespace) -> bytes | None:
+    """The key of ``--signing-key`` / ``--signing-passphrase`` / the environment, or None."""
+    return cli_values.signing_key_from_args(args, read_bytes=Path.read_bytes, environ=os.environ)
 
 
 def zenoh_options(p: argparse.ArgumentParser) -> None:
@@ -270,8 +279,8 @@ def run_mavlink(args: argparse.Namespace) -> int:
     action = _action(args)
     prog = f"{_PROG} {args.action}"
     try:
-        client = MavlinkClient(args.mavlink)
-    except UrlError as exc:
+        client = MavlinkClient(args.mavlink, signing_key=signing_key(args))
+    except (UrlError, ValueError, OSError) as exc:
         _err(prog, str(exc))
         return EXIT_USAGE
     except LinkError as exc:

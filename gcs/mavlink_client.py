@@ -34,6 +34,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # after MAVLINK20 is set
 
+from estimator.core import signing
+
 __all__ = [
     "ARDUCOPTER_MODES",
     "GCS_COMPONENT",
@@ -551,6 +553,26 @@ class Frame:
     link: int
 
 
+_SIGNING_EPOCH_S: Final = 1_420_070_400  # signing timestamps count from 2015-01-01 UTC
+
+
+def _check_signatures(mav: Any, key: bytes, count: Callable[[str], None]) -> None:
+    """Check signatures with :func:`signing.check_frame` (wrong key vs replay, both counted)."""
+
+    def check(msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        now_10us = int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
+        local_10us = max(int(mav.signing.timestamp), now_10us)
+        result = signing.check_frame(msgbuf, key, mav.signing.stream_timestamps, local_10us)
+        if result.verdict != "ok":
+            count(result.verdict)
+            return False
+        mav.signing.stream_timestamps[result.stream] = result.timestamp_10us
+        mav.signing.timestamp = max(mav.signing.timestamp, result.timestamp_10us)
+        return True
+
+    mav.check_signature = check
+
+
 class _Link:
     """One pymavlink connection of a :class:`MavlinkClient`.
 
@@ -570,9 +592,14 @@ class _Link:
         source_component: int,
         reconnect: bool,
         clock: Callable[[], float],
+        signing_key: bytes | None = None,
+        count: Callable[[str], None] | None = None,
     ) -> None:
         self.url = url
         self.role: Literal["input", "output"] = role
+        # Inputs sign what they send and check what they receive; outputs forward raw frames.
+        self._key = signing_key if role == "input" else None
+        self._count = count if count is not None else (lambda _name: None)
         self.frames = 0
         self.connects = 0
         self._ids = (source_system, source_component)
@@ -589,7 +616,13 @@ class _Link:
             self.service()
         else:
             self.conn = _open_connection(url, source_system, source_component)
+            self._sign(self.conn)
             self.connects = 1
+
+    def _sign(self, conn: Any) -> None:
+        if self._key is not None:
+            conn.setup_signing(self._key, sign_outgoing=True, allow_unsigned_callback=None)
+            _check_signatures(conn.mav, self._key, self._count)
 
     def _has_peer(self) -> bool:
         """Up, and for a ``tcpin:`` server: a client accepted (UDP has no peer to wait for)."""
@@ -662,6 +695,7 @@ class _Link:
         except Exception as exc:  # pymavlink's constructor: nothing expected, never fatal
             self._retry_later(sock, now, errno.EIO, str(exc))
             return
+        self._sign(self.conn)
         self.connects += 1
         _LOG.debug("MAVLink %s: connected", self.url.text)
 
@@ -738,6 +772,10 @@ class MavlinkClient:
         This ground station's ids (255 / 190 by default).
     clock : callable
         Monotonic seconds (injectable for tests).
+    signing_key : bytes, optional
+        32-byte MAVLink 2 signing key: the input links sign what they send and reject unsigned,
+        wrongly signed and replayed frames (``counters`` ``unsigned``, ``bad_signature``,
+        ``replayed``).
 
     Raises
     ------
@@ -757,7 +795,10 @@ class MavlinkClient:
         source_system: int = GCS_SYSID,
         source_component: int = GCS_COMPONENT,
         clock: Callable[[], float] = time.monotonic,
+        signing_key: bytes | None = None,
     ) -> None:
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("signing key must be 32 bytes")
         texts = [url] if isinstance(url, str) else list(url)
         if not texts:
             raise UrlError("no MAVLink URL given")
@@ -791,7 +832,9 @@ class MavlinkClient:
         }
         try:
             for u in inputs:
-                self._links.append(_Link(u, "input", **kw))
+                self._links.append(
+                    _Link(u, "input", **kw, signing_key=signing_key, count=self.counters.add)
+                )
             for u in outs:
                 self._outputs.append(_Link(u, "output", **kw))
         except BaseException:
@@ -881,7 +924,10 @@ class MavlinkClient:
     ) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            self.counters.add("bad_data")
+            if "signature" not in str(getattr(msg, "reason", "")):
+                self.counters.add("bad_data")
+            elif not signing.is_signed(bytes(getattr(msg, "data", b""))):
+                self.counters.add("unsigned")  # signed ones: counted by _check_signatures
             return
         link.frames += 1
         raw = msg.get_msgbuf()

@@ -51,6 +51,7 @@ from gcs.commands import (
     EXIT_USAGE,
     build_zenoh_options,
     mavlink_url_arg,
+    signing_key,
     zenoh_options,
 )
 from gcs.mavlink_client import (
@@ -101,6 +102,7 @@ def register(subparsers: Any) -> None:
         "udpout:127.0.0.1:14551 for MAVProxy or QGroundControl)",
     )
     zenoh_options(p)
+    cli_values.add_signing_arguments(p)
     p.add_argument("--no-zenoh", action="store_true", help="MAVLink only")
     p.add_argument("--once", action="store_true", help="one snapshot after --window s, then exit")
     p.add_argument("--json", action="store_true", help="one JSON line per refresh (no table)")
@@ -599,8 +601,10 @@ def run(args: argparse.Namespace) -> int:
     if args.check_config:
         return _check_config(args)
     try:
-        client = MavlinkClient(args.mavlink, outputs=args.out, reconnect=True)
-    except UrlError as exc:
+        client = MavlinkClient(
+            args.mavlink, outputs=args.out, reconnect=True, signing_key=signing_key(args)
+        )
+    except (UrlError, ValueError, OSError) as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except LinkError as exc:
