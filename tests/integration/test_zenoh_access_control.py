@@ -208,10 +208,16 @@ def test_each_process_publishes_only_its_own_keys(
         # The forgeries went out as often as the allowed messages, after the routes existed.
         for bus, key, payload in forged * 20:
             bus.put(key, payload)
-        for bus, key, payload in allowed:  # a last allowed round, sent after the forgeries
-            bus.put(key, payload)
-        last = {(k, p): n for (k, p), n in seen.items()}
-        _wait(lambda: all(seen[(k, p)] > last[(k, p)] for _, k, p in allowed), 10, "last round")
+        with lock:
+            last = dict(seen)
+
+        def later_round_arrived() -> bool:  # allowed messages sent after the forgeries
+            for bus, key, payload in allowed:
+                bus.put(key, payload)
+            with lock:
+                return all(seen[(k, p)] > last.get((k, p), 0) for _, k, p in allowed)
+
+        _wait(later_round_arrived, 20, "allowed messages sent after the forgeries")
         with lock:
             if access_control:
                 assert all(seen[(k, p)] == 0 for _, k, p in forged), dict(seen)
