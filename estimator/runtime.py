@@ -609,10 +609,12 @@ class Companion:
     def refusal(self) -> str:
         """Why ``track start`` cannot be accepted now ("" if it can)."""
         if self.stack is None:
-            bad = self.link.counters.get("bad_signature", 0)
+            bad = sum(
+                self.link.counters.get(k, 0) for k in ("bad_signature", "unsigned", "replayed")
+            )
             if bad:
                 return (
-                    f"autopilot not identified: {bad} badly signed MAVLink messages "
+                    f"autopilot not identified: {bad} MAVLink messages rejected by signing "
                     "(check --signing-key against the autopilot's key)"
                 )
             return "autopilot not identified yet (no HEARTBEAT)"
