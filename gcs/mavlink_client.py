@@ -556,12 +556,15 @@ class Frame:
 _SIGNING_EPOCH_S: Final = 1_420_070_400  # signing timestamps count from 2015-01-01 UTC
 
 
+def _signing_now_10us() -> int:
+    return int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
+
+
 def _check_signatures(mav: Any, key: bytes, count: Callable[[str], None]) -> None:
     """Check signatures with :func:`signing.check_frame` (wrong key vs replay, both counted)."""
 
     def check(msgbuf: bytearray, src_system: int, src_component: int) -> bool:
-        now_10us = int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
-        local_10us = max(int(mav.signing.timestamp), now_10us)
+        local_10us = max(int(mav.signing.timestamp), _signing_now_10us())
         result = signing.check_frame(msgbuf, key, mav.signing.stream_timestamps, local_10us)
         if result.verdict != "ok":
             count(result.verdict)
@@ -621,7 +624,11 @@ class _Link:
 
     def _sign(self, conn: Any) -> None:
         if self._key is not None:
-            conn.setup_signing(self._key, sign_outgoing=True, allow_unsigned_callback=None)
+            # A link id per process, so two ground stations are two signing streams.
+            conn.setup_signing(
+                self._key, sign_outgoing=True, allow_unsigned_callback=None,
+                link_id=os.getpid() % 256,
+            )  # fmt: skip
             _check_signatures(conn.mav, self._key, self._count)
 
     def _has_peer(self) -> bool:
@@ -1030,8 +1037,13 @@ class MavlinkClient:
         for index, link in enumerate(self._links):
             if link.conn is None or (route and index not in route):
                 continue
+            mav = link.conn.mav
+            if mav.signing.sign_outgoing:
+                # Ground stations share one identity (255, 190): stay on the wall clock so one
+                # started later does not make this one's frames look replayed.
+                mav.signing.timestamp = max(int(mav.signing.timestamp), _signing_now_10us())
             try:
-                fn(link.conn.mav)
+                fn(mav)
             except OSError as exc:
                 self.counters.add("send_errors")
                 _LOG.debug("send on %s: %s", link.url.text, exc)
