@@ -35,7 +35,7 @@ from rich.table import Table
 from rich.text import Text
 
 from estimator.core import cli_values
-from estimator.peer_bus import BusError, PeerBus, to_zenoh_config
+from estimator.peer_bus import BusError, PeerBus, describe
 from estimator.wire import (
     StatusMessage,
     TruthMessage,
@@ -51,6 +51,7 @@ from gcs.commands import (
     EXIT_USAGE,
     build_zenoh_options,
     mavlink_url_arg,
+    signing_key,
     zenoh_options,
 )
 from gcs.mavlink_client import (
@@ -102,6 +103,7 @@ def register(subparsers: Any) -> None:
         "udpout:127.0.0.1:14551 for MAVProxy or QGroundControl)",
     )
     zenoh_options(p)
+    cli_values.add_signing_arguments(p)
     p.add_argument("--no-zenoh", action="store_true", help="MAVLink only")
     p.add_argument("--once", action="store_true", help="one snapshot after --window s, then exit")
     p.add_argument("--json", action="store_true", help="one JSON line per refresh (no table)")
@@ -576,12 +578,10 @@ def _check_config(args: argparse.Namespace) -> int:
     where = "off"
     if not args.no_zenoh:
         try:
-            options = build_zenoh_options(args)
-            to_zenoh_config(options)
+            where = describe(build_zenoh_options(args))
         except (BusError, ValueError) as exc:
             print(f"{_PROG}: error: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        where = f"peer, listen {', '.join(options.listen)}, connect {', '.join(options.connect)}"
     outs = f", out {', '.join(args.out)}" if args.out else ""
     print(f"{_PROG}: config ok: MAVLink {_source(args)}{outs}, fleet {args.fleet!r}, zenoh {where}")
     return EXIT_OK
@@ -603,8 +603,10 @@ def run(args: argparse.Namespace) -> int:
     if args.check_config:
         return _check_config(args)
     try:
-        client = MavlinkClient(args.mavlink, outputs=args.out, reconnect=True)
-    except UrlError as exc:
+        client = MavlinkClient(
+            args.mavlink, outputs=args.out, reconnect=True, signing_key=signing_key(args)
+        )
+    except (UrlError, ValueError, OSError) as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except LinkError as exc:

@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -22,7 +23,7 @@ from estimator.peer_bus import (
     BusError,
     ZenohOptions,
     add_zenoh_arguments,
-    to_zenoh_config,
+    describe,
     zenoh_options_from_args,
 )
 from vehicle_sim.core.pose_check import DEFAULT_MAX_POSE_DISTANCE_M, LIMIT_MAX_POSE_DISTANCE_M
@@ -142,13 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
     )
     p.add_argument("--record", type=Path, default=None, metavar="DIR", help="write truth.jsonl")
-    p.add_argument(
-        "--signing-key",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="32-byte MAVLink 2 signing key (raw 32 bytes or 64 hex characters)",
-    )
+    cli_values.add_signing_arguments(p)
     p.add_argument(
         "--readiness-delay",
         type=_non_negative_float,
@@ -196,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _read_key(path: Path) -> bytes:
-    return cli_values.signing_key(path.read_bytes(), str(path))
+def _read_key(args: argparse.Namespace) -> bytes | None:
+    return cli_values.signing_key_from_args(args, read_bytes=Path.read_bytes, environ=os.environ)
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -240,7 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         scenario = _scenario(args)
-        key = _read_key(args.signing_key) if args.signing_key is not None else None
+        key = _read_key(args)
         home = home_line_ned_m(args.home, scenario.origin, args.vehicles)
         endpoint = EndpointConfig(
             vehicles=args.vehicles,
@@ -323,9 +318,10 @@ def _check_config(options: SimOptions, args: argparse.Namespace) -> int:
 
     Host names are not looked up: in a container they resolve only on the fleet's network.
     """
+    zenoh_summary = "off"
     if options.zenoh is not None:
         try:
-            to_zenoh_config(options.zenoh)
+            zenoh_summary = describe(options.zenoh)
         except BusError as exc:
             print(f"hullwatch-sim: error: {exc}", file=sys.stderr)
             return 2
@@ -353,15 +349,7 @@ def _check_config(options: SimOptions, args: argparse.Namespace) -> int:
                 f"{c.companion_base_port + i} (from {c.companion_bind_host}:{bind}), GCS "
                 f"udpin:{gcs_target} (from {c.gcs_bind[0]}:{c.gcs_bind[1]})"
             )
-    if options.zenoh is None:
-        print("zenoh: off")
-    else:
-        z = options.zenoh
-        print(
-            f"zenoh: {z.mode}, listen {', '.join(z.listen) or '-'}, connect "
-            f"{', '.join(z.connect) or '-'}"
-            + (f", config {z.config_file}" if z.config_file else "")
-        )
+    print(f"zenoh: {zenoh_summary}")
     return 0
 
 
