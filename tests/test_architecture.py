@@ -25,15 +25,40 @@ def _modules() -> list[Path]:
     return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
 
 
-def _imports(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text(), filename=str(path))
+def _module_name(path: Path) -> str:
+    """``estimator/core/geometry.py`` -> ``estimator.core.geometry`` (a package: its name)."""
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _absolute(module: str | None, level: int, importer: str, is_package: bool) -> str:
+    """The absolute name of ``from <level dots><module> import …`` in module ``importer``."""
+    if level == 0:
+        return module or ""
+    base = importer.split(".") if is_package else importer.split(".")[:-1]
+    base = base[: len(base) - (level - 1)] if level > 1 else base
+    return ".".join([*base, module] if module else base)
+
+
+def _imports_in(source: str, importer: str, *, is_package: bool = False) -> set[str]:
+    """Every module named by the imports of ``source`` (relative ones made absolute; for
+    ``from X import a`` also ``X.a``, which may be a module)."""
+    tree = ast.parse(source)
     names: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
+        elif isinstance(node, ast.ImportFrom):
+            base = _absolute(node.module, node.level, importer, is_package)
+            if base:
+                names.add(base)
+            if node.level:  # ``from .. import runtime``: the names may be modules
+                names.update(f"{base}.{a.name}" if base else a.name for a in node.names)
     return names
+
+
+def _imports(path: Path) -> set[str]:
+    return _imports_in(path.read_text(), _module_name(path), is_package=path.name == "__init__.py")
 
 
 def _rel(path: Path) -> str:
@@ -44,24 +69,53 @@ def test_there_is_code_to_check() -> None:
     assert len(_modules()) > 15
 
 
+def test_relative_imports_are_seen() -> None:
+    """A relative import that crosses a boundary is caught like an absolute one."""
+    core = _imports_in("from .. import runtime\nfrom ..wire import x\n", "estimator.core.dekf")
+    assert {"estimator.runtime", "estimator.wire"} <= core
+    assert "estimator.core.frames" in _imports_in("from .frames import a", "estimator.core.dekf")
+    pkg = _imports_in("from . import tracker", "estimator.core", is_package=True)
+    assert "estimator.core.tracker" in pkg
+    sim = _imports_in("from ...estimator import runtime", "vehicle_sim.core.world")
+    assert "estimator.runtime" in sim
+    # and the rules reject them
+    assert _violations("estimator/core/dekf.py", core)
+    assert _violations("vehicle_sim/core/world.py", sim)
+    up = _imports_in("from ..gcs import monitor", "estimator.cli")
+    assert _violations("estimator/cli.py", up)
+    assert not _violations(
+        "estimator/core/dekf.py", _imports_in("from . import frames", "estimator.core.dekf")
+    )
+
+
+def _violations(rel: str, imports: set[str]) -> list[str]:
+    """The boundary rules broken by a module at ``rel`` (e.g. ``estimator/cli.py``)."""
+    package = rel.split("/")[0]
+    roots = {name.split(".")[0] for name in imports}
+    found: list[str] = []
+    if package == "estimator" and roots & {"vehicle_sim", "gcs"}:
+        found.append(f"{rel} imports {sorted(roots & {'vehicle_sim', 'gcs'})}")
+    if package == "vehicle_sim":
+        for name in sorted(imports):
+            allowed = name.startswith("estimator.core") or name in ESTIMATOR_PROTOCOL
+            if name.split(".")[0] == "estimator" and not allowed:
+                found.append(f"{rel} imports estimator runtime module {name}")
+        if "gcs" in roots:
+            found.append(f"{rel} imports gcs")
+    if "/core/" in rel:
+        bad = roots & IMPURE
+        if bad:
+            found.append(f"pure core module {rel} imports {sorted(bad)}")
+        outside = sorted(n for n in imports if n.startswith("estimator.")
+                         and not n.startswith("estimator.core"))  # fmt: skip
+        if outside:
+            found.append(f"{rel} imports outside the core: {outside}")
+    return found
+
+
 @pytest.mark.parametrize("path", _modules(), ids=_rel)
 def test_import_rules(path: Path) -> None:
-    package = _rel(path).split("/")[0]
-    imports = _imports(path)
-    roots = {name.split(".")[0] for name in imports}
-    if package == "estimator":
-        assert not roots & {"vehicle_sim", "gcs"}, f"{_rel(path)} imports {roots}"
-    if package == "vehicle_sim":
-        for name in imports:
-            if name.split(".")[0] == "estimator":
-                ok = name.startswith("estimator.core") or name in ESTIMATOR_PROTOCOL
-                assert ok, f"{_rel(path)} imports estimator runtime module {name}"
-        assert "gcs" not in roots, f"{_rel(path)} imports gcs"
-    if "/core/" in _rel(path):
-        bad = roots & IMPURE
-        assert not bad, f"pure core module {_rel(path)} imports {sorted(bad)}"
-        assert not any(n.startswith("estimator.") and not n.startswith("estimator.core")
-                       for n in imports), f"{_rel(path)} imports outside the core"  # fmt: skip
+    assert not _violations(_rel(path), _imports(path))
 
 
 def test_one_zenoh_module_and_one_pymavlink_adapter_per_package() -> None:
