@@ -16,6 +16,7 @@ from pathlib import Path
 from types import FrameType
 
 from estimator.core import cli_values
+from estimator.core.mavlink_url import mavlink_url_arg, parse_url, sysid_arg
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from estimator.mavlink_link import LinkError
 from estimator.peer_bus import (
@@ -45,7 +46,6 @@ class _Parser(argparse.ArgumentParser):
 _positive = cli_values.positive_float
 _non_negative = cli_values.non_negative_float
 _finite = cli_values.finite_float
-_sysid = cli_values.integer_in(1, 250, what="sysid")
 _count = cli_values.integer_in(1, 250)
 
 
@@ -66,19 +66,6 @@ def _fleet(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _mavlink_url(text: str) -> str:
-    known = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:", "/dev/", "COM")
-    if not text.startswith(known) and not Path(text).exists():
-        raise argparse.ArgumentTypeError(
-            f"{text!r} must be udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device"
-        )
-    if text.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
-        host, sep, port = text.split(":", 1)[1].rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {text.split(':')[0]}:HOST:PORT")
-    return text
-
-
 def _epoch(text: str) -> str | float:
     if text in ("auto", "scenario"):
         return text
@@ -91,10 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog=_PROG,
         description="Per-vehicle companion: DEKF + pursuit over MAVLink and Zenoh.",
     )
-    p.add_argument("--sysid", type=_sysid, default=1, help="vehicle system id (default 1)")
+    p.add_argument("--sysid", type=sysid_arg, default=1, help="vehicle system id (default 1)")
     p.add_argument(
         "--mavlink",
-        type=_mavlink_url,
+        type=mavlink_url_arg,
         default=None,
         metavar="URL",
         help="pymavlink URL (default udpin:127.0.0.1:<14539+sysid>)",
@@ -202,11 +189,11 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
     scenario = _scenario(args)
     defaults = default_endpoints("companion", args.sysid)
     zenoh = zenoh_options_from_args(args, defaults)
-    url = args.mavlink or f"udpin:127.0.0.1:{14539 + args.sysid}"
+    url = parse_url(args.mavlink or f"udpin:127.0.0.1:{14539 + args.sysid}")
     return CompanionOptions(
         sysid=args.sysid,
-        mavlink_url=url,
-        baud=args.baud,
+        mavlink_url=url.connection,
+        baud=url.baud_or(args.baud),
         scenario=scenario,
         zenoh=zenoh,
         profile=args.profile,

@@ -30,6 +30,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from estimator.core.mavlink_url import mavlink_url_arg, sysid_arg
 from estimator.peer_bus import (
     BusError,
     PeerBus,
@@ -58,7 +59,6 @@ from gcs.mavlink_client import (
     UrlError,
     known_mode_names,
     mode_request,
-    parse_url,
 )
 
 __all__ = [
@@ -96,24 +96,6 @@ _PROG = "hullwatch-gcs"
 
 
 # --------------------------------------------------------------------------- argument types
-
-
-def sysid_arg(text: str) -> int:
-    """A vehicle sysid in [1, 254] (255 is the ground station)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"sysid {text!r} is not an integer") from None
-    if not 1 <= value <= 254:
-        raise argparse.ArgumentTypeError(f"sysid {value} must be in [1, 254]")
-    return value
-
-
-def mavlink_url_arg(text: str) -> str:
-    try:
-        return parse_url(text).text
-    except UrlError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def fleet_arg(text: str) -> str:

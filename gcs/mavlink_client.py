@@ -30,6 +30,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
+from estimator.core.mavlink_url import MavlinkUrl, UrlError, parse_url
+
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # after MAVLINK20 is set
@@ -159,10 +161,6 @@ _AUTOPILOT_NAMES: Final[Mapping[int, str]] = {
 }
 
 
-class UrlError(ValueError):
-    """A MAVLink URL that cannot be right (one line for a user)."""
-
-
 class LinkError(RuntimeError):
     """The link could not be opened or used (port in use, host unknown, …): one line."""
 
@@ -263,63 +261,6 @@ class SequenceLoss:
         return self.lost / total if total else 0.0
 
 
-@dataclass(frozen=True, slots=True)
-class MavlinkUrl:
-    """A checked MAVLink URL; ``text`` is what pymavlink is given."""
-
-    kind: Literal["udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin", "serial"]
-    host: str
-    port: int
-    baud: int
-    text: str
-
-
-_NET_KINDS: Final = ("udpin", "udpout", "udpbcast", "udp", "tcpin", "tcp")
-_LISTEN_KINDS: Final = ("udpin", "udp", "tcpin")
-
-
-def parse_url(text: str) -> MavlinkUrl:
-    """Check a pymavlink URL: ``udpin:HOST:PORT`` (likewise udpout, udp, udpbcast, tcp, tcpin),
-    or a serial device ``/dev/ttyUSB0[,BAUD]`` / ``COM3[,BAUD]``.
-
-    Raises
-    ------
-    UrlError
-        One line naming the URL and what is wrong (anything pymavlink would silently read as a
-        serial port name).
-    """
-    if not isinstance(text, str) or not text.strip():
-        raise UrlError("MAVLink URL is empty")
-    text = text.strip()
-    scheme, sep, rest = text.partition(":")
-    if sep and scheme in _NET_KINDS:
-        host, colon, port_text = rest.rpartition(":")
-        if not colon or not host or ":" in host or any(c.isspace() for c in host):
-            raise UrlError(f"MAVLink URL {text!r} must be {scheme}:HOST:PORT")
-        if not port_text.isascii() or not port_text.isdigit():
-            raise UrlError(f"MAVLink URL {text!r}: port {port_text!r} is not a number")
-        port = int(port_text)
-        low = 0 if scheme in _LISTEN_KINDS else 1
-        if not low <= port <= 65535:
-            raise UrlError(f"MAVLink URL {text!r}: port {port} must be in [{low}, 65535]")
-        return MavlinkUrl(scheme, host, port, 0, f"{scheme}:{host}:{port}")  # type: ignore[arg-type]
-    device, comma, baud_text = text.partition(",")
-    is_serial = device.startswith("/dev/") or (
-        device.upper().startswith("COM") and device[3:].isdigit()
-    )
-    if not is_serial:
-        raise UrlError(
-            f"MAVLink URL {text!r} must be udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
-            "tcpin:HOST:PORT or a serial device (/dev/ttyUSB0,57600)"
-        )
-    baud = 115200
-    if comma:
-        if not baud_text.isdigit() or int(baud_text) <= 0:
-            raise UrlError(f"MAVLink URL {text!r}: baud rate {baud_text!r} must be a number > 0")
-        baud = int(baud_text)
-    return MavlinkUrl("serial", device, 0, baud, device)
-
-
 @dataclass(slots=True)
 class VehicleView:
     """What the GCS knows about one vehicle (sysid), from its autopilot component's messages.
@@ -417,7 +358,7 @@ def _resolve(host: str) -> None:
 def _probe_bind(url: MavlinkUrl) -> None:
     """Fail fast with a clear line if a UDP listen port is taken (pymavlink sets SO_REUSEADDR,
     which on Linux lets a second socket share a port silently and steal its datagrams)."""
-    if url.kind not in ("udpin", "udp") or url.port == 0:
+    if url.kind not in ("udpin",) or url.port == 0:
         return
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -448,8 +389,8 @@ def _open_connection(url: MavlinkUrl, source_system: int, source_component: int)
     try:
         with contextlib.redirect_stdout(None):  # pymavlink prints its TCP retries
             return mavutil.mavlink_connection(
-                url.text,
-                baud=url.baud or 115200,
+                url.connection,
+                baud=url.baud_or(115200),
                 source_system=source_system,
                 source_component=source_component,
                 robust_parsing=True,
