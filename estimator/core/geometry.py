@@ -17,7 +17,6 @@ from typing import Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import ConvexHull, QhullError
 
 from estimator.core.types import BoolArray, FloatArray, IntArray, as_finite
 
@@ -141,6 +140,10 @@ def convex_hull_2d(points_ne: npt.ArrayLike) -> IntArray:
     perpendicular = np.abs(rel[:, 0] * direction[1] - rel[:, 1] * direction[0])
     if m == 2 or float(np.max(perpendicular)) <= _length_tolerance(points, _COLLINEAR_RTOL):
         return np.asarray([i_lo, i_hi], dtype=np.int64)
+
+    # scipy.spatial costs ~0.3 s to import: imported here, where the general case needs it, so
+    # that programs reaching this module through the scenario start fast.
+    from scipy.spatial import ConvexHull, QhullError
 
     try:
         # Qhull returns 2-D hull vertices in counter-clockwise order.
