@@ -23,7 +23,7 @@ x-hullwatch: &hullwatch
 services:
   router:
     <<: *hullwatch
-    command: ["hullwatch-gcs", "router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["hullwatch-gcs", "router", "--zenoh-listen", "tcp/0.0.0.0:7447"]
     networks: [fleet]
     healthcheck:
       test:

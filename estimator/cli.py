@@ -77,20 +77,38 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=_PROG,
         description="Per-vehicle companion: DEKF + pursuit over MAVLink and Zenoh.",
+        formatter_class=cli_values.HelpFormatter,
+        epilog=cli_values.examples(
+            "hullwatch-companion --sysid 2 --lockstep",
+            "hullwatch-companion --sysid 1 --mavlink tcp:127.0.0.1:5760 --autostart",
+        ),
     )
-    p.add_argument("--sysid", type=sysid_arg, default=1, help="vehicle system id (default 1)")
+    cli_values.add_version(p)
+    p.add_argument(
+        "--sysid", type=sysid_arg, default=1, help="vehicle system id, 1-255 (default 1)"
+    )
     p.add_argument(
         "--mavlink",
         type=mavlink_url_arg,
         default=None,
         metavar="URL",
-        help="pymavlink URL (default udpin:127.0.0.1:<14539+sysid>)",
+        help="the autopilot's MAVLink URL: pymavlink (udpin:HOST:PORT, tcp:HOST:PORT, "
+        "/dev/ttyUSB0,57600) or MAVSDK form (udp://:14540, serial:///dev/ttyUSB0:57600) "
+        "(default udpin:127.0.0.1:<14539+sysid>)",
     )
-    p.add_argument("--baud", type=_baud, default=115200, help="serial baud rate")
+    p.add_argument(
+        "--baud", type=_baud, default=115200, help="serial baud rate, unless the URL gives one"
+    )
     world = p.add_mutually_exclusive_group()
-    world.add_argument("--case", choices=("sync", "spread"), default=None, help="default spread")
-    world.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
-    p.add_argument("--trackers", type=_count, default=None, help="fleet size N of a paper case")
+    world.add_argument(
+        "--case", choices=("sync", "spread"), default=None, help="paper case (default spread)"
+    )
+    world.add_argument(
+        "--scenario", type=Path, default=None, help="scenario TOML file (default: the paper case)"
+    )
+    p.add_argument(
+        "--trackers", type=_count, default=None, help="fleet size N (default: the scenario's, 3)"
+    )
     p.add_argument("--fleet", type=_fleet, default=None, help="fleet name (default: scenario's)")
     p.add_argument(
         "--profile",
@@ -113,8 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LAT,LON,ALT",
         help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
     )
-    p.add_argument("--autostart", action="store_true", help="engage without `track start`")
-    p.add_argument("--lockstep", action="store_true", help="answer the simulator's clock")
+    p.add_argument(
+        "--autostart", action="store_true", help="engage without `track start` (default: off)"
+    )
+    p.add_argument(
+        "--lockstep", action="store_true", help="answer the simulator's clock (default: off)"
+    )
     p.add_argument(
         "--clock",
         choices=("auto", "host", "autopilot"),
@@ -136,14 +158,24 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="fleet epoch: auto (default), scenario, or Unix seconds",
     )
-    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE")
-    p.add_argument("--record", type=Path, default=None, metavar="DIR")
-    p.add_argument("--takeoff-height", type=_positive, default=None, metavar="M")
-    p.add_argument("--fence-radius", type=_positive, default=1000.0, metavar="M")
-    p.add_argument("--fence-min-height", type=_finite, default=10.0, metavar="M")
-    p.add_argument("--fence-max-height", type=_finite, default=120.0, metavar="M")
-    p.add_argument("--height-offset", type=_finite, default=0.0, metavar="M")
-    p.add_argument("--min-separation", type=_positive, default=5.0, metavar="M")
+    p.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file: 32 raw bytes or 64 hex characters "
+                   "(default: no signing)")  # fmt: skip
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="write companion-<sysid>.jsonl to DIR (default: no record)")  # fmt: skip
+    p.add_argument("--takeoff-height", type=_positive, default=None, metavar="M",
+                   help="NAV_TAKEOFF height above home in m (default: the tracker's start "
+                   "height)")  # fmt: skip
+    p.add_argument("--fence-radius", type=_positive, default=1000.0, metavar="M",
+                   help="geofence radius about the fleet origin, m")  # fmt: skip
+    p.add_argument("--fence-min-height", type=_finite, default=10.0, metavar="M",
+                   help="geofence floor above the origin, m")  # fmt: skip
+    p.add_argument("--fence-max-height", type=_finite, default=120.0, metavar="M",
+                   help="geofence ceiling above the origin, m")  # fmt: skip
+    p.add_argument("--height-offset", type=_finite, default=0.0, metavar="M",
+                   help="added to this tracker's flying height, m")  # fmt: skip
+    p.add_argument("--min-separation", type=_positive, default=5.0, metavar="M",
+                   help="warn when a peer is closer than M m")  # fmt: skip
     p.add_argument(
         "--fusion-deadline",
         type=_positive,
@@ -162,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="check the arguments, scenario, key and zenoh config, print the resolved endpoints, "
         "then exit 0 without opening the MAVLink link or a Zenoh session",
     )
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     return p
 
 

@@ -649,7 +649,8 @@ def add_zenoh_arguments(
 ) -> None:
     """``--zenoh-mode``, ``--zenoh-listen``, ``--zenoh-connect`` (both repeatable) and
     ``--zenoh-config``; read them back with :func:`zenoh_options_from_args`."""
-    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                        help="peer (loopback, no router) or client (of a router)")  # fmt: skip
     parser.add_argument("--zenoh-listen", type=endpoint_argument, action="append", default=None,
                         metavar="ENDPOINT", help=listen_help)  # fmt: skip
     parser.add_argument("--zenoh-connect", type=endpoint_argument, action="append", default=None,

@@ -48,7 +48,12 @@ def _subcommands() -> tuple[Callable[[Any], None], ...]:
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line (and exit code 2)."""
+    """argparse that reports a usage error as one line (and exit code 2); its help shows every
+    option's default and keeps the examples epilog as written."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", cli_values.HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
@@ -77,8 +82,15 @@ def build_parser() -> OneLineParser:
     parser = OneLineParser(
         prog="hullwatch-gcs",
         description="Hullwatch ground station: batch experiments, monitor, commands, router.",
+        epilog=cli_values.examples(
+            "hullwatch-gcs up --lockstep --duration 200",
+            "hullwatch-gcs arm --all && hullwatch-gcs track start --all",
+        ),
     )
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    cli_values.add_version(parser)
+    sub = parser.add_subparsers(
+        dest="command", metavar="COMMAND", title="commands", parser_class=OneLineParser
+    )
     b = sub.add_parser(
         "batch",
         help="run the closed loop in-process for many seeds (reproduces Section IV)",
@@ -87,23 +99,77 @@ def build_parser() -> OneLineParser:
             "seeds (seed k = the noise of hullwatch-sim --seed k); write metrics.json, figures "
             "and CSV. --paper runs the whole of Section IV; other options override its preset."
         ),
+        epilog=cli_values.examples(
+            "hullwatch-gcs batch --paper --out runs/paper",
+            "hullwatch-gcs batch --case spread --trackers 2 3 --seeds 20 --no-figures",
+        ),
     )
     b.add_argument("--paper", action="store_true", help="both cases × N = 1, 2, 3, 50 seeds")
     src = b.add_mutually_exclusive_group()
-    src.add_argument("--case", nargs="+", choices=["sync", "spread"], help="paper case(s)")
-    src.add_argument("--scenario", type=Path, metavar="FILE", help="scenario TOML file")
-    b.add_argument("--trackers", nargs="+", type=_positive_int, metavar="N", help="N (several ok)")
-    b.add_argument("--seeds", type=_positive_int, metavar="S", help="Monte-Carlo seeds 0…S−1")
-    b.add_argument("--target-model", choices=["paper", "surface"])
-    b.add_argument("--vehicle-model", choices=["unicycle", "multirotor"])
-    b.add_argument("--initial-state", choices=["paper", "paper_safe"])
-    b.add_argument("--graph", type=parse_graph, help="complete | ring | path | 1-2,2-3,…")
-    b.add_argument("--gamma-dynamics", choices=["normalised", "literal"])
-    b.add_argument("--centre", choices=["mean", "hull_centroid", "min_circle"])
-    b.add_argument("--duration", type=_positive_float, metavar="S", help="seconds of fleet time")
+    src.add_argument(
+        "--case",
+        nargs="+",
+        choices=["sync", "spread"],
+        help="paper case(s) (default: spread; --paper: both)",
+    )
+    src.add_argument(
+        "--scenario", type=Path, metavar="FILE", help="scenario TOML file (default: the paper case)"
+    )
+    b.add_argument(
+        "--trackers",
+        nargs="+",
+        type=_positive_int,
+        metavar="N",
+        help="N (several ok; default: 3; --paper: 1 2 3)",
+    )
+    b.add_argument(
+        "--seeds",
+        type=_positive_int,
+        metavar="S",
+        help="Monte-Carlo seeds 0…S−1 (default: 10; --paper: 50)",
+    )
+    b.add_argument(
+        "--target-model",
+        choices=["paper", "surface"],
+        help="the filter's vessel model (default: the scenario's)",
+    )
+    b.add_argument(
+        "--vehicle-model",
+        choices=["unicycle", "multirotor"],
+        help="the trackers' dynamics (default: unicycle)",
+    )
+    b.add_argument(
+        "--initial-state",
+        choices=["paper", "paper_safe"],
+        help="initial positions (default: the scenario's)",
+    )
+    b.add_argument(
+        "--graph",
+        type=parse_graph,
+        help="communication graph: complete | ring | path | 1-2,2-3,… (default: the scenario's)",
+    )
+    b.add_argument(
+        "--gamma-dynamics",
+        choices=["normalised", "literal"],
+        help="phase (γ) dynamics of the pursuit law (default: the scenario's)",
+    )
+    b.add_argument(
+        "--centre",
+        choices=["mean", "hull_centroid", "min_circle"],
+        help="centre of the vessels' estimates (default: the scenario's)",
+    )
+    b.add_argument(
+        "--duration",
+        type=_positive_float,
+        metavar="S",
+        help="seconds of fleet time to simulate (default: the scenario's)",
+    )
     b.add_argument("--out", type=Path, metavar="DIR", help="output folder (default runs/batch-…)")
     b.add_argument(
-        "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="processes"
+        "--workers",
+        type=_positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="worker processes",
     )
     b.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -237,6 +303,9 @@ def _fmt(value: float | None, spec: str) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command is None:  # bare hullwatch-gcs: the commands, as a usage error (exit 2)
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
     try:
         code: int = args.func(args)
     except KeyboardInterrupt:

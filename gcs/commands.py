@@ -30,6 +30,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from estimator.core.cli_values import examples
 from estimator.core.mavlink_url import mavlink_url_arg, sysid_arg
 from estimator.peer_bus import (
     BusError,
@@ -139,10 +140,19 @@ def _mode_arg(text: str) -> str:
 
 def _targets(p: argparse.ArgumentParser) -> None:
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--sysid", type=sysid_arg, metavar="N", help="the vehicle's system id")
+    who.add_argument(
+        "--sysid",
+        type=sysid_arg,
+        metavar="N",
+        help="the vehicle's system id (1-255; 0 is broadcast: use --all)",
+    )
     who.add_argument("--all", action="store_true", help="every vehicle heard (or live companion)")
     p.add_argument(
-        "--timeout", type=_timeout_arg, default=5.0, metavar="S", help="seconds (default 5)"
+        "--timeout",
+        type=_timeout_arg,
+        default=5.0,
+        metavar="S",
+        help="seconds to wait for the answers (default 5)",
     )
 
 
@@ -153,7 +163,8 @@ def _mavlink_options(p: argparse.ArgumentParser) -> None:
         type=mavlink_url_arg,
         default=DEFAULT_COMMAND_URL,
         metavar="URL",
-        help=f"pymavlink URL of the command port (default {DEFAULT_COMMAND_URL})",
+        help="MAVLink URL of the command port (pymavlink or MAVSDK form; default "
+        f"{DEFAULT_COMMAND_URL})",
     )
 
 
@@ -192,20 +203,49 @@ def register(subparsers: Any) -> None:
         "rtl": "return to launch (NAV_RETURN_TO_LAUNCH)",
     }
     for name, text in simple.items():
-        p = subparsers.add_parser(name, help=text, description=text)
+        p = subparsers.add_parser(
+            name,
+            help=text,
+            description=text,
+            epilog=examples(f"hullwatch-gcs {name} --all", f"hullwatch-gcs {name} --sysid 2"),
+        )
         _mavlink_options(p)
         if name in ("arm", "disarm"):
             p.add_argument("--force", action="store_true", help="skip the autopilot's checks")
         p.set_defaults(func=run_mavlink, action=name)
-    p = subparsers.add_parser("mode", help="change flight mode (DO_SET_MODE)")
+    p = subparsers.add_parser(
+        "mode",
+        help="change flight mode (DO_SET_MODE)",
+        description="Change the flight mode of one vehicle or all (DO_SET_MODE, by the "
+        "autopilot's own mode names).",
+        epilog=examples(
+            "hullwatch-gcs mode GUIDED --all",
+            "hullwatch-gcs mode RTL --sysid 2 --mavlink tcp:127.0.0.1:5762",
+        ),
+    )
     p.add_argument("mode", type=_mode_arg, metavar="MODE", help="e.g. GUIDED, LOITER, RTL, LAND")
     _mavlink_options(p)
     p.set_defaults(func=run_mavlink, action="mode")
-    p = subparsers.add_parser("takeoff", help="take off to ALT m above home (armed, GUIDED)")
+    p = subparsers.add_parser(
+        "takeoff",
+        help="take off to ALT m above home (armed, GUIDED)",
+        description="Take off to ALT m above home (NAV_TAKEOFF); the vehicle must be armed "
+        "in a mode that takes it (GUIDED).",
+        epilog=examples("hullwatch-gcs takeoff 30 --all", "hullwatch-gcs takeoff 20 --sysid 1"),
+    )
     p.add_argument("altitude", type=_altitude_arg, metavar="ALT", help="metres above home")
     _mavlink_options(p)
     p.set_defaults(func=run_mavlink, action="takeoff")
-    p = subparsers.add_parser("track", help="ask the companions to start/stop tracking (Zenoh)")
+    p = subparsers.add_parser(
+        "track",
+        help="ask the companions to start/stop tracking (Zenoh)",
+        description="Ask the companions of a fleet to start or stop tracking, over Zenoh; "
+        "each answers, and the command waits for the answers up to --timeout.",
+        epilog=examples(
+            "hullwatch-gcs track start --all",
+            "hullwatch-gcs track stop --sysid 2 --zenoh-connect tcp/10.0.0.5:7447",
+        ),
+    )
     p.add_argument("what", choices=("start", "stop"), help="start or stop")
     _targets(p)
     zenoh_options(p)

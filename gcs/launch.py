@@ -127,6 +127,10 @@ def register(subparsers: Any) -> None:
         description="Start hullwatch-sim and one companion per UAV on loopback (Zenoh peer "
         "mode, no router), engage tracking, show the live monitor, and at the end stop "
         "everything and write the run folder with metrics.json and the figures.",
+        epilog=cli_values.examples(
+            "hullwatch-gcs up --lockstep --duration 200",
+            "hullwatch-gcs up --autopilot arducopter --vehicles 2 --speedup 4 --duration 120",
+        ),
     )
     p.add_argument("--vehicles", type=_count, default=None, metavar="N", help="UAVs (default 3)")
     p.add_argument(
@@ -166,8 +170,16 @@ def register(subparsers: Any) -> None:
         "simulator, surface on real autopilots",
     )
     world = p.add_mutually_exclusive_group()
-    world.add_argument("--case", choices=("sync", "spread"), default=None, help="default spread")
-    world.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="TOML file")
+    world.add_argument(
+        "--case", choices=("sync", "spread"), default=None, help="paper case (default spread)"
+    )
+    world.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="scenario TOML file (default: the paper case)",
+    )
     p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default=None,
                    help="the Hullwatch simulator's vehicles (default unicycle)")  # fmt: skip
     p.add_argument("--profile", choices=("auto", "rates", "velocity"), default="auto",
@@ -176,13 +188,16 @@ def register(subparsers: Any) -> None:
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speedup", type=_positive, default=None, metavar="X",
                       help="fleet time / wall time (default 1)")  # fmt: skip
-    pace.add_argument("--lockstep", action="store_true", help="simulator steps with companions")
+    pace.add_argument(
+        "--lockstep", action="store_true", help="simulator steps with companions (default: off)"
+    )
     p.add_argument("--duration", type=_positive, default=None, metavar="S",
                    help="seconds of fleet time (real autopilots: of tracking, counted from "
                    "when every companion streams setpoints); default: until Ctrl-C")  # fmt: skip
     p.add_argument("--start", choices=("airborne", "ground"), default=None,
-                   help="the Hullwatch simulator's vehicles start airborne (default) or on "
-                   "the ground")  # fmt: skip
+                   help="the Hullwatch simulator's vehicles start airborne at their start "
+                   "height, as in the paper, or landed and disarmed, as a real autopilot "
+                   "(default: airborne; real autopilots: ground)")  # fmt: skip
     p.add_argument("--seed", type=_seed, default=0, help="sensor noise seed (default 0)")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="run folder (default runs/<timestamp>/)")  # fmt: skip

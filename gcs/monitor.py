@@ -81,6 +81,10 @@ def register(subparsers: Any) -> None:
         help="live table of a MAVLink fleet (and Hullwatch's Zenoh status)",
         description="Live table of every vehicle heard on the GCS port; with Zenoh, the "
         "companions' estimates, formation and drop counters.",
+        epilog=cli_values.examples(
+            "hullwatch-gcs monitor",
+            "hullwatch-gcs monitor --mavlink tcp:127.0.0.1:5760 --once --json",
+        ),
     )
     p.add_argument(
         "--mavlink",
@@ -88,7 +92,8 @@ def register(subparsers: Any) -> None:
         action="append",
         default=None,
         metavar="URL",
-        help=f"pymavlink URL, once per link (default {DEFAULT_MONITOR_URL}; ArduPilot SITL: "
+        help="MAVLink URL (pymavlink or MAVSDK form), once per link "
+        f"(default {DEFAULT_MONITOR_URL}; ArduPilot SITL: "
         "tcp:127.0.0.1:5760, retried until the vehicle is up)",
     )
     p.add_argument(
@@ -101,14 +106,18 @@ def register(subparsers: Any) -> None:
         "udpout:127.0.0.1:14551 for MAVProxy or QGroundControl)",
     )
     zenoh_options(p)
-    p.add_argument("--no-zenoh", action="store_true", help="MAVLink only")
+    p.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no Zenoh session)")
     p.add_argument("--once", action="store_true", help="one snapshot after --window s, then exit")
     p.add_argument("--json", action="store_true", help="one JSON line per refresh (no table)")
     p.add_argument(
-        "--interval", type=_positive, default=0.5, metavar="S", help="refresh period (0.5 s)"
+        "--interval",
+        type=_positive,
+        default=0.5,
+        metavar="S",
+        help="refresh period in wall seconds",
     )
     p.add_argument(
-        "--window", type=_positive, default=2.5, metavar="S", help="--once: collect S s (2.5)"
+        "--window", type=_positive, default=2.5, metavar="S", help="--once: collect S wall seconds"
     )
     p.add_argument(
         "--duration", type=_positive, default=None, metavar="S", help="stop after S s (live)"

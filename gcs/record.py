@@ -57,6 +57,10 @@ def register(subparsers: Any) -> None:
         help="record the MAVLink stream (tlog) and the companions' Zenoh status (JSONL)",
         description="Write DIR/mavlink.tlog (readable by mavlogdump.py) and DIR/status.jsonl "
         "until Ctrl-C, SIGTERM or --duration.",
+        epilog=cli_values.examples(
+            "hullwatch-gcs record runs/flight1",
+            "hullwatch-gcs record runs/sitl --mavlink tcp:127.0.0.1:5760 --request-streams 4",
+        ),
     )
     p.add_argument("dir", type=Path, metavar="DIR", help="run folder (created if needed)")
     p.add_argument(
@@ -65,7 +69,8 @@ def register(subparsers: Any) -> None:
         action="append",
         default=None,
         metavar="URL",
-        help=f"pymavlink URL, once per link (default {DEFAULT_COMMAND_URL}, the simulator's "
+        help="MAVLink URL (pymavlink or MAVSDK form), once per link "
+        f"(default {DEFAULT_COMMAND_URL}, the simulator's "
         "command port; tcp: links are retried until the vehicle is up)",
     )
     zenoh_options(p)

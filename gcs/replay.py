@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from estimator.core.cli_values import examples
 from estimator.core.dekf import metropolis_row
 from estimator.core.rotation import euler_to_rotation
 from estimator.core.scenario import (
@@ -294,10 +295,14 @@ def register(subparsers: Any) -> None:
         description="Replay each companion-<sysid>.jsonl through the DEKF core (ranges, pose, "
         "neighbours' messages, peer γ, slot) and print the largest deviation of the estimates "
         "from the recorded ones; exit 1 if one exceeds --tolerance.",
+        epilog=examples(
+            "hullwatch-gcs replay runs/20260101-120000",
+            "hullwatch-gcs replay runs/sitl --tolerance 1e-6",
+        ),
     )
     p.add_argument("dir", type=Path, metavar="DIR", help="run folder")
     add_scenario_options(p)
-    p.add_argument("--tolerance", type=float, default=1e-9, help="largest deviation (1e-9)")
+    p.add_argument("--tolerance", type=float, default=1e-9, help="largest deviation allowed")
     p.set_defaults(func=run)
 
 

@@ -19,6 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from estimator.core.cli_values import examples
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from gcs.metrics import RunData
 from gcs.outputs import scenario_parameters, write_outputs
@@ -85,10 +86,28 @@ def read_manifest(directory: Path) -> dict[str, Any]:
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """--case / --scenario / --trackers / --vehicle-model (override run.json)."""
     world = p.add_mutually_exclusive_group()
-    world.add_argument("--case", choices=("sync", "spread"), default=None, help="paper case")
-    world.add_argument("--scenario", type=Path, default=None, metavar="FILE", help="TOML file")
-    p.add_argument("--trackers", type=int, default=None, metavar="N", help="fleet size N")
-    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default=None)
+    world.add_argument(
+        "--case",
+        choices=("sync", "spread"),
+        default=None,
+        help="paper case (default: the run's run.json)",
+    )
+    world.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="scenario TOML file (default: the run's run.json)",
+    )
+    p.add_argument(
+        "--trackers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="fleet size N (default: the run's run.json)",
+    )
+    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default=None,
+                   help="the trackers' dynamics (default: the run's run.json)")  # fmt: skip
 
 
 def resolve_settings(
@@ -181,10 +200,16 @@ def register(subparsers: Any) -> None:
         help="turn a recorded run into metrics.json and the figures (batch definitions)",
         description="Read DIR's truth.jsonl and companion-<sysid>.jsonl, align them on fleet "
         "time and write metrics.json, the CSV time series and the figures.",
+        epilog=examples(
+            "hullwatch-gcs report runs/20260101-120000",
+            "hullwatch-gcs report runs/sitl --align engagement --no-figures",
+        ),
     )
     p.add_argument("dir", type=Path, metavar="DIR", help="run folder")
     add_scenario_options(p)
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: DIR")
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="DIR", help="output folder (default: DIR)"
+    )
     p.add_argument(
         "--align",
         choices=("fleet", "engagement"),

@@ -1,7 +1,7 @@
 """``hullwatch-gcs router``: a Zenoh router so that companions on several machines can meet.
 
 No ``zenohd`` is packaged in the registries Hullwatch uses, but a zenoh session opened in router
-mode routes for its clients (NOTES.md). The router listens on one or more endpoints
+mode routes for its clients. The router listens on one or more endpoints
 (``tcp/0.0.0.0:7447``, ``tls/0.0.0.0:7447`` …); companions, the simulator and the ground station
 connect to it in client mode (docs/design.md §5). ``zenohd`` stays the production alternative: it
 reads the same JSON5 config files.
@@ -30,6 +30,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Final, Literal
 
+from estimator.core import cli_values
 from estimator.peer_bus import (
     BusError,
     PeerBus,
@@ -126,7 +127,7 @@ def secure_config(
         Router only: the ``user:password`` lines it accepts (see :func:`write_dictionary`).
     listen, connect : sequence of str
         Endpoints written into the file (a process's ``--zenoh-listen``/``--zenoh-connect``
-        and the router's ``--listen``/``--connect`` replace them).
+        and the router's ``--zenoh-listen``/``--zenoh-connect`` replace them).
     mtls : bool
         Mutual TLS: the router demands a certificate from every client; a client presents
         ``cert``/``key``.
@@ -384,6 +385,28 @@ def resolve(
 # -- the command ------------------------------------------------------------------------------
 
 
+class _DeprecatedAppend(argparse._AppendAction):
+    """A repeatable option kept under its old name: works, and says once what replaces it."""
+
+    warned = False
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        if not self.warned:
+            self.warned = True
+            print(
+                f"{PROG}: warning: {option_string} is deprecated; use --zenoh-{self.dest}",
+                file=sys.stderr,
+                flush=True,
+            )
+        super().__call__(parser, namespace, values, option_string)
+
+
 def register(subparsers: Any) -> None:
     """Add ``router`` to ``hullwatch-gcs``'s subparsers (``func(args) -> exit code``)."""
     p = subparsers.add_parser(
@@ -396,24 +419,25 @@ def register(subparsers: Any) -> None:
             "authentication come from a zenoh config file (--zenoh-config). zenohd, with the "
             "same config file, is the production alternative."
         ),
+        epilog=cli_values.examples(
+            "hullwatch-gcs router --zenoh-listen tcp/0.0.0.0:7447",
+            "hullwatch-gcs router --zenoh-config router.json5 --check-config",
+        ),
     )
-    p.add_argument(
-        "--listen",
-        action="append",
-        type=endpoint_argument,
-        default=None,
-        metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tls/0.0.0.0:7447 (repeatable; default: the config "
-        "file's, else zenoh's tcp/[::]:7447)",
+    listen_help = (
+        "endpoint to listen on, e.g. tls/0.0.0.0:7447 (repeatable; default: the config file's, "
+        "else zenoh's tcp/[::]:7447)"
     )
-    p.add_argument(
-        "--connect",
-        action="append",
-        type=endpoint_argument,
-        default=None,
-        metavar="ENDPOINT",
-        help="another router to connect to (repeatable)",
-    )
+    connect_help = "another router to connect to (repeatable; default: none)"
+    for name, dest, text in (
+        ("listen", "listen", listen_help),
+        ("connect", "connect", connect_help),
+    ):
+        p.add_argument(f"--zenoh-{name}", action="append", type=endpoint_argument, default=None,
+                       dest=dest, metavar="ENDPOINT", help=text)  # fmt: skip
+        p.add_argument(f"--{name}", action=_DeprecatedAppend, type=endpoint_argument, default=None,
+                       dest=dest, metavar="ENDPOINT",
+                       help=f"deprecated alias of --zenoh-{name} (default: none)")  # fmt: skip
     p.add_argument(
         "--zenoh-config",
         default=None,

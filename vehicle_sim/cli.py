@@ -87,7 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hullwatch-sim",
         description="Multi-vehicle MAVLink 2 SITL: N UAVs (ArduCopter-like), M vessels, range "
         "sensors on Zenoh.",
+        formatter_class=cli_values.HelpFormatter,
+        epilog=cli_values.examples(
+            "hullwatch-sim --vehicles 3 --lockstep --duration 200",
+            "hullwatch-sim --targets-only --scenario harbour.toml --zenoh-listen tcp/0.0.0.0:7448",
+        ),
     )
+    cli_values.add_version(p)
     p.add_argument(
         "--vehicles",
         type=_vehicles,
@@ -98,11 +104,18 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument(
         "--case", choices=("sync", "spread"), default=None, help="paper case (default spread)"
     )
-    world.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
-    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default="unicycle")
+    world.add_argument(
+        "--scenario", type=Path, default=None, help="scenario TOML file (default: the paper case)"
+    )
+    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default="unicycle",
+                   help="the UAVs' dynamics")  # fmt: skip
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speedup", type=_positive_float, default=1.0, help="sim time / wall time")
-    pace.add_argument("--lockstep", action="store_true", help="step with the companions (§2)")
+    pace.add_argument(
+        "--speedup", type=_positive_float, default=1.0, help="fleet seconds per wall second"
+    )
+    pace.add_argument(
+        "--lockstep", action="store_true", help="step with the companions (default: off)"
+    )
     p.add_argument(
         "--lockstep-wait",
         type=_non_negative_float,
@@ -122,9 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_float,
         default=None,
         metavar="S",
-        help="stop after S sim seconds (default: run until stopped)",
+        help="stop after S seconds of fleet time (default: run until stopped)",
     )
-    p.add_argument("--start", choices=("ground", "airborne"), default="ground")
+    p.add_argument("--start", choices=("airborne", "ground"), default="airborne",
+                   help="the UAVs start airborne at their start height, as in the paper, or "
+                   "landed and disarmed, as a real autopilot")  # fmt: skip
     p.add_argument(
         "--home",
         type=_home,
@@ -132,7 +147,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LAT,LON,ALT",
         help="home of vehicle 1 (others 5 m apart to the east); default: origin",
     )
-    p.add_argument("--link", choices=("udp", "tcp"), default="udp")
+    p.add_argument(
+        "--link",
+        choices=("udp", "tcp"),
+        default="udp",
+        help="companion links: UDP to each companion, or a TCP server each",
+    )
     p.add_argument("--seed", type=_non_negative_int, default=0, help="sensor noise seed")
     p.add_argument(
         "--origin",
@@ -141,13 +161,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LAT,LON,ALT",
         help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
     )
-    p.add_argument("--record", type=Path, default=None, metavar="DIR", help="write truth.jsonl")
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write truth.jsonl to DIR (default: no record)",
+    )
     p.add_argument(
         "--signing-key",
         type=Path,
         default=None,
         metavar="FILE",
-        help="32-byte MAVLink 2 signing key (raw 32 bytes or 64 hex characters)",
+        help="32-byte MAVLink 2 signing key (raw 32 bytes or 64 hex characters; default: no "
+        "signing)",
     )
     p.add_argument(
         "--readiness-delay",
@@ -166,8 +193,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=14580,
         help="source base port of companion links (0: ephemeral)",
     )
-    p.add_argument("--gcs-bind", type=_address, default=("127.0.0.1", 18570), metavar="HOST:PORT")
-    p.add_argument("--gcs-target", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT")
+    p.add_argument("--gcs-bind", type=_address, default=("127.0.0.1", 18570), metavar="HOST:PORT",
+                   help="the GCS/command port: ground stations send here (default "
+                   "127.0.0.1:18570)")  # fmt: skip
+    p.add_argument("--gcs-target", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT",
+                   help="where telemetry for ground stations goes, as SITL's 14550 (default "
+                   "127.0.0.1:14550)")  # fmt: skip
     p.add_argument("--tcp-port", type=_port, default=5760, help="TCP base port (--link tcp)")
     z = p.add_argument_group("zenoh")
     z.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no ranges, no lockstep)")
@@ -192,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="check the arguments, scenario, key and zenoh config, print the resolved links, "
         "then exit 0 without opening sockets or sessions",
     )
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     return p
 
 

@@ -92,3 +92,56 @@ def signing_key(data: bytes, source: str) -> bytes:
         except ValueError:
             pass
     raise ValueError(f"{source}: a signing key must be 32 raw bytes or 64 hex characters")
+
+
+# --------------------------------------------------------------------------- help and version
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that shows every option's default, and keeps an ``examples:`` epilog as written.
+
+    An option whose help already says ``default`` is left alone; otherwise its help ends with
+    ``(default: X)`` — ``off`` for a flag, ``none`` for an option that is unset by default.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if not action.option_strings or "default" in text or action.default is argparse.SUPPRESS:
+            return text
+        if isinstance(action, argparse._StoreTrueAction | argparse._StoreFalseAction):
+            shown = "off" if isinstance(action, argparse._StoreTrueAction) else "on"
+        elif isinstance(action, argparse._VersionAction | argparse._HelpAction):
+            return text
+        elif action.default is None:
+            shown = "none"
+        else:
+            shown = "%(default)s"
+        return f"{text} (default: {shown})" if text else f"(default: {shown})"
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if text.startswith("examples:"):
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+
+def examples(*lines: str) -> str:
+    """An epilog of example command lines (shown as written, after the options)."""
+    return "examples:\n" + "".join(f"  {line}\n" for line in lines)
+
+
+def package_version() -> str:
+    """Hullwatch's installed version (package metadata), ``unknown`` when not installed."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("hullwatch")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    """``--version``: ``PROG VERSION`` from the package metadata, exit 0."""
+    parser.add_argument(
+        "--version", action="version", version=f"%(prog)s {package_version()}",
+        help="print the program's version and exit",
+    )  # fmt: skip

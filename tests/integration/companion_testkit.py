@@ -146,6 +146,8 @@ class Fleet:
         ]
         if self.tcp_base is not None:
             args += ["--link", "tcp", "--tcp-port", str(self.tcp_base)]
+        if "--start" not in extra:  # these tests fly from the ground (arm, take off)
+            args += ["--start", "ground"]
         args += list(extra)
         self.sim = _spawn("sim", args, self.directory / "sim.log")
         wait_for(lambda: "ready" in self.sim.output() or not self.sim.alive(), 30, "sim ready")

@@ -136,6 +136,8 @@ def start_sim(
         args += ["--speedup", str(speedup)]
     if not zenoh:
         args.append("--no-zenoh")
+    if "--start" not in extra:  # these tests arm and take off from the ground
+        args += ["--start", "ground"]
     args += list(extra)
     proc = subprocess.Popen(
         args,

@@ -224,7 +224,7 @@ def test_wiring_agrees(services: dict[str, Any]) -> None:
     assert url.startswith("udpin:0.0.0.0:") and _port(url) == int(port)
     assert _option(sim, "--gcs-bind").startswith("0.0.0.0:")  # commands from other containers
     # Zenoh: everyone but the router connects to it; the companions and the sim as clients.
-    listen = _option(router, "--listen")
+    listen = _option(router, "--zenoh-listen")
     assert listen.startswith("tcp/0.0.0.0:")
     expected = f"tcp/router:{_port(listen)}"
     for name in SERVICES[1:]:

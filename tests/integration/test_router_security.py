@@ -232,7 +232,7 @@ def start_router(
 ) -> Iterator[RouterProcess]:
     """Start the router on ``endpoint``, wait (bounded) for 'listening on', then stop it."""
     proc = subprocess.Popen(
-        [sys.executable, *entry, "--listen", endpoint, *args],
+        [sys.executable, *entry, "--zenoh-listen", endpoint, *args],
         cwd=ROOT,
         env=_env(),
         stdin=subprocess.DEVNULL,
@@ -440,7 +440,7 @@ def test_port_in_use_is_one_line_and_exit_1() -> None:
         holder.bind(("127.0.0.1", 0))
         holder.listen()
         endpoint = f"tcp/127.0.0.1:{holder.getsockname()[1]}"
-        result = _run("--listen", endpoint)
+        result = _run("--zenoh-listen", endpoint)
     assert result.returncode == 1
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and endpoint in lines[0] and "already in use" in lines[0], lines
@@ -449,8 +449,8 @@ def test_port_in_use_is_one_line_and_exit_1() -> None:
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (("--listen", "tcp/127.0.0.1"), "--listen"),
-        (("--listen", "http/127.0.0.1:1"), "protocol"),
+        (("--zenoh-listen", "tcp/127.0.0.1"), "--zenoh-listen"),
+        (("--zenoh-listen", "http/127.0.0.1:1"), "protocol"),
         (("--zenoh-config", "/nonexistent/router.json5"), "no such file"),
     ],
 )

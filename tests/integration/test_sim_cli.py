@@ -97,7 +97,7 @@ def test_duration_stops_by_itself(tmp_path: Path) -> None:
             sys.executable, "-m", "vehicle_sim", "--vehicles", "1", "--no-zenoh",
             "--speedup", "50", "--duration", "20", "--record", str(tmp_path),
             "--gcs-bind", f"127.0.0.1:{gcs_bind}", "--gcs-target", f"127.0.0.1:{gcs_target}",
-            "--companion-port", str(comp), "--companion-bind-port", "0",
+            "--companion-port", str(comp), "--companion-bind-port", "0", "--start", "ground",
         ],
         cwd=REPO, capture_output=True, text=True, timeout=30,
     )  # fmt: skip

@@ -207,7 +207,27 @@ def test_register_adds_the_router_subcommand() -> None:
 
     parser = argparse.ArgumentParser(prog="hullwatch-gcs")
     register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["router", "--listen", "tcp/0.0.0.0:7447", "--listen", "tls/h:1"])
+    args = parser.parse_args(
+        ["router", "--zenoh-listen", "tcp/0.0.0.0:7447", "--zenoh-listen", "tls/h:1"]
+    )
     assert args.listen == ["tcp/0.0.0.0:7447", "tls/h:1"]
     assert args.zenoh_config is None and not args.check_config
     assert args.func.__name__ == "run"
+
+
+def test_listen_is_a_deprecated_alias_with_one_warning(capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="hullwatch-gcs")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(
+        ["router", "--listen", "tcp/0.0.0.0:7447", "--listen", "tls/h:1", "--connect", "tcp/r:1"]
+    )
+    assert args.listen == ["tcp/0.0.0.0:7447", "tls/h:1"] and args.connect == ["tcp/r:1"]
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [
+        "hullwatch-gcs router: warning: --listen is deprecated; use --zenoh-listen",
+        "hullwatch-gcs router: warning: --connect is deprecated; use --zenoh-connect",
+    ]
+    parser.parse_args(["router", "--zenoh-listen", "tcp/0.0.0.0:7447"])  # control: no warning
+    assert capsys.readouterr().err == ""
