@@ -8,43 +8,61 @@ exit with code 2 (bad input) or 1 (failure), never a traceback.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn, cast
 
 from estimator.core import cli_values
-from estimator.core.scenario import (
-    GraphConfig,
-    Scenario,
-    ScenarioError,
-    load_scenario,
-    paper_scenario,
-)
+
+if TYPE_CHECKING:  # the scenario pulls in numpy and the tracker: imported where it is used
+    from estimator.core.scenario import GraphConfig, Scenario
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
+#: Every subcommand, in the order of the help: the module whose ``register(subparsers)`` adds
+#: it (with ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code) and its
+#: one-line help. ``main`` imports only the module of the command it runs, so that ``--help``,
+#: ``arm`` or ``track`` do not pay for scipy, matplotlib, rich or pymavlink they do not use.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "batch": ("gcs.cli", "run the closed loop in-process for many seeds (reproduces Section IV)"),
+    "up": ("gcs.launch", "run the demo: simulator, one companion per UAV, recorder, live monitor"),
+    "monitor": ("gcs.monitor", "live table of a MAVLink fleet (and Hullwatch's Zenoh status)"),
+    "arm": ("gcs.commands", "arm the motors (COMMAND_LONG ARM_DISARM)"),
+    "disarm": ("gcs.commands", "disarm the motors"),
+    "land": ("gcs.commands", "land where it is (NAV_LAND)"),
+    "rtl": ("gcs.commands", "return to launch (NAV_RETURN_TO_LAUNCH)"),
+    "mode": ("gcs.commands", "change flight mode (DO_SET_MODE)"),
+    "takeoff": ("gcs.commands", "take off to ALT m above home (armed, GUIDED)"),
+    "track": ("gcs.commands", "ask the companions to start/stop tracking (Zenoh)"),
+    "record": (
+        "gcs.record",
+        "record the MAVLink stream (tlog) and the companions' Zenoh status (JSONL)",
+    ),
+    "report": (
+        "gcs.report",
+        "turn a recorded run into metrics.json and the figures (batch definitions)",
+    ),
+    "replay": (
+        "gcs.replay",
+        "re-run the estimator core from a run's recorded inputs and compare the estimates",
+    ),
+    "router": (
+        "gcs.router",
+        "a Zenoh router for fleets on several machines (TLS, mTLS, user/password)",
+    ),
+}
 
-def _subcommands() -> tuple[Callable[[Any], None], ...]:
-    """Each subcommand module's ``register(subparsers)``: it adds its parser(s) with
-    ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code. Imported here, not at
-    module level, because those modules use this module's parser class and exit codes."""
-    from gcs import commands, launch, monitor, record, replay, report, router
 
-    return (
-        monitor.register,
-        commands.register,
-        router.register,
-        launch.register,
-        record.register,
-        report.register,
-        replay.register,
-    )
+def _register(module: str) -> Callable[[Any], None]:
+    """The ``register`` of a subcommand module (imported now: it uses this module's parser)."""
+    return cast("Callable[[Any], None]", importlib.import_module(module).register)
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -65,6 +83,8 @@ _positive_float = cli_values.positive_float
 
 def parse_graph(text: str) -> GraphConfig:
     """``complete`` | ``ring`` | ``path`` | explicit edges ``1-2,2-3``."""
+    from estimator.core.scenario import GraphConfig
+
     if text in ("complete", "ring", "path"):
         return GraphConfig(kind=text)  # type: ignore[arg-type]
     edges = []
@@ -78,7 +98,9 @@ def parse_graph(text: str) -> GraphConfig:
     return GraphConfig(kind="edges", edges=tuple(edges))
 
 
-def build_parser() -> OneLineParser:
+def build_parser(command: str | None = None) -> OneLineParser:
+    """The command line; with ``command``, only that subcommand's module is imported (the
+    others are listed by name and help, from :data:`COMMANDS`), else every module is."""
     parser = OneLineParser(
         prog="hullwatch-gcs",
         description="Hullwatch ground station: batch experiments, monitor, commands, router.",
@@ -93,7 +115,7 @@ def build_parser() -> OneLineParser:
     )
     b = sub.add_parser(
         "batch",
-        help="run the closed loop in-process for many seeds (reproduces Section IV)",
+        help=COMMANDS["batch"][1],
         description=(
             "Fly N trackers with the DEKF and the pursuit law in one process, for S Monte-Carlo "
             "seeds (seed k = the noise of hullwatch-sim --seed k); write metrics.json, figures "
@@ -174,12 +196,21 @@ def build_parser() -> OneLineParser:
     b.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_batch)
-    for register in _subcommands():
-        register(sub)
+    wanted = None if command is None else COMMANDS.get(command, ("", ""))[0]
+    registered = {"gcs.cli"}
+    for name, (module, text) in COMMANDS.items():
+        if module in registered:
+            continue
+        if wanted is None or module == wanted:
+            _register(module)(sub)
+            registered.add(module)
+        else:  # listed only: main never parses a command other than ``command``
+            sub.add_parser(name, help=text, add_help=False)
     return parser
 
 
 def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
+    from estimator.core.scenario import load_scenario, paper_scenario
     from gcs.batch import BatchConfig
 
     paper = bool(args.paper)
@@ -222,6 +253,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     )
     from rich.table import Table
 
+    from estimator.core.scenario import ScenarioError
     from gcs.batch import run_batch, total_progress_units
     from gcs.outputs import scenario_parameters, write_outputs
 
@@ -301,7 +333,9 @@ def _fmt(value: float | None, spec: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), "")
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     if args.command is None:  # bare hullwatch-gcs: the commands, as a usage error (exit 2)
         parser.print_help(sys.stderr)

@@ -28,39 +28,21 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from estimator.core.cli_values import examples
-from estimator.core.mavlink_url import mavlink_url_arg, sysid_arg
+from estimator.core.mavlink_url import UrlError, mavlink_url_arg, sysid_arg
 from estimator.peer_bus import (
     BusError,
-    PeerBus,
     ZenohOptions,
     add_zenoh_arguments,
     zenoh_options_from_args,
 )
-from estimator.wire import (
-    WireError,
-    decode_reply,
-    encode_command,
-    key_alive_all,
-    key_cmd,
-    sysid_from_key,
-    validate_fleet,
-)
-from gcs.mavlink_client import (
-    MAV_CMD_COMPONENT_ARM_DISARM,
-    MAV_CMD_DO_SET_MODE,
-    MAV_CMD_NAV_LAND,
-    MAV_CMD_NAV_RETURN_TO_LAUNCH,
-    MAV_CMD_NAV_TAKEOFF,
-    AckResult,
-    LinkError,
-    MavlinkClient,
-    UrlError,
-    known_mode_names,
-    mode_request,
-)
+
+if TYPE_CHECKING:  # pymavlink and numpy (wire) are imported where a command runs: fast start
+    from estimator.peer_bus import PeerBus
+    from gcs.mavlink_client import AckResult
 
 __all__ = [
     "DEFAULT_COMMAND_URL",
@@ -75,6 +57,7 @@ __all__ = [
     "fleet_arg",
     "mavlink_url_arg",
     "register",
+    "resolve_fleet",
     "run_mavlink",
     "run_track",
     "sysid_arg",
@@ -100,6 +83,8 @@ _PROG = "hullwatch-gcs"
 
 
 def fleet_arg(text: str) -> str:
+    from estimator.wire import validate_fleet
+
     try:
         return validate_fleet(text)
     except ValueError as exc:
@@ -127,6 +112,8 @@ def _altitude_arg(text: str) -> float:
 
 
 def _mode_arg(text: str) -> str:
+    from gcs.mavlink_client import known_mode_names
+
     key = text.strip().upper()
     if key not in known_mode_names():
         raise argparse.ArgumentTypeError(
@@ -171,13 +158,41 @@ def _mavlink_options(p: argparse.ArgumentParser) -> None:
 def zenoh_options(p: argparse.ArgumentParser) -> None:
     """--fleet and the Zenoh options (shared with the monitor and the recorder)."""
     p.add_argument(
-        "--fleet", type=fleet_arg, default="default", help="fleet name (default 'default')"
+        "--fleet",
+        type=fleet_arg,
+        default=None,
+        help="fleet name (default: the --scenario's fleet, else 'default')",
+    )
+    p.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="scenario TOML file whose fleet name is the default of --fleet (default: none)",
     )
     add_zenoh_arguments(
         p,
         listen_help="zenoh endpoint to listen on (default tcp/127.0.0.1:0)",
         connect_help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_CONNECT})",
     )
+
+
+def resolve_fleet(args: argparse.Namespace) -> str | None:
+    """Set ``args.fleet``: ``--fleet``, else the ``--scenario``'s fleet, else ``default``.
+
+    Returns None, or the one-line error of a scenario that cannot be read.
+    """
+    if getattr(args, "fleet", None) is not None:
+        return None
+    args.fleet = "default"
+    if getattr(args, "scenario", None) is not None:
+        from estimator.core.scenario import ScenarioError, load_scenario
+
+        try:
+            args.fleet = load_scenario(args.scenario).fleet
+        except (ScenarioError, OSError, ValueError) as exc:
+            return str(exc)
+    return None
 
 
 def build_zenoh_options(args: argparse.Namespace) -> ZenohOptions:
@@ -253,25 +268,27 @@ def register(subparsers: Any) -> None:
 
 
 def _action(args: argparse.Namespace) -> _Action:
+    from gcs import mavlink_client as mc
+
     name = args.action
     force = _FORCE_MAGIC if getattr(args, "force", False) else 0.0
     if name == "arm":
-        return _Action(name, MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (1.0, force))
+        return _Action(name, mc.MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (1.0, force))
     if name == "disarm":
-        return _Action(name, MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (0.0, force))
+        return _Action(name, mc.MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (0.0, force))
     if name == "land":
-        return _Action(name, MAV_CMD_NAV_LAND, lambda _a: ())
+        return _Action(name, mc.MAV_CMD_NAV_LAND, lambda _a: ())
     if name == "rtl":
-        return _Action(name, MAV_CMD_NAV_RETURN_TO_LAUNCH, lambda _a: ())
+        return _Action(name, mc.MAV_CMD_NAV_RETURN_TO_LAUNCH, lambda _a: ())
     if name == "takeoff":
         alt = float(args.altitude)
-        return _Action(f"takeoff {alt:g}", MAV_CMD_NAV_TAKEOFF, lambda _a: (0.0,) * 6 + (alt,))
+        return _Action(f"takeoff {alt:g}", mc.MAV_CMD_NAV_TAKEOFF, lambda _a: (0.0,) * 6 + (alt,))
     if name == "mode":
         mode = str(args.mode)
         return _Action(
             f"mode {mode}",
-            MAV_CMD_DO_SET_MODE,
-            lambda autopilot: mode_request(autopilot, mode).params,
+            mc.MAV_CMD_DO_SET_MODE,
+            lambda autopilot: mc.mode_request(autopilot, mode).params,
         )
     raise ValueError(f"unknown action {name!r}")
 
@@ -289,6 +306,8 @@ def _worst(codes: Sequence[int]) -> int:
 
 def run_mavlink(args: argparse.Namespace) -> int:
     """One MAVLink command to ``--sysid N`` or ``--all``; returns the exit code."""
+    from gcs.mavlink_client import LinkError, MavlinkClient
+
     action = _action(args)
     prog = f"{_PROG} {args.action}"
     try:
@@ -359,6 +378,8 @@ class _Alive:
         self._sysids: set[int] = set()
 
     def __call__(self, key: str, alive: bool) -> None:
+        from estimator.wire import sysid_from_key
+
         sysid = sysid_from_key(key)
         if sysid is None:
             return
@@ -375,8 +396,14 @@ class _Alive:
 
 def run_track(args: argparse.Namespace) -> int:
     """``track start|stop`` through the companions' ``…/cmd`` queryables."""
+    from estimator.peer_bus import PeerBus
+
     command = f"track {args.what}"
     prog = f"{_PROG} track"
+    error = resolve_fleet(args)
+    if error is not None:
+        _err(prog, error)
+        return EXIT_USAGE
     try:
         options = build_zenoh_options(args)
         bus = PeerBus(options)
@@ -392,6 +419,8 @@ def run_track(args: argparse.Namespace) -> int:
 def _track(
     bus: PeerBus, args: argparse.Namespace, command: str, prog: str, options: ZenohOptions
 ) -> int:
+    from estimator.wire import encode_command, key_alive_all, key_cmd
+
     fleet: str = args.fleet
     timeout_s: float = args.timeout
     deadline = time.monotonic() + timeout_s
@@ -445,6 +474,8 @@ def _query_all(
     prog: str,
     deadline: float,
 ) -> int:
+    from estimator.wire import key_cmd
+
     codes = []
     for sysid in sysids:
         replies: list[bytes] = []
@@ -464,6 +495,8 @@ def _query_all(
 
 
 def _answer(prog: str, sysid: int, command: str, payload: bytes) -> int:
+    from estimator.wire import WireError, decode_reply
+
     try:
         reply = decode_reply(payload)
     except WireError as exc:

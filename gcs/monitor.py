@@ -51,6 +51,7 @@ from gcs.commands import (
     EXIT_USAGE,
     build_zenoh_options,
     mavlink_url_arg,
+    resolve_fleet,
     zenoh_options,
 )
 from gcs.mavlink_client import (
@@ -600,6 +601,10 @@ def _source(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the monitor; returns the exit code."""
+    error = resolve_fleet(args)
+    if error is not None:
+        print(f"{_PROG}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
     args.mavlink = args.mavlink or [DEFAULT_MONITOR_URL]
     args.out = args.out or []
     urls = [*args.mavlink, *args.out]

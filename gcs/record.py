@@ -35,6 +35,7 @@ from gcs.commands import (
     EXIT_USAGE,
     build_zenoh_options,
     mavlink_url_arg,
+    resolve_fleet,
     zenoh_options,
 )
 from gcs.mavlink_client import LinkError, TlogRecorder, UrlError
@@ -125,6 +126,10 @@ class _StatusSink:
 
 def run(args: argparse.Namespace) -> int:
     """Record until stopped; returns the exit code."""
+    error = resolve_fleet(args)
+    if error is not None:
+        print(f"{_PROG}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
     directory: Path = args.dir
     try:
         directory.mkdir(parents=True, exist_ok=True)

@@ -11,8 +11,10 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from estimator.core.frames import GeodeticOrigin
+if TYPE_CHECKING:  # frames imports numpy: at run time only where an origin is parsed
+    from estimator.core.frames import GeodeticOrigin
 
 
 def real(text: str, *, minimum: float | None = None, strict: bool = False) -> float:
@@ -75,6 +77,8 @@ def origin(text: str) -> GeodeticOrigin:
             f"{text!r}: expected LAT,LON,ALT (decimal degrees, metres AMSL)"
         )
     lat, lon, alt = (real(p) for p in parts)
+    from estimator.core.frames import GeodeticOrigin
+
     try:
         return GeodeticOrigin(lat_deg=lat, lon_deg=lon, alt_m=alt)
     except ValueError as exc:
@@ -139,9 +143,23 @@ def package_version() -> str:
         return "unknown"
 
 
+class _Version(argparse.Action):
+    """``--version``: reads the package metadata only when asked (it costs ~20 ms to import)."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        print(f"{parser.prog} {package_version()}")  # to stdout, as argparse's version action
+        parser.exit(0)
+
+
 def add_version(parser: argparse.ArgumentParser) -> None:
     """``--version``: ``PROG VERSION`` from the package metadata, exit 0."""
     parser.add_argument(
-        "--version", action="version", version=f"%(prog)s {package_version()}",
+        "--version", action=_Version, nargs=0, default=argparse.SUPPRESS,
         help="print the program's version and exit",
     )  # fmt: skip

@@ -59,7 +59,7 @@ def test_every_option_has_help_showing_its_default(
             missing.append(label)
             continue
         shown = formatter._get_help_string(action)
-        is_option = action.option_strings and not isinstance(action, argparse._VersionAction)
+        is_option = action.option_strings and action.default is not argparse.SUPPRESS
         if is_option and "default" not in shown:
             no_default.append(label)
     assert not missing, f"{name}: options without help: {missing}"
