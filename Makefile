@@ -5,27 +5,39 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 PY := $(BIN)/python
 STAMP := $(VENV)/.hullwatch-installed
+DEMO_STAMP := $(VENV)/.hullwatch-gcs-installed
 
-.PHONY: install demo paper lint typecheck test test-fast test-integration test-slow test-faults test-autopilots bench clean
+.PHONY: install install-gcs demo paper lint typecheck test test-fast test-integration test-slow test-faults test-autopilots bench clean
 
-$(STAMP): pyproject.toml
+# What the demo and the paper run need: Hullwatch with the ground station's extra (rich,
+# matplotlib). A companion computer needs only `pip install .`.
+$(DEMO_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test,bench]"
-	# MAVProxy without its GUI stack (~1.7 GB); these are its runtime needs (tests/sitl).
-	$(PY) -m pip install --quiet --no-deps "mavproxy==1.8.75"
+	$(PY) -m pip install --quiet -e ".[gcs]"
+	touch $(DEMO_STAMP)
+
+install-gcs: $(DEMO_STAMP)
+
+# Everything the checks and tests need: the gcs extra, the test and bench tools, and MAVProxy
+# without its GUI stack (~1.7 GB; tests/sitl). MAVProxy's runtime needs go in first and MAVProxy
+# itself last with --no-deps, which skips pip's dependency check (it would report the GUI
+# packages left out as conflicts).
+$(STAMP): pyproject.toml $(DEMO_STAMP)
+	$(PY) -m pip install --quiet -e ".[gcs,test,bench]"
 	$(PY) -m pip install --quiet pyserial defusedxml pynmeagps
+	$(PY) -m pip install --quiet --no-deps "mavproxy==1.8.75"
 	touch $(STAMP)
 
 install: $(STAMP)
 
 # The main job: simulator (3 UAVs, 3 vessels) + 3 companions + the live monitor, 200 s of
 # fleet time in lockstep; leaves runs/<timestamp>/ (tlog, records, metrics.json, figures).
-demo: install
+demo: install-gcs
 	$(BIN)/hullwatch-gcs up --lockstep --duration 200
 
 # The paper's Section IV in seconds (in-process batch, 50 seeds).
-paper: install
+paper: install-gcs
 	$(BIN)/hullwatch-gcs batch --paper --out runs/paper
 
 lint: install

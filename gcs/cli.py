@@ -332,19 +332,38 @@ def _fmt(value: float | None, spec: str) -> str:
     return "—" if value is None else format(value, spec)
 
 
+#: Libraries of the ``gcs`` extra (``pip install 'hullwatch[gcs]'``), absent on a companion.
+GCS_EXTRA = ("rich", "matplotlib")
+
+
+def missing_extra(exc: ModuleNotFoundError, command: str) -> str | None:
+    """The one line for a library of the gcs extra that is not installed, else None."""
+    name = (exc.name or "").split(".")[0]
+    if name not in GCS_EXTRA:
+        return None
+    what = f"hullwatch-gcs {command}".rstrip()
+    return f"{what}: error: needs {name}, of the gcs extra: pip install 'hullwatch[gcs]'"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), "")
-    parser = build_parser(command)
-    args = parser.parse_args(argv)
-    if args.command is None:  # bare hullwatch-gcs: the commands, as a usage error (exit 2)
-        parser.print_help(sys.stderr)
-        return EXIT_USAGE
     try:
+        parser = build_parser(command)
+        args = parser.parse_args(argv)
+        if args.command is None:  # bare hullwatch-gcs: the commands, as a usage error (exit 2)
+            parser.print_help(sys.stderr)
+            return EXIT_USAGE
         code: int = args.func(args)
     except KeyboardInterrupt:
         print("hullwatch-gcs: interrupted", file=sys.stderr)
         return 130
+    except ModuleNotFoundError as exc:
+        line = missing_extra(exc, command)
+        if line is None:
+            raise
+        print(line, file=sys.stderr)
+        return EXIT_FAILURE
     return code
 
 

@@ -68,3 +68,47 @@ def test_listed_commands_are_the_registered_ones() -> None:
     light = cli.build_parser("")
     light_sub = next(a for a in light._actions if isinstance(a, argparse._SubParsersAction))
     assert list(light_sub.choices) == list(sub.choices) == list(cli.COMMANDS)
+
+
+_WITHOUT_EXTRA = """
+import sys
+for name in ("rich", "matplotlib"):
+    sys.modules[name] = None  # as on a companion computer: the gcs extra is not installed
+from gcs.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _without_extra(*argv: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-c", _WITHOUT_EXTRA, *argv], cwd=ROOT, env=env, capture_output=True,
+        text=True, timeout=60,
+    )  # fmt: skip
+
+
+def test_a_command_of_the_gcs_extra_says_so_in_one_line() -> None:
+    result = _without_extra("monitor", "--once")
+    assert result.returncode == 1
+    assert result.stderr.strip() == (
+        "hullwatch-gcs monitor: error: needs rich, of the gcs extra: pip install 'hullwatch[gcs]'"
+    )
+    control = _without_extra("arm", "--help")  # a command without the extra still works
+    assert control.returncode == 0 and "--sysid" in control.stdout, control.stderr
+
+
+def test_companion_and_simulator_need_no_gcs_extra() -> None:
+    probe = (
+        "import sys, json\n"
+        "import estimator.cli, estimator.runtime, vehicle_sim.cli, vehicle_sim.runtime\n"
+        "estimator.cli.build_parser(); vehicle_sim.cli.build_parser()\n"
+        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [sys.executable, "-c", probe], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=60, check=True,
+    ).stdout  # fmt: skip
+    loaded = set(json.loads(out.strip().splitlines()[-1]))
+    assert "zenoh" in loaded and "pymavlink" in loaded  # control: the probe sees imports
+    assert not loaded & {"rich", "matplotlib"}
