@@ -57,6 +57,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "gcs.router",
         "a Zenoh router for fleets on several machines (TLS, mTLS, user/password)",
     ),
+    "scenario": (
+        "gcs.scenario_tool",
+        "print the default scenario as commented TOML, or check a scenario file",
+    ),
 }
 
 
