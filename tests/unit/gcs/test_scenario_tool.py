@@ -140,4 +140,3 @@ def test_sim_and_companion_fleet_follows_the_scenario(
 ) -> None:
     assert main(["--scenario", str(harbour), "--check-config"]) == 0  # type: ignore[operator]
     assert "fleet 'harbour'" in capsys.readouterr().out
-
