@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import errno
 import json
+import math
 import shutil
 import signal
 import socket
@@ -41,6 +42,7 @@ from typing import Any
 from estimator.core import cli_values
 from estimator.core.frames import GeodeticOrigin
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
+from gcs import progress
 from gcs.processes import Launcher as _Launcher
 from gcs.processes import StopFlag as _Stop
 from gcs.processes import wait_ready as _wait_ready
@@ -311,6 +313,8 @@ def run(args: argparse.Namespace) -> int:
     world = _world_args(args, n)
     code = EXIT_OK
     sim_wall_s: float | None = None
+    feed: progress.FleetFeed | None = None
+    bus: Any = None
     try:
         companions = []
         for sysid in range(1, n + 1):
@@ -331,6 +335,7 @@ def run(args: argparse.Namespace) -> int:
              f"udpout:127.0.0.1:{ports.command}", "--fleet", scenario.fleet,
              "--zenoh-connect", hub],
         )  # fmt: skip
+        feed, bus = _open_feed(scenario.fleet, hub)
         failed = _wait_ready(companions, stop, _READY_WAIT_S)
         if failed is not None:
             why = failed.last_line() or "no output"
@@ -374,7 +379,20 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
+        rmse = progress.RmseAccumulator()
+        next_progress_t = 0.0
         while stop.signal is None:
+            if feed is not None:
+                rmse.add(feed)
+                status = feed.status()
+                ks = [b["k"] for b in status.values() if isinstance(b.get("k"), int)]
+                t_now = max(ks) * scenario.dt_s if ks else 0.0
+                if not monitor and ks and t_now >= next_progress_t:
+                    next_progress_t = (
+                        math.floor(t_now / progress.PROGRESS_EVERY_S) + 1
+                    ) * progress.PROGRESS_EVERY_S
+                    line = progress.progress_line(_PROG, t_now, status, n, rmse.rmse_m)
+                    print(line, file=sys.stderr, flush=True)
             if not sim.alive():
                 sim_wall_s = time.monotonic() - sim_started
                 if sim.popen.returncode != 0:
@@ -396,7 +414,10 @@ def run(args: argparse.Namespace) -> int:
         if stop.signal is not None:
             print(f"{_PROG}: stopping ({signal.Signals(stop.signal).name})", file=sys.stderr)
     finally:
+        steps = progress.companion_steps(feed.status()) if feed is not None else []
         codes = launcher.stop_all()
+        if bus is not None:
+            bus.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     killed = [name for name, c in codes.items() if c is None]
@@ -418,11 +439,50 @@ def run(args: argparse.Namespace) -> int:
     except (RecordError, ValueError, OSError) as exc:
         print(f"{_PROG}: error: no report: {exc}", file=sys.stderr)
         return EXIT_FAILURE if code == EXIT_OK else code
+    pace = "lockstep" if args.lockstep else f"speedup {args.speedup or 1.0:g}"
+    warning = add_step_figures(directory, document, steps, pace)
     print(summary(document), flush=True)
+    print(progress.steps_summary(steps), flush=True)
+    if warning is not None:
+        print(f"{_PROG}: {warning}", file=sys.stderr, flush=True)
     print(f"run folder: {directory}", flush=True)
     if stop.signal is not None and code == EXIT_OK:
         return EXIT_OK  # Ctrl-C is the normal end of an open-ended run
     return code
+
+
+def _open_feed(fleet: str, hub: str) -> tuple[progress.FleetFeed | None, Any]:
+    """A Zenoh session on the fleet's hub for the companions' status and the truth (progress
+    lines and step figures); (None, None) after one warning line if it cannot be opened."""
+    from estimator.peer_bus import BusError, PeerBus, ZenohOptions
+    from estimator.wire import key_all, key_truth
+
+    feed = progress.FleetFeed(fleet)
+    try:
+        bus = PeerBus(ZenohOptions(listen=(), connect=(hub,)))
+        bus.subscribe(key_all(fleet, "status"), feed.on_status)
+        bus.subscribe(key_truth(fleet), feed.on_truth)
+    except (BusError, ValueError) as exc:
+        print(f"{_PROG}: warning: no progress or step figures (zenoh: {exc})", file=sys.stderr)
+        return None, None
+    return feed, bus
+
+
+def add_step_figures(
+    directory: Path,
+    document: dict[str, Any],
+    steps: list[progress.CompanionSteps],
+    pace: str,
+) -> str | None:
+    """Put each companion's step figures (and the pace warning, if any) into ``document`` and
+    the run's metrics.json; return the warning."""
+    warning = progress.speed_warning(steps, pace)
+    document["companion_steps"] = {str(c.sysid): c.as_json() for c in steps}
+    document["pace"] = pace
+    document["pace_warning"] = warning
+    path = directory / "metrics.json"
+    path.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
+    return warning
 
 
 def run_folder(args: argparse.Namespace) -> Path | int:

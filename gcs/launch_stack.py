@@ -23,13 +23,13 @@ import math
 import signal
 import socket
 import sys
-import threading
 import time
 from typing import Any
 
 from estimator.core.scenario import Scenario, ScenarioError
 from estimator.peer_bus import BusError, PeerBus, ZenohOptions
-from estimator.wire import StatusMessage, WireError, decode_sample, key_all
+from estimator.wire import key_all, key_truth
+from gcs import progress
 from gcs.autopilots import AutopilotError, AutopilotFleet, plan_fleet, resolve_autopilot
 from gcs.processes import Launcher, StopFlag, wait_ready
 from gcs.records import RecordError
@@ -41,7 +41,6 @@ _PROG = "hullwatch-gcs up"
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 _READY_WAIT_S = 30.0  # a companion must print "ready" within this (wall)
 _ENGAGE_WAIT_S = 300.0  # wall: boot (~40 s of sim time), arming, takeoff of every vehicle
-_PROGRESS_EVERY_S = 10.0  # fleet seconds between progress lines
 _ARDUCOPTER_SERIAL2_BASE = 5763
 _PX4_PAYLOAD_REMOTE_BASE = 14030
 
@@ -52,27 +51,6 @@ def recorder_urls(stack: str, vehicles: int) -> list[str]:
     if stack == "arducopter":
         return [f"tcp:127.0.0.1:{_ARDUCOPTER_SERIAL2_BASE + 10 * i}" for i in range(vehicles)]
     return [f"udpin:127.0.0.1:{_PX4_PAYLOAD_REMOTE_BASE + i}" for i in range(vehicles)]
-
-
-class _StatusFeed:
-    """The companions' latest status bodies (``…/uav/*/status``)."""
-
-    def __init__(self, fleet: str) -> None:
-        self.fleet = fleet
-        self._lock = threading.Lock()
-        self.latest: dict[int, dict[str, Any]] = {}
-
-    def on_status(self, key: str, payload: bytes) -> None:
-        try:
-            msg = decode_sample(key, payload, fleet=self.fleet, expected_type=StatusMessage)
-        except WireError:
-            return
-        with self._lock:
-            self.latest[msg.sender] = dict(msg.body)
-
-    def snapshot(self) -> dict[int, dict[str, Any]]:
-        with self._lock:
-            return dict(self.latest)
 
 
 def _zenoh_conflict(base: int, vehicles: int) -> str | None:
@@ -107,6 +85,7 @@ def run_stack(args: argparse.Namespace) -> int:
         _scenario,
         _world_args,
         _write_manifest,
+        add_step_figures,
         origin_text,
         run_folder,
         save_manifest,
@@ -181,6 +160,7 @@ def run_stack(args: argparse.Namespace) -> int:
     origin = [f"--origin={origin_text(scenario.origin)}"]  # "=": a latitude may be negative
     code = EXIT_OK
     bus: PeerBus | None = None
+    feed: progress.FleetFeed | None = None
     started = time.monotonic()
     engaged_wall_s: float | None = None
     try:
@@ -220,10 +200,11 @@ def run_stack(args: argparse.Namespace) -> int:
             for url in plan.gcs_urls:
                 monitor_argv += ["--mavlink", url]
             launcher.spawn("monitor", monitor_argv, to_terminal=True, essential=False)
-        feed = _StatusFeed(scenario.fleet)
+        feed = progress.FleetFeed(scenario.fleet)
         try:
             bus = PeerBus(ZenohOptions(connect=(hub,)))
             bus.subscribe(key_all(scenario.fleet, "status"), feed.on_status)
+            bus.subscribe(key_truth(scenario.fleet), feed.on_truth)
         except BusError as exc:
             print(f"{_PROG}: error: zenoh: {exc}", file=sys.stderr)
             code = EXIT_FAILURE
@@ -231,6 +212,7 @@ def run_stack(args: argparse.Namespace) -> int:
         dt = scenario.dt_s
         engaged_k: int | None = None
         next_progress_t = 0.0
+        rmse = progress.RmseAccumulator()
         while stop.signal is None:
             dead = [c for c in launcher.children if c.essential and not c.alive()]
             if dead:
@@ -246,7 +228,8 @@ def run_stack(args: argparse.Namespace) -> int:
                       f"{fleet.last_line(i) or 'no output'}", file=sys.stderr)  # fmt: skip
                 code = EXIT_FAILURE
                 break
-            status = feed.snapshot()
+            rmse.add(feed)
+            status = feed.status()
             ks: list[int] = [b["k"] for b in status.values() if isinstance(b.get("k"), int)]
             t_now = max(ks) * dt if ks else 0.0
             streaming = sorted(s for s, b in status.items() if b.get("engagement") == "streaming")
@@ -258,8 +241,9 @@ def run_stack(args: argparse.Namespace) -> int:
                       f"({engaged_wall_s - started:.0f} s after start)",
                       file=sys.stderr, flush=True)  # fmt: skip
             if t_now >= next_progress_t and ks:
-                next_progress_t = (math.floor(t_now / _PROGRESS_EVERY_S) + 1) * _PROGRESS_EVERY_S
-                _progress(t_now, status, n, engaged_k, dt)
+                every = progress.PROGRESS_EVERY_S
+                next_progress_t = (math.floor(t_now / every) + 1) * every
+                _progress(t_now, status, n, engaged_k, dt, rmse.rmse_m)
             if engaged_k is None and time.monotonic() - started > _ENGAGE_WAIT_S:
                 waiting = [
                     f"{s}: {status.get(s, {}).get('reason') or 'no status'}"
@@ -286,6 +270,7 @@ def run_stack(args: argparse.Namespace) -> int:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         code = EXIT_FAILURE
     finally:
+        steps = progress.companion_steps(feed.status()) if feed is not None else []
         if bus is not None:
             try:
                 bus.close()
@@ -314,24 +299,37 @@ def run_stack(args: argparse.Namespace) -> int:
     except (RecordError, ValueError, OSError) as exc:
         print(f"{_PROG}: error: no report: {exc}", file=sys.stderr)
         return EXIT_FAILURE
+    warning = add_step_figures(directory, document, steps, f"speedup {speedup:g}")
     print(summary(document), flush=True)
+    print(progress.steps_summary(steps), flush=True)
+    if warning is not None:
+        print(f"{_PROG}: {warning}", file=sys.stderr, flush=True)
     print(f"run folder: {directory}", flush=True)
     return EXIT_OK
 
 
 def _progress(
-    t_s: float, status: dict[int, dict[str, Any]], n: int, engaged_k: int | None, dt: float
+    t_s: float,
+    status: dict[int, dict[str, Any]],
+    n: int,
+    engaged_k: int | None,
+    dt: float,
+    rmse_m: float | None,
 ) -> None:
-    """One progress line: fleet time, engagement per vehicle, the clocks' worst figures."""
-    parts = []
-    for s in range(1, n + 1):
-        body = status.get(s)
-        parts.append(f"{s}:{'—' if body is None else body.get('engagement')}")
+    """One progress line: fleet time, engagement per vehicle, RMSE so far, the clocks' worst
+    figures."""
     lags = [
         abs(c["autopilot_lag_s"])
         for b in status.values()
         if isinstance(c := b.get("clock"), dict) and isinstance(c.get("autopilot_lag_s"), float)
     ]
-    since = "" if engaged_k is None else f", tracking {t_s - engaged_k * dt:.0f} s"
-    lag = f", autopilot clock lag ≤ {max(lags):.2f} s" if lags else ""
-    print(f"{_PROG}: t {t_s:.0f} s{since}; {' '.join(parts)}{lag}", file=sys.stderr, flush=True)
+    line = progress.progress_line(
+        _PROG,
+        t_s,
+        status,
+        n,
+        rmse_m,
+        since_engaged_s=None if engaged_k is None else t_s - engaged_k * dt,
+        lag_s=max(lags) if lags else None,
+    )
+    print(line, file=sys.stderr, flush=True)
