@@ -201,6 +201,59 @@ def test_replay_reproduces_the_estimates(up_run: tuple[Path, str, str]) -> None:
         assert steps >= round(DURATION_S / 0.1) and deviation <= 1e-9, line
 
 
+_PROGRESS = re.compile(r"t (\d+) s; engaged (\d+)/(\d+) \(.*\); RMSE so far (\S+)")
+
+
+def test_progress_lines_and_step_figures(up_run: tuple[Path, str, str]) -> None:
+    """--no-monitor: a line every 10 s of fleet time; the summary and metrics.json carry each
+    companion's steps, missed steps (none in lockstep) and steps fused without every peer."""
+    directory, out, err = up_run
+    lines = [m for line in err.splitlines() if (m := _PROGRESS.search(line))]
+    times = [int(m.group(1)) for m in lines]
+    assert times == sorted(times) and len(set(t // 10 for t in times)) >= 4, err
+    assert max(times) >= DURATION_S - 10
+    last = lines[-1]
+    assert int(last.group(2)) == VEHICLES == int(last.group(3)), last.group(0)
+    assert float(last.group(4).rstrip("m")) < 50.0, last.group(0)  # a number, converging
+    metrics = json.loads((directory / "metrics.json").read_text())
+    steps = metrics["companion_steps"]
+    assert set(steps) == {str(s) for s in range(1, VEHICLES + 1)}
+    for figures in steps.values():
+        assert figures["steps"] >= round(DURATION_S / 0.1) and figures["missed_steps"] == 0
+        assert figures["fused_partial"] >= 0
+    assert metrics["pace"] == "lockstep" and metrics["pace_warning"] is None
+    summary = next(line for line in out.splitlines() if line.startswith("companions: "))
+    for s in range(1, VEHICLES + 1):
+        assert f"{s}: {steps[str(s)]['steps']} steps, missed 0 (0.0%)" in summary, summary
+    assert not [line for line in err.splitlines() if "more than this machine sustains" in line]
+
+
+def test_free_running_speedup_reports_its_figures(tmp_path: Path) -> None:
+    """A free-running run at a high speedup: the figures appear, and the warning appears
+    exactly when a companion missed more than 5% of its steps (not a rate: the machine's load
+    decides which)."""
+    directory = tmp_path / "fast"
+    up = _start_up(directory, "--speedup", "20", "--duration", "40", "--no-figures")
+    try:
+        code, out, err = up.wait(120)
+    finally:
+        up.terminate()
+    assert code == 0, f"stdout:\n{out}\nstderr:\n{err}"
+    metrics = json.loads((directory / "metrics.json").read_text())
+    steps = metrics["companion_steps"]
+    assert set(steps) == {str(s) for s in range(1, VEHICLES + 1)}, steps
+    assert metrics["pace"] == "speedup 20"
+    worst = max(steps.items(), key=lambda item: item[1]["missed_fraction"])
+    warned = [line for line in err.splitlines() if "more than this machine sustains" in line]
+    if worst[1]["missed_fraction"] > 0.05:
+        assert len(warned) == 1 and metrics["pace_warning"], err
+        assert f"companion {worst[0]} missed {worst[1]['missed_steps']} of" in warned[0]
+    else:
+        assert not warned and metrics["pace_warning"] is None, err
+    assert any(line.startswith("companions: ") and "fused without every peer" in line
+               for line in out.splitlines()), out  # fmt: skip
+
+
 def test_tlog_holds_heartbeats_of_every_vehicle(up_run: tuple[Path, str, str]) -> None:
     directory, _out, _err = up_run
     os.environ.setdefault("MAVLINK20", "1")
