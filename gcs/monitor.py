@@ -62,6 +62,7 @@ from gcs.mavlink_client import (
     VehicleView,
     autopilot_name,
 )
+from gcs.progress import FleetDuration
 
 __all__ = ["DEFAULT_MONITOR_URL", "ZenohFeed", "register", "render", "run", "snapshot"]
 
@@ -121,7 +122,13 @@ def register(subparsers: Any) -> None:
         "--window", type=_positive, default=2.5, metavar="S", help="--once: collect S wall seconds"
     )
     p.add_argument(
-        "--duration", type=_positive, default=None, metavar="S", help="stop after S s (live)"
+        "--duration",
+        type=_positive,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of fleet time (the companions' status, the simulator's "
+        "truth; wall seconds while neither is heard, e.g. with --no-zenoh; default: until "
+        "Ctrl-C)",
     )
     p.add_argument(
         "--request-streams",
@@ -170,6 +177,14 @@ class ZenohFeed:
             return
         with self.lock:
             self.statuses[msg.sender] = _Status(msg.body, msg.t_s, msg.k, time.monotonic())
+
+    def fleet_time_s(self) -> float | None:
+        """The latest fleet time heard (companions' status, simulator's truth), or None."""
+        with self.lock:
+            times = [st.t_s for st in self.statuses.values()]
+            if self.truth is not None:
+                times.append(self.truth.t_s)
+        return max(times) if times else None
 
     def on_truth(self, key: str, payload: bytes) -> None:
         try:
@@ -677,20 +692,29 @@ def _loop(
             # A pipe gets 80 columns by default: too narrow for the table.
             Console(width=max(Console().width, 160)).print(render(snap))
         return EXIT_OK
-    end = start + args.duration if args.duration is not None else math.inf
+    clock = FleetDuration(args.duration, start)
+
+    def going() -> bool:
+        now = time.monotonic()
+        clock.see(feed.fleet_time_s() if feed is not None else None, now)
+        return not stop.flag and not clock.done(now)
+
+    def next_refresh() -> float:
+        now = time.monotonic()
+        interval = float(args.interval)
+        if args.duration is None or clock.first_fleet_s is not None:
+            return now + interval
+        return min(now + interval, start + float(args.duration))  # wall stands in for fleet time
+
     if args.json:
-        while not stop.flag and time.monotonic() < end:
-            _collect(
-                client, args.request_streams, asked, min(time.monotonic() + args.interval, end)
-            )
+        while going():
+            _collect(client, args.request_streams, asked, next_refresh())
             print(json.dumps(_snap(args, client, feed), allow_nan=False), flush=True)
         return EXIT_OK
     console = Console()
     with Live(render(_snap(args, client, feed)), console=console, auto_refresh=False) as live:
-        while not stop.flag and time.monotonic() < end:
-            _collect(
-                client, args.request_streams, asked, min(time.monotonic() + args.interval, end)
-            )
+        while going():
+            _collect(client, args.request_streams, asked, next_refresh())
             live.update(render(_snap(args, client, feed)), refresh=True)
     if not console.is_terminal:
         console.line()  # rich leaves a piped last frame unterminated: end it

@@ -216,3 +216,37 @@ def speed_warning(figures: list[CompanionSteps], pace: str) -> str | None:
         f"({100 * worst.missed_fraction:.1f}%): {pace} is more than this machine sustains; "
         "lower --speedup or use --lockstep"
     )
+
+
+@dataclass(slots=True)
+class FleetDuration:
+    """``--duration S`` of the monitor and the recorder: S seconds of fleet time, counted from
+    the first fleet time heard (the companions' status, the simulator's truth); while none has
+    been heard (``--no-zenoh``, nothing running yet), wall seconds stand in for it."""
+
+    duration_s: float | None
+    wall_start_s: float
+    first_fleet_s: float | None = None
+    last_fleet_s: float | None = None
+    wall_at_first_fleet_s: float | None = None
+
+    def see(self, fleet_t_s: float | None, wall_now_s: float) -> None:
+        """Note the latest fleet time heard (None: none)."""
+        if fleet_t_s is None or not math.isfinite(fleet_t_s):
+            return
+        if self.first_fleet_s is None:
+            self.first_fleet_s = fleet_t_s
+            self.wall_at_first_fleet_s = wall_now_s
+        self.last_fleet_s = max(fleet_t_s, self.last_fleet_s or fleet_t_s)
+
+    def elapsed_s(self, wall_now_s: float) -> float:
+        """Seconds counted so far: wall seconds until fleet time is heard, then fleet seconds
+        added to the wall seconds that went before."""
+        if self.first_fleet_s is None or self.last_fleet_s is None:
+            return wall_now_s - self.wall_start_s
+        assert self.wall_at_first_fleet_s is not None
+        before = self.wall_at_first_fleet_s - self.wall_start_s
+        return before + (self.last_fleet_s - self.first_fleet_s)
+
+    def done(self, wall_now_s: float) -> bool:
+        return self.duration_s is not None and self.elapsed_s(wall_now_s) >= self.duration_s

@@ -9,7 +9,8 @@ given once per link (all of them go to the one tlog; ``tcp:`` links are retried 
 ``{"sysid", "k", "t_s", "received_unix_s", "body"}`` (``t_s`` is fleet time; the receive
 stamp is for debugging only).
 
-Stops on SIGINT/SIGTERM or after ``--duration`` wall seconds, files flushed.
+Stops on SIGINT/SIGTERM or after ``--duration`` seconds of fleet time (wall seconds while no
+companion status is heard), files flushed.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from gcs.commands import (
     zenoh_options,
 )
 from gcs.mavlink_client import LinkError, TlogRecorder, UrlError
+from gcs.progress import FleetDuration
 
 __all__ = ["STATUS_FILE", "TLOG_FILE", "register", "run"]
 
@@ -77,7 +79,12 @@ def register(subparsers: Any) -> None:
     zenoh_options(p)
     p.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no status.jsonl)")
     p.add_argument(
-        "--duration", type=_positive, default=None, metavar="S", help="stop after S wall s"
+        "--duration",
+        type=_positive,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of fleet time (the companions' status; wall seconds while "
+        "none is heard, e.g. with --no-zenoh; default: until Ctrl-C)",
     )
     p.add_argument(
         "--request-streams",
@@ -104,6 +111,7 @@ class _StatusSink:
         self.fleet = fleet
         self.lines: queue.SimpleQueue[str] = queue.SimpleQueue()
         self.invalid = 0
+        self.fleet_time_s: float | None = None  # the latest status's (zenoh thread writes)
 
     def on_status(self, key: str, payload: bytes) -> None:
         try:
@@ -111,6 +119,9 @@ class _StatusSink:
         except WireError:
             self.invalid += 1
             return
+        self.fleet_time_s = (
+            msg.t_s if self.fleet_time_s is None else max(self.fleet_time_s, msg.t_s)
+        )
         line = {
             "sysid": msg.sender,
             "k": msg.k,
@@ -162,11 +173,16 @@ def run(args: argparse.Namespace) -> int:
     stop = _Stop()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"{_PROG}: recording {recorder.url} → {directory / TLOG_FILE}", flush=True)
+    clock = FleetDuration(args.duration, time.monotonic())
     end = time.monotonic() + args.duration if args.duration is not None else math.inf
     asked: set[tuple[int, int]] = set()
     last_flush = time.monotonic()
     try:
-        while not stop.flag and time.monotonic() < end:
+        while not stop.flag and not clock.done(time.monotonic()):
+            if sink is not None:
+                clock.see(sink.fleet_time_s, time.monotonic())
+                if clock.first_fleet_s is not None:
+                    end = math.inf  # fleet time decides from now on
             recorder.send_heartbeat()
             recorder.poll()
             if args.request_streams > 0:

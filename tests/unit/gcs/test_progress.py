@@ -72,3 +72,21 @@ def test_rmse_so_far_from_status_and_truth() -> None:
     assert rmse.samples == 2 and rmse.rmse_m == pytest.approx(np.sqrt(25 / 2))
     assert feed.invalid == 1
     assert progress.RmseAccumulator().rmse_m is None
+
+
+def test_duration_counts_fleet_seconds_once_heard() -> None:
+    clock = progress.FleetDuration(10.0, wall_start_s=100.0)
+    assert not clock.done(105.0) and clock.elapsed_s(105.0) == 5.0  # wall stands in
+    clock.see(None, 105.0)
+    assert clock.elapsed_s(106.0) == 6.0
+    clock.see(50.0, 106.0)  # fleet time from now on: 6 s went before it
+    clock.see(52.0, 107.0)
+    assert clock.elapsed_s(500.0) == 8.0 and not clock.done(500.0)  # a stalled fleet: no end
+    clock.see(51.0, 501.0)  # an older sample does not go back
+    clock.see(54.0, 502.0)
+    assert clock.done(502.0)
+    fast = progress.FleetDuration(10.0, wall_start_s=0.0)
+    fast.see(0.0, 0.0)
+    fast.see(10.0, 1.0)  # speedup 10: 10 fleet seconds in 1 wall second
+    assert fast.done(1.0)
+    assert not progress.FleetDuration(None, wall_start_s=0.0).done(1e9)
