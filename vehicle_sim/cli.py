@@ -12,11 +12,12 @@ import logging
 import math
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 
 from estimator.core import cli_values
+from estimator.core.mavlink_url import UrlError, parse_url
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from estimator.peer_bus import (
     BusError,
@@ -55,6 +56,24 @@ def _address(text: str) -> tuple[str, int]:
     if not sep or not host:
         raise argparse.ArgumentTypeError(f"{text!r} must be HOST:PORT")
     return host, _port(port)
+
+
+def _endpoint(kind: str) -> Callable[[str], tuple[str, int]]:
+    """HOST:PORT, or a MAVLink URL of ``kind`` (udpin: where the simulator listens, udpout:
+    where it sends; pymavlink or MAVSDK form, see estimator.core.mavlink_url)."""
+
+    def parse(text: str) -> tuple[str, int]:
+        if text.count(":") == 1:  # HOST:PORT
+            return _address(text)
+        try:
+            url = parse_url(text)
+        except UrlError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        if url.kind != kind:
+            raise argparse.ArgumentTypeError(f"MAVLink URL {text!r}: expected a {kind}: URL here")
+        return url.host, url.port
+
+    return parse
 
 
 def _pose_distance(text: str) -> float:
@@ -193,12 +212,22 @@ def build_parser() -> argparse.ArgumentParser:
         default=14580,
         help="source base port of companion links (0: ephemeral)",
     )
-    p.add_argument("--gcs-bind", type=_address, default=("127.0.0.1", 18570), metavar="HOST:PORT",
-                   help="the GCS/command port: ground stations send here (default "
-                   "127.0.0.1:18570)")  # fmt: skip
-    p.add_argument("--gcs-target", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT",
-                   help="where telemetry for ground stations goes, as SITL's 14550 (default "
-                   "127.0.0.1:14550)")  # fmt: skip
+    p.add_argument(
+        "--gcs-bind",
+        type=_endpoint("udpin"),
+        default=("127.0.0.1", 18570),
+        metavar="HOST:PORT",
+        help="the GCS/command port, HOST:PORT or udpin:HOST:PORT: ground stations send here "
+        "(default 127.0.0.1:18570)",
+    )
+    p.add_argument(
+        "--gcs-target",
+        type=_endpoint("udpout"),
+        default=("127.0.0.1", 14550),
+        metavar="HOST:PORT",
+        help="where telemetry for ground stations goes, HOST:PORT or udpout:HOST:PORT, as "
+        "SITL's 14550 (default 127.0.0.1:14550)",
+    )
     p.add_argument("--tcp-port", type=_port, default=5760, help="TCP base port (--link tcp)")
     z = p.add_argument_group("zenoh")
     z.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no ranges, no lockstep)")

@@ -106,3 +106,17 @@ def test_bare_gcs_lists_its_commands_as_a_usage_error() -> None:
     assert code == 2
     for command in ("batch", "up", "monitor", "arm", "track", "record", "router"):
         assert f"\n    {command} " in err.getvalue()
+
+
+def test_simulator_gcs_endpoints_take_host_port_or_a_mavlink_url() -> None:
+    parser = sim_cli.build_parser()
+    args = parser.parse_args(
+        ["--gcs-target", "udpout://10.0.0.2:14551", "--gcs-bind", "udpin::18571"]
+    )
+    assert args.gcs_target == ("10.0.0.2", 14551) and args.gcs_bind == ("0.0.0.0", 18571)
+    args = parser.parse_args(["--gcs-target", "10.0.0.3:14552"])  # the plain form still works
+    assert args.gcs_target == ("10.0.0.3", 14552)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), pytest.raises(SystemExit):
+        parser.parse_args(["--gcs-target", "tcp:1.2.3.4:5760"])  # wrong kind for a target
+    assert "expected a udpout: URL" in err.getvalue() and err.getvalue().count("\n") == 1
