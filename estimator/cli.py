@@ -1,4 +1,4 @@
-"""``hullwatch-companion``: the per-vehicle companion process (issue 4 §1).
+"""``hullwatch-companion``: the per-vehicle companion process.
 
 Bad flags or a bad scenario exit with code 2 and one line; Ctrl-C / SIGTERM stop cleanly with
 the records flushed. The defaults fly vehicle ``--sysid`` of a ``hullwatch-sim`` on this machine.

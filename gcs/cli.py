@@ -1,8 +1,10 @@
 """``hullwatch-gcs``: the ground-station command line.
 
-Subcommands arrive with their issues; today: ``batch`` (the in-process reproduction of the
-paper's Section IV). Only this module configures logging and prints; errors are one line and
-exit with code 2 (bad input) or 1 (failure), never a traceback.
+Every subcommand is listed in :data:`COMMANDS` with the module that registers it; ``batch`` (the
+in-process reproduction of the paper's Section IV) lives here. Errors are one line and exit
+with code 2 (bad input) or 1 (failure), never a traceback. A bare ``hullwatch-gcs`` prints the
+commands and exits 2, as a usage error (argparse's convention, as git's missing-subcommand
+exit is non-zero).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``hullwatch-gcs arm | disarm | mode | takeoff | land | rtl | track`` (issue 5 §3).
+"""``hullwatch-gcs arm | disarm | mode | takeoff | land | rtl | track``.
 
 MAVLink commands go to the simulator's command port (``udpout:127.0.0.1:18570``, design §4) as
 the GCS (sysid 255) and wait for COMMAND_ACK; ``--all`` first discovers the vehicles from their

@@ -1,4 +1,4 @@
-"""``hullwatch-gcs up``: the whole demo with one command (issue 5 §1).
+"""``hullwatch-gcs up``: the whole demo with one command.
 
 Starts, on loopback with Zenoh in peer mode and no router (docs/design.md §4–§5):
 

@@ -165,7 +165,7 @@ def replay_companion(
         peers = [_message(e, target_ids, n, where) for e in fused[1:]]
         if joining and peers:
             # The companion adopts its first present neighbour's message and the neighbours'
-            # mean (γ, γ̇) (issue 4 §5).
+            # mean (γ, γ̇).
             own = InformationMessage(information_vector=peers[0][0], information_matrix=peers[0][1])
             peer_gamma = line.get("peer_gamma", [])
             if peer_gamma:

@@ -1,4 +1,4 @@
-"""End to end (issue 5 §1, §4, §7): ``hullwatch-gcs up --no-monitor --lockstep`` for 60 s of
+"""End to end: ``hullwatch-gcs up --no-monitor --lockstep`` for 60 s of
 fleet time on free loopback ports, then the run folder: every file exists and parses, the
 metrics agree with ``report`` and with an independent reading of the records, ``replay``
 reproduces the estimates, the tlog holds every vehicle's heartbeats; SIGTERM ends an
@@ -289,7 +289,7 @@ def test_commands_work_while_up_runs_and_sigterm_ends_it_cleanly(tmp_path: Path)
             time.sleep(0.1)
         assert up.popen.poll() is None, up.popen.communicate(timeout=5)
         assert len(up.children) >= VEHICLES + 2, up.children
-        # Issue 5 §3: commands work while `up` runs — MAVLink to the simulator's command port,
+        # Commands work while `up` runs — MAVLink to the simulator's command port,
         # `track` to the companions' queryable, and a monitor snapshot of the same fleet.
         mav = ["--mavlink", f"udpout:127.0.0.1:{command_port}"]
         guided = _gcs("mode", "GUIDED", "--sysid", "2", *mav, "--timeout", "15")
