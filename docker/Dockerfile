@@ -8,14 +8,14 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
-# Only what `pip install ".[gcs]"` needs (pyproject's readme is README.md); tests and docs stay
+# Only what `pip install "./[gcs]"` needs (pyproject's readme is README.md); tests and docs stay
 # out. The gcs extra (rich, matplotlib) is for the monitor; the other services do not use it.
 WORKDIR /tmp/hullwatch
 COPY pyproject.toml README.md ./
 COPY estimator ./estimator
 COPY vehicle_sim ./vehicle_sim
 COPY gcs ./gcs
-RUN pip install --no-cache-dir ".[gcs]" \
+RUN pip install --no-cache-dir "./[gcs]" \
     && rm -rf /tmp/hullwatch
 
 # A fixed uid/gid so that bind-mounted run folders get a predictable owner.

@@ -163,7 +163,8 @@ def test_dockerfile_pins_its_base_and_runs_unprivileged() -> None:
     assert name == "python" and tag.startswith("3.11.") and "slim" in tag, base
     users = [ln.split()[1] for ln in lines if ln.upper().startswith("USER ")]
     assert users and users[-1].split(":")[0] not in ("root", "0")
-    assert any(ln.startswith("RUN pip install") and " . " in f"{ln} " for ln in lines)
+    # The package itself with the gcs extra (the monitor's rich): "./[gcs]".
+    assert any(ln.startswith("RUN pip install") and ' "./[gcs]" ' in f"{ln} " for ln in lines)
 
 
 # ----------------------------------------------------------------------------- commands
