@@ -17,6 +17,7 @@ from pathlib import Path
 from types import FrameType
 
 from estimator.core import cli_values
+from estimator.core.mavlink_url import mavlink_url_arg, parse_url, sysid_arg
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from estimator.mavlink_link import LinkError
 from estimator.peer_bus import (
@@ -46,7 +47,6 @@ class _Parser(argparse.ArgumentParser):
 _positive = cli_values.positive_float
 _non_negative = cli_values.non_negative_float
 _finite = cli_values.finite_float
-_sysid = cli_values.integer_in(1, 250, what="sysid")
 _count = cli_values.integer_in(1, 250)
 
 
@@ -67,19 +67,6 @@ def _fleet(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _mavlink_url(text: str) -> str:
-    known = ("udpin:", "udpout:", "udp:", "tcp:", "tcpin:", "/dev/", "COM")
-    if not text.startswith(known) and not Path(text).exists():
-        raise argparse.ArgumentTypeError(
-            f"{text!r} must be udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device"
-        )
-    if text.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
-        host, sep, port = text.split(":", 1)[1].rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {text.split(':')[0]}:HOST:PORT")
-    return text
-
-
 def _epoch(text: str) -> str | float:
     if text in ("auto", "scenario"):
         return text
@@ -91,20 +78,38 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=_PROG,
         description="Per-vehicle companion: DEKF + pursuit over MAVLink and Zenoh.",
+        formatter_class=cli_values.HelpFormatter,
+        epilog=cli_values.examples(
+            "hullwatch-companion --sysid 2 --lockstep",
+            "hullwatch-companion --sysid 1 --mavlink tcp:127.0.0.1:5760 --autostart",
+        ),
     )
-    p.add_argument("--sysid", type=_sysid, default=1, help="vehicle system id (default 1)")
+    cli_values.add_version(p)
+    p.add_argument(
+        "--sysid", type=sysid_arg, default=1, help="vehicle system id, 1-255 (default 1)"
+    )
     p.add_argument(
         "--mavlink",
-        type=_mavlink_url,
+        type=mavlink_url_arg,
         default=None,
         metavar="URL",
-        help="pymavlink URL (default udpin:127.0.0.1:<14539+sysid>)",
+        help="the autopilot's MAVLink URL: pymavlink (udpin:HOST:PORT, tcp:HOST:PORT, "
+        "/dev/ttyUSB0,57600) or MAVSDK form (udp://:14540, serial:///dev/ttyUSB0:57600) "
+        "(default udpin:127.0.0.1:<14539+sysid>)",
     )
-    p.add_argument("--baud", type=_baud, default=115200, help="serial baud rate")
+    p.add_argument(
+        "--baud", type=_baud, default=115200, help="serial baud rate, unless the URL gives one"
+    )
     world = p.add_mutually_exclusive_group()
-    world.add_argument("--case", choices=("sync", "spread"), default=None, help="default spread")
-    world.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
-    p.add_argument("--trackers", type=_count, default=None, help="fleet size N of a paper case")
+    world.add_argument(
+        "--case", choices=("sync", "spread"), default=None, help="paper case (default spread)"
+    )
+    world.add_argument(
+        "--scenario", type=Path, default=None, help="scenario TOML file (default: the paper case)"
+    )
+    p.add_argument(
+        "--trackers", type=_count, default=None, help="fleet size N (default: the scenario's, 3)"
+    )
     p.add_argument("--fleet", type=_fleet, default=None, help="fleet name (default: scenario's)")
     p.add_argument(
         "--profile",
@@ -127,8 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LAT,LON,ALT",
         help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
     )
-    p.add_argument("--autostart", action="store_true", help="engage without `track start`")
-    p.add_argument("--lockstep", action="store_true", help="answer the simulator's clock")
+    p.add_argument(
+        "--autostart", action="store_true", help="engage without `track start` (default: off)"
+    )
+    p.add_argument(
+        "--lockstep", action="store_true", help="answer the simulator's clock (default: off)"
+    )
     p.add_argument(
         "--clock",
         choices=("auto", "host", "autopilot"),
@@ -150,13 +159,21 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="fleet epoch: auto (default), scenario, or Unix seconds",
     )
-    p.add_argument("--record", type=Path, default=None, metavar="DIR")
-    p.add_argument("--takeoff-height", type=_positive, default=None, metavar="M")
-    p.add_argument("--fence-radius", type=_positive, default=1000.0, metavar="M")
-    p.add_argument("--fence-min-height", type=_finite, default=10.0, metavar="M")
-    p.add_argument("--fence-max-height", type=_finite, default=120.0, metavar="M")
-    p.add_argument("--height-offset", type=_finite, default=0.0, metavar="M")
-    p.add_argument("--min-separation", type=_positive, default=5.0, metavar="M")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="write companion-<sysid>.jsonl to DIR (default: no record)")  # fmt: skip
+    p.add_argument("--takeoff-height", type=_positive, default=None, metavar="M",
+                   help="NAV_TAKEOFF height above home in m (default: the tracker's start "
+                   "height)")  # fmt: skip
+    p.add_argument("--fence-radius", type=_positive, default=1000.0, metavar="M",
+                   help="geofence radius about the fleet origin, m")  # fmt: skip
+    p.add_argument("--fence-min-height", type=_finite, default=10.0, metavar="M",
+                   help="geofence floor above the origin, m")  # fmt: skip
+    p.add_argument("--fence-max-height", type=_finite, default=120.0, metavar="M",
+                   help="geofence ceiling above the origin, m")  # fmt: skip
+    p.add_argument("--height-offset", type=_finite, default=0.0, metavar="M",
+                   help="added to this tracker's flying height, m")  # fmt: skip
+    p.add_argument("--min-separation", type=_positive, default=5.0, metavar="M",
+                   help="warn when a peer is closer than M m")  # fmt: skip
     p.add_argument(
         "--fusion-deadline",
         type=_positive,
@@ -176,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="check the arguments, scenario, key and zenoh config, print the resolved endpoints, "
         "then exit 0 without opening the MAVLink link or a Zenoh session",
     )
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     return p
 
 
@@ -203,11 +220,11 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
     scenario = _scenario(args)
     defaults = default_endpoints("companion", args.sysid)
     zenoh = zenoh_options_from_args(args, defaults)
-    url = args.mavlink or f"udpin:127.0.0.1:{14539 + args.sysid}"
+    url = parse_url(args.mavlink or f"udpin:127.0.0.1:{14539 + args.sysid}")
     return CompanionOptions(
         sysid=args.sysid,
-        mavlink_url=url,
-        baud=args.baud,
+        mavlink_url=url.connection,
+        baud=url.baud_or(args.baud),
         scenario=scenario,
         zenoh=zenoh,
         profile=args.profile,

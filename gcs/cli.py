@@ -1,54 +1,83 @@
 """``hullwatch-gcs``: the ground-station command line.
 
-Subcommands arrive with their issues; today: ``batch`` (the in-process reproduction of the
-paper's Section IV). Only this module configures logging and prints; errors are one line and
-exit with code 2 (bad input) or 1 (failure), never a traceback.
+Every subcommand is listed in :data:`COMMANDS` with the module that registers it; ``batch`` (the
+in-process reproduction of the paper's Section IV) lives here. Errors are one line and exit
+with code 2 (bad input) or 1 (failure), never a traceback. A bare ``hullwatch-gcs`` prints the
+commands and exits 2, as a usage error (argparse's convention, as git's missing-subcommand
+exit is non-zero).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn, cast
 
 from estimator.core import cli_values
-from estimator.core.scenario import (
-    GraphConfig,
-    Scenario,
-    ScenarioError,
-    load_scenario,
-    paper_scenario,
-)
+
+if TYPE_CHECKING:  # the scenario pulls in numpy and the tracker: imported where it is used
+    from estimator.core.scenario import GraphConfig, Scenario
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
+#: Every subcommand, in the order of the help: the module whose ``register(subparsers)`` adds
+#: it (with ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code) and its
+#: one-line help. ``main`` imports only the module of the command it runs, so that ``--help``,
+#: ``arm`` or ``track`` do not pay for scipy, matplotlib, rich or pymavlink they do not use.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "batch": ("gcs.cli", "run the closed loop in-process for many seeds (reproduces Section IV)"),
+    "up": ("gcs.launch", "run the demo: simulator, one companion per UAV, recorder, live monitor"),
+    "monitor": ("gcs.monitor", "live table of a MAVLink fleet (and Hullwatch's Zenoh status)"),
+    "arm": ("gcs.commands", "arm the motors (COMMAND_LONG ARM_DISARM)"),
+    "disarm": ("gcs.commands", "disarm the motors"),
+    "land": ("gcs.commands", "land where it is (NAV_LAND)"),
+    "rtl": ("gcs.commands", "return to launch (NAV_RETURN_TO_LAUNCH)"),
+    "mode": ("gcs.commands", "change flight mode (DO_SET_MODE)"),
+    "takeoff": ("gcs.commands", "take off to ALT m above home (armed, GUIDED)"),
+    "track": ("gcs.commands", "ask the companions to start/stop tracking (Zenoh)"),
+    "record": (
+        "gcs.record",
+        "record the MAVLink stream (tlog) and the companions' Zenoh status (JSONL)",
+    ),
+    "report": (
+        "gcs.report",
+        "turn a recorded run into metrics.json and the figures (batch definitions)",
+    ),
+    "replay": (
+        "gcs.replay",
+        "re-run the estimator core from a run's recorded inputs and compare the estimates",
+    ),
+    "router": (
+        "gcs.router",
+        "a Zenoh router for fleets on several machines (TLS, mTLS, user/password)",
+    ),
+    "scenario": (
+        "gcs.scenario_tool",
+        "print the default scenario as commented TOML, or check a scenario file",
+    ),
+}
 
-def _subcommands() -> tuple[Callable[[Any], None], ...]:
-    """Each subcommand module's ``register(subparsers)``: it adds its parser(s) with
-    ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code. Imported here, not at
-    module level, because those modules use this module's parser class and exit codes."""
-    from gcs import commands, launch, monitor, record, replay, report, router
 
-    return (
-        monitor.register,
-        commands.register,
-        router.register,
-        launch.register,
-        record.register,
-        report.register,
-        replay.register,
-    )
+def _register(module: str) -> Callable[[Any], None]:
+    """The ``register`` of a subcommand module (imported now: it uses this module's parser)."""
+    return cast("Callable[[Any], None]", importlib.import_module(module).register)
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line (and exit code 2)."""
+    """argparse that reports a usage error as one line (and exit code 2); its help shows every
+    option's default and keeps the examples epilog as written."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", cli_values.HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
@@ -60,6 +89,8 @@ _positive_float = cli_values.positive_float
 
 def parse_graph(text: str) -> GraphConfig:
     """``complete`` | ``ring`` | ``path`` | explicit edges ``1-2,2-3``."""
+    from estimator.core.scenario import GraphConfig
+
     if text in ("complete", "ring", "path"):
         return GraphConfig(kind=text)  # type: ignore[arg-type]
     edges = []
@@ -73,47 +104,119 @@ def parse_graph(text: str) -> GraphConfig:
     return GraphConfig(kind="edges", edges=tuple(edges))
 
 
-def build_parser() -> OneLineParser:
+def build_parser(command: str | None = None) -> OneLineParser:
+    """The command line; with ``command``, only that subcommand's module is imported (the
+    others are listed by name and help, from :data:`COMMANDS`), else every module is."""
     parser = OneLineParser(
         prog="hullwatch-gcs",
         description="Hullwatch ground station: batch experiments, monitor, commands, router.",
+        epilog=cli_values.examples(
+            "hullwatch-gcs up --lockstep --duration 200",
+            "hullwatch-gcs arm --all && hullwatch-gcs track start --all",
+        ),
     )
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    cli_values.add_version(parser)
+    sub = parser.add_subparsers(
+        dest="command", metavar="COMMAND", title="commands", parser_class=OneLineParser
+    )
     b = sub.add_parser(
         "batch",
-        help="run the closed loop in-process for many seeds (reproduces Section IV)",
+        help=COMMANDS["batch"][1],
         description=(
             "Fly N trackers with the DEKF and the pursuit law in one process, for S Monte-Carlo "
             "seeds (seed k = the noise of hullwatch-sim --seed k); write metrics.json, figures "
             "and CSV. --paper runs the whole of Section IV; other options override its preset."
         ),
+        epilog=cli_values.examples(
+            "hullwatch-gcs batch --paper --out runs/paper",
+            "hullwatch-gcs batch --case spread --trackers 2 3 --seeds 20 --no-figures",
+        ),
     )
     b.add_argument("--paper", action="store_true", help="both cases × N = 1, 2, 3, 50 seeds")
     src = b.add_mutually_exclusive_group()
-    src.add_argument("--case", nargs="+", choices=["sync", "spread"], help="paper case(s)")
-    src.add_argument("--scenario", type=Path, metavar="FILE", help="scenario TOML file")
-    b.add_argument("--trackers", nargs="+", type=_positive_int, metavar="N", help="N (several ok)")
-    b.add_argument("--seeds", type=_positive_int, metavar="S", help="Monte-Carlo seeds 0…S−1")
-    b.add_argument("--target-model", choices=["paper", "surface"])
-    b.add_argument("--vehicle-model", choices=["unicycle", "multirotor"])
-    b.add_argument("--initial-state", choices=["paper", "paper_safe"])
-    b.add_argument("--graph", type=parse_graph, help="complete | ring | path | 1-2,2-3,…")
-    b.add_argument("--gamma-dynamics", choices=["normalised", "literal"])
-    b.add_argument("--centre", choices=["mean", "hull_centroid", "min_circle"])
-    b.add_argument("--duration", type=_positive_float, metavar="S", help="seconds of fleet time")
+    src.add_argument(
+        "--case",
+        nargs="+",
+        choices=["sync", "spread"],
+        help="paper case(s) (default: spread; --paper: both)",
+    )
+    src.add_argument(
+        "--scenario", type=Path, metavar="FILE", help="scenario TOML file (default: the paper case)"
+    )
+    b.add_argument(
+        "--trackers",
+        nargs="+",
+        type=_positive_int,
+        metavar="N",
+        help="N (several ok; default: 3; --paper: 1 2 3)",
+    )
+    b.add_argument(
+        "--seeds",
+        type=_positive_int,
+        metavar="S",
+        help="Monte-Carlo seeds 0…S−1 (default: 10; --paper: 50)",
+    )
+    b.add_argument(
+        "--target-model",
+        choices=["paper", "surface"],
+        help="the filter's vessel model (default: the scenario's)",
+    )
+    b.add_argument(
+        "--vehicle-model",
+        choices=["unicycle", "multirotor"],
+        help="the trackers' dynamics (default: unicycle)",
+    )
+    b.add_argument(
+        "--initial-state",
+        choices=["paper", "paper_safe"],
+        help="initial positions (default: the scenario's)",
+    )
+    b.add_argument(
+        "--graph",
+        type=parse_graph,
+        help="communication graph: complete | ring | path | 1-2,2-3,… (default: the scenario's)",
+    )
+    b.add_argument(
+        "--gamma-dynamics",
+        choices=["normalised", "literal"],
+        help="phase (γ) dynamics of the pursuit law (default: the scenario's)",
+    )
+    b.add_argument(
+        "--centre",
+        choices=["mean", "hull_centroid", "min_circle"],
+        help="centre of the vessels' estimates (default: the scenario's)",
+    )
+    b.add_argument(
+        "--duration",
+        type=_positive_float,
+        metavar="S",
+        help="seconds of fleet time to simulate (default: the scenario's)",
+    )
     b.add_argument("--out", type=Path, metavar="DIR", help="output folder (default runs/batch-…)")
     b.add_argument(
-        "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="processes"
+        "--workers",
+        type=_positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="worker processes",
     )
     b.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_batch)
-    for register in _subcommands():
-        register(sub)
+    wanted = None if command is None else COMMANDS.get(command, ("", ""))[0]
+    registered = {"gcs.cli"}
+    for name, (module, text) in COMMANDS.items():
+        if module in registered:
+            continue
+        if wanted is None or module == wanted:
+            _register(module)(sub)
+            registered.add(module)
+        else:  # listed only: main never parses a command other than ``command``
+            sub.add_parser(name, help=text, add_help=False)
     return parser
 
 
 def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
+    from estimator.core.scenario import load_scenario, paper_scenario
     from gcs.batch import BatchConfig
 
     paper = bool(args.paper)
@@ -156,6 +259,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     )
     from rich.table import Table
 
+    from estimator.core.scenario import ScenarioError
     from gcs.batch import run_batch, total_progress_units
     from gcs.outputs import scenario_parameters, write_outputs
 
@@ -234,14 +338,38 @@ def _fmt(value: float | None, spec: str) -> str:
     return "—" if value is None else format(value, spec)
 
 
+#: Libraries of the ``gcs`` extra (``pip install 'hullwatch[gcs]'``), absent on a companion.
+GCS_EXTRA = ("rich", "matplotlib")
+
+
+def missing_extra(exc: ModuleNotFoundError, command: str) -> str | None:
+    """The one line for a library of the gcs extra that is not installed, else None."""
+    name = (exc.name or "").split(".")[0]
+    if name not in GCS_EXTRA:
+        return None
+    what = f"hullwatch-gcs {command}".rstrip()
+    return f"{what}: error: needs {name}, of the gcs extra: pip install 'hullwatch[gcs]'"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), "")
     try:
+        parser = build_parser(command)
+        args = parser.parse_args(argv)
+        if args.command is None:  # bare hullwatch-gcs: the commands, as a usage error (exit 2)
+            parser.print_help(sys.stderr)
+            return EXIT_USAGE
         code: int = args.func(args)
     except KeyboardInterrupt:
         print("hullwatch-gcs: interrupted", file=sys.stderr)
         return 130
+    except ModuleNotFoundError as exc:
+        line = missing_extra(exc, command)
+        if line is None:
+            raise
+        print(line, file=sys.stderr)
+        return EXIT_FAILURE
     return code
 
 

@@ -30,39 +30,21 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from estimator.core import cli_values
+from estimator.core.cli_values import examples
+from estimator.core.mavlink_url import UrlError, mavlink_url_arg, sysid_arg
 from estimator.peer_bus import (
     BusError,
-    PeerBus,
     ZenohOptions,
     add_zenoh_arguments,
     zenoh_options_from_args,
 )
-from estimator.wire import (
-    WireError,
-    decode_reply,
-    encode_command,
-    key_alive_all,
-    key_cmd,
-    sysid_from_key,
-    validate_fleet,
-)
-from gcs.mavlink_client import (
-    MAV_CMD_COMPONENT_ARM_DISARM,
-    MAV_CMD_DO_SET_MODE,
-    MAV_CMD_NAV_LAND,
-    MAV_CMD_NAV_RETURN_TO_LAUNCH,
-    MAV_CMD_NAV_TAKEOFF,
-    AckResult,
-    LinkError,
-    MavlinkClient,
-    UrlError,
-    known_mode_names,
-    mode_request,
-    parse_url,
-)
+
+if TYPE_CHECKING:  # pymavlink and numpy (wire) are imported where a command runs: fast start
+    from estimator.peer_bus import PeerBus
+    from gcs.mavlink_client import AckResult
 
 __all__ = [
     "DEFAULT_COMMAND_URL",
@@ -77,6 +59,7 @@ __all__ = [
     "fleet_arg",
     "mavlink_url_arg",
     "register",
+    "resolve_fleet",
     "run_mavlink",
     "run_track",
     "sysid_arg",
@@ -101,25 +84,9 @@ _PROG = "hullwatch-gcs"
 # --------------------------------------------------------------------------- argument types
 
 
-def sysid_arg(text: str) -> int:
-    """A vehicle sysid in [1, 254] (255 is the ground station)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"sysid {text!r} is not an integer") from None
-    if not 1 <= value <= 254:
-        raise argparse.ArgumentTypeError(f"sysid {value} must be in [1, 254]")
-    return value
-
-
-def mavlink_url_arg(text: str) -> str:
-    try:
-        return parse_url(text).text
-    except UrlError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def fleet_arg(text: str) -> str:
+    from estimator.wire import validate_fleet
+
     try:
         return validate_fleet(text)
     except ValueError as exc:
@@ -147,6 +114,8 @@ def _altitude_arg(text: str) -> float:
 
 
 def _mode_arg(text: str) -> str:
+    from gcs.mavlink_client import known_mode_names
+
     key = text.strip().upper()
     if key not in known_mode_names():
         raise argparse.ArgumentTypeError(
@@ -160,10 +129,19 @@ def _mode_arg(text: str) -> str:
 
 def _targets(p: argparse.ArgumentParser) -> None:
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--sysid", type=sysid_arg, metavar="N", help="the vehicle's system id")
+    who.add_argument(
+        "--sysid",
+        type=sysid_arg,
+        metavar="N",
+        help="the vehicle's system id (1-255; 0 is broadcast: use --all)",
+    )
     who.add_argument("--all", action="store_true", help="every vehicle heard (or live companion)")
     p.add_argument(
-        "--timeout", type=_timeout_arg, default=5.0, metavar="S", help="seconds (default 5)"
+        "--timeout",
+        type=_timeout_arg,
+        default=5.0,
+        metavar="S",
+        help="seconds to wait for the answers (default 5)",
     )
 
 
@@ -174,7 +152,8 @@ def _mavlink_options(p: argparse.ArgumentParser) -> None:
         type=mavlink_url_arg,
         default=DEFAULT_COMMAND_URL,
         metavar="URL",
-        help=f"pymavlink URL of the command port (default {DEFAULT_COMMAND_URL})",
+        help="MAVLink URL of the command port (pymavlink or MAVSDK form; default "
+        f"{DEFAULT_COMMAND_URL})",
     )
     cli_values.add_signing_arguments(p)
 
@@ -187,13 +166,41 @@ def signing_key(args: argparse.Namespace) -> bytes | None:
 def zenoh_options(p: argparse.ArgumentParser) -> None:
     """--fleet and the Zenoh options (shared with the monitor and the recorder)."""
     p.add_argument(
-        "--fleet", type=fleet_arg, default="default", help="fleet name (default 'default')"
+        "--fleet",
+        type=fleet_arg,
+        default=None,
+        help="fleet name (default: the --scenario's fleet, else 'default')",
+    )
+    p.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="scenario TOML file whose fleet name is the default of --fleet (default: none)",
     )
     add_zenoh_arguments(
         p,
         listen_help="zenoh endpoint to listen on (default tcp/127.0.0.1:0)",
         connect_help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_CONNECT})",
     )
+
+
+def resolve_fleet(args: argparse.Namespace) -> str | None:
+    """Set ``args.fleet``: ``--fleet``, else the ``--scenario``'s fleet, else ``default``.
+
+    Returns None, or the one-line error of a scenario that cannot be read.
+    """
+    if getattr(args, "fleet", None) is not None:
+        return None
+    args.fleet = "default"
+    if getattr(args, "scenario", None) is not None:
+        from estimator.core.scenario import ScenarioError, load_scenario
+
+        try:
+            args.fleet = load_scenario(args.scenario).fleet
+        except (ScenarioError, OSError, ValueError) as exc:
+            return str(exc)
+    return None
 
 
 def build_zenoh_options(args: argparse.Namespace) -> ZenohOptions:
@@ -219,20 +226,49 @@ def register(subparsers: Any) -> None:
         "rtl": "return to launch (NAV_RETURN_TO_LAUNCH)",
     }
     for name, text in simple.items():
-        p = subparsers.add_parser(name, help=text, description=text)
+        p = subparsers.add_parser(
+            name,
+            help=text,
+            description=text,
+            epilog=examples(f"hullwatch-gcs {name} --all", f"hullwatch-gcs {name} --sysid 2"),
+        )
         _mavlink_options(p)
         if name in ("arm", "disarm"):
             p.add_argument("--force", action="store_true", help="skip the autopilot's checks")
         p.set_defaults(func=run_mavlink, action=name)
-    p = subparsers.add_parser("mode", help="change flight mode (DO_SET_MODE)")
+    p = subparsers.add_parser(
+        "mode",
+        help="change flight mode (DO_SET_MODE)",
+        description="Change the flight mode of one vehicle or all (DO_SET_MODE, by the "
+        "autopilot's own mode names).",
+        epilog=examples(
+            "hullwatch-gcs mode GUIDED --all",
+            "hullwatch-gcs mode RTL --sysid 2 --mavlink tcp:127.0.0.1:5762",
+        ),
+    )
     p.add_argument("mode", type=_mode_arg, metavar="MODE", help="e.g. GUIDED, LOITER, RTL, LAND")
     _mavlink_options(p)
     p.set_defaults(func=run_mavlink, action="mode")
-    p = subparsers.add_parser("takeoff", help="take off to ALT m above home (armed, GUIDED)")
+    p = subparsers.add_parser(
+        "takeoff",
+        help="take off to ALT m above home (armed, GUIDED)",
+        description="Take off to ALT m above home (NAV_TAKEOFF); the vehicle must be armed "
+        "in a mode that takes it (GUIDED).",
+        epilog=examples("hullwatch-gcs takeoff 30 --all", "hullwatch-gcs takeoff 20 --sysid 1"),
+    )
     p.add_argument("altitude", type=_altitude_arg, metavar="ALT", help="metres above home")
     _mavlink_options(p)
     p.set_defaults(func=run_mavlink, action="takeoff")
-    p = subparsers.add_parser("track", help="ask the companions to start/stop tracking (Zenoh)")
+    p = subparsers.add_parser(
+        "track",
+        help="ask the companions to start/stop tracking (Zenoh)",
+        description="Ask the companions of a fleet to start or stop tracking, over Zenoh; "
+        "each answers, and the command waits for the answers up to --timeout.",
+        epilog=examples(
+            "hullwatch-gcs track start --all",
+            "hullwatch-gcs track stop --sysid 2 --zenoh-connect tcp/10.0.0.5:7447",
+        ),
+    )
     p.add_argument("what", choices=("start", "stop"), help="start or stop")
     _targets(p)
     zenoh_options(p)
@@ -240,25 +276,27 @@ def register(subparsers: Any) -> None:
 
 
 def _action(args: argparse.Namespace) -> _Action:
+    from gcs import mavlink_client as mc
+
     name = args.action
     force = _FORCE_MAGIC if getattr(args, "force", False) else 0.0
     if name == "arm":
-        return _Action(name, MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (1.0, force))
+        return _Action(name, mc.MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (1.0, force))
     if name == "disarm":
-        return _Action(name, MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (0.0, force))
+        return _Action(name, mc.MAV_CMD_COMPONENT_ARM_DISARM, lambda _a: (0.0, force))
     if name == "land":
-        return _Action(name, MAV_CMD_NAV_LAND, lambda _a: ())
+        return _Action(name, mc.MAV_CMD_NAV_LAND, lambda _a: ())
     if name == "rtl":
-        return _Action(name, MAV_CMD_NAV_RETURN_TO_LAUNCH, lambda _a: ())
+        return _Action(name, mc.MAV_CMD_NAV_RETURN_TO_LAUNCH, lambda _a: ())
     if name == "takeoff":
         alt = float(args.altitude)
-        return _Action(f"takeoff {alt:g}", MAV_CMD_NAV_TAKEOFF, lambda _a: (0.0,) * 6 + (alt,))
+        return _Action(f"takeoff {alt:g}", mc.MAV_CMD_NAV_TAKEOFF, lambda _a: (0.0,) * 6 + (alt,))
     if name == "mode":
         mode = str(args.mode)
         return _Action(
             f"mode {mode}",
-            MAV_CMD_DO_SET_MODE,
-            lambda autopilot: mode_request(autopilot, mode).params,
+            mc.MAV_CMD_DO_SET_MODE,
+            lambda autopilot: mc.mode_request(autopilot, mode).params,
         )
     raise ValueError(f"unknown action {name!r}")
 
@@ -276,6 +314,8 @@ def _worst(codes: Sequence[int]) -> int:
 
 def run_mavlink(args: argparse.Namespace) -> int:
     """One MAVLink command to ``--sysid N`` or ``--all``; returns the exit code."""
+    from gcs.mavlink_client import LinkError, MavlinkClient
+
     action = _action(args)
     prog = f"{_PROG} {args.action}"
     try:
@@ -346,6 +386,8 @@ class _Alive:
         self._sysids: set[int] = set()
 
     def __call__(self, key: str, alive: bool) -> None:
+        from estimator.wire import sysid_from_key
+
         sysid = sysid_from_key(key)
         if sysid is None:
             return
@@ -362,8 +404,14 @@ class _Alive:
 
 def run_track(args: argparse.Namespace) -> int:
     """``track start|stop`` through the companions' ``…/cmd`` queryables."""
+    from estimator.peer_bus import PeerBus
+
     command = f"track {args.what}"
     prog = f"{_PROG} track"
+    error = resolve_fleet(args)
+    if error is not None:
+        _err(prog, error)
+        return EXIT_USAGE
     try:
         options = build_zenoh_options(args)
         bus = PeerBus(options)
@@ -379,6 +427,8 @@ def run_track(args: argparse.Namespace) -> int:
 def _track(
     bus: PeerBus, args: argparse.Namespace, command: str, prog: str, options: ZenohOptions
 ) -> int:
+    from estimator.wire import encode_command, key_alive_all, key_cmd
+
     fleet: str = args.fleet
     timeout_s: float = args.timeout
     deadline = time.monotonic() + timeout_s
@@ -432,6 +482,8 @@ def _query_all(
     prog: str,
     deadline: float,
 ) -> int:
+    from estimator.wire import key_cmd
+
     codes = []
     for sysid in sysids:
         replies: list[bytes] = []
@@ -451,6 +503,8 @@ def _query_all(
 
 
 def _answer(prog: str, sysid: int, command: str, payload: bytes) -> int:
+    from estimator.wire import WireError, decode_reply
+
     try:
         reply = decode_reply(payload)
     except WireError as exc:

@@ -51,6 +51,7 @@ from gcs.commands import (
     EXIT_USAGE,
     build_zenoh_options,
     mavlink_url_arg,
+    resolve_fleet,
     signing_key,
     zenoh_options,
 )
@@ -63,6 +64,7 @@ from gcs.mavlink_client import (
     autopilot_name,
 )
 from gcs.monitor_map import MapOutputs, map_options
+from gcs.progress import FleetDuration
 
 __all__ = ["DEFAULT_MONITOR_URL", "ZenohFeed", "register", "render", "run", "snapshot"]
 
@@ -83,6 +85,10 @@ def register(subparsers: Any) -> None:
         help="live table of a MAVLink fleet (and Hullwatch's Zenoh status)",
         description="Live table of every vehicle heard on the GCS port; with Zenoh, the "
         "companions' estimates, formation and drop counters.",
+        epilog=cli_values.examples(
+            "hullwatch-gcs monitor",
+            "hullwatch-gcs monitor --mavlink tcp:127.0.0.1:5760 --once --json",
+        ),
     )
     p.add_argument(
         "--mavlink",
@@ -90,7 +96,8 @@ def register(subparsers: Any) -> None:
         action="append",
         default=None,
         metavar="URL",
-        help=f"pymavlink URL, once per link (default {DEFAULT_MONITOR_URL}; ArduPilot SITL: "
+        help="MAVLink URL (pymavlink or MAVSDK form), once per link "
+        f"(default {DEFAULT_MONITOR_URL}; ArduPilot SITL: "
         "tcp:127.0.0.1:5760, retried until the vehicle is up)",
     )
     p.add_argument(
@@ -104,17 +111,27 @@ def register(subparsers: Any) -> None:
     )
     zenoh_options(p)
     cli_values.add_signing_arguments(p)
-    p.add_argument("--no-zenoh", action="store_true", help="MAVLink only")
+    p.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no Zenoh session)")
     p.add_argument("--once", action="store_true", help="one snapshot after --window s, then exit")
     p.add_argument("--json", action="store_true", help="one JSON line per refresh (no table)")
     p.add_argument(
-        "--interval", type=_positive, default=0.5, metavar="S", help="refresh period (0.5 s)"
+        "--interval",
+        type=_positive,
+        default=0.5,
+        metavar="S",
+        help="refresh period in wall seconds",
     )
     p.add_argument(
-        "--window", type=_positive, default=2.5, metavar="S", help="--once: collect S s (2.5)"
+        "--window", type=_positive, default=2.5, metavar="S", help="--once: collect S wall seconds"
     )
     p.add_argument(
-        "--duration", type=_positive, default=None, metavar="S", help="stop after S s (live)"
+        "--duration",
+        type=_positive,
+        default=None,
+        metavar="S",
+        help="stop after S seconds of fleet time (the companions' status, the simulator's "
+        "truth; wall seconds while neither is heard, e.g. with --no-zenoh; default: until "
+        "Ctrl-C)",
     )
     p.add_argument(
         "--request-streams",
@@ -164,6 +181,14 @@ class ZenohFeed:
             return
         with self.lock:
             self.statuses[msg.sender] = _Status(msg.body, msg.t_s, msg.k, time.monotonic())
+
+    def fleet_time_s(self) -> float | None:
+        """The latest fleet time heard (companions' status, simulator's truth), or None."""
+        with self.lock:
+            times = [st.t_s for st in self.statuses.values()]
+            if self.truth is not None:
+                times.append(self.truth.t_s)
+        return max(times) if times else None
 
     def on_truth(self, key: str, payload: bytes) -> None:
         try:
@@ -593,6 +618,10 @@ def _source(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the monitor; returns the exit code."""
+    error = resolve_fleet(args)
+    if error is not None:
+        print(f"{_PROG}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
     args.mavlink = args.mavlink or [DEFAULT_MONITOR_URL]
     args.out = args.out or []
     urls = [*args.mavlink, *args.out]
@@ -676,21 +705,30 @@ def _loop(
             # A pipe gets 80 columns by default: too narrow for the table.
             Console(width=max(Console().width, 160)).print(render(snap))
         return EXIT_OK
-    end = start + args.duration if args.duration is not None else math.inf
+    clock = FleetDuration(args.duration, start)
+
+    def going() -> bool:
+        now = time.monotonic()
+        clock.see(feed.fleet_time_s() if feed is not None else None, now)
+        return not stop.flag and not clock.done(now)
+
+    def next_refresh() -> float:
+        now = time.monotonic()
+        interval = float(args.interval)
+        if args.duration is None or clock.first_fleet_s is not None:
+            return now + interval
+        return min(now + interval, start + float(args.duration))  # wall stands in for fleet time
+
     if args.json:
-        while not stop.flag and time.monotonic() < end:
-            _collect(
-                client, args.request_streams, asked, min(time.monotonic() + args.interval, end)
-            )
+        while going():
+            _collect(client, args.request_streams, asked, next_refresh())
             _map_update(maps, client, feed)
             print(json.dumps(_snap(args, client, feed), allow_nan=False), flush=True)
         return EXIT_OK
     console = Console()
     with Live(render(_snap(args, client, feed)), console=console, auto_refresh=False) as live:
-        while not stop.flag and time.monotonic() < end:
-            _collect(
-                client, args.request_streams, asked, min(time.monotonic() + args.interval, end)
-            )
+        while going():
+            _collect(client, args.request_streams, asked, next_refresh())
             _map_update(maps, client, feed)
             live.update(render(_snap(args, client, feed)), refresh=True)
     if not console.is_terminal:

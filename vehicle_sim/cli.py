@@ -13,11 +13,12 @@ import math
 import os
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 
 from estimator.core import cli_values
+from estimator.core.mavlink_url import UrlError, parse_url
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from estimator.peer_bus import (
     BusError,
@@ -58,6 +59,24 @@ def _address(text: str) -> tuple[str, int]:
     return host, _port(port)
 
 
+def _endpoint(kind: str) -> Callable[[str], tuple[str, int]]:
+    """HOST:PORT, or a MAVLink URL of ``kind`` (udpin: where the simulator listens, udpout:
+    where it sends; pymavlink or MAVSDK form, see estimator.core.mavlink_url)."""
+
+    def parse(text: str) -> tuple[str, int]:
+        if text.count(":") == 1:  # HOST:PORT
+            return _address(text)
+        try:
+            url = parse_url(text)
+        except UrlError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        if url.kind != kind:
+            raise argparse.ArgumentTypeError(f"MAVLink URL {text!r}: expected a {kind}: URL here")
+        return url.host, url.port
+
+    return parse
+
+
 def _pose_distance(text: str) -> float:
     value = _positive_float(text)
     if value > LIMIT_MAX_POSE_DISTANCE_M:
@@ -88,7 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hullwatch-sim",
         description="Multi-vehicle MAVLink 2 SITL: N UAVs (ArduCopter-like), M vessels, range "
         "sensors on Zenoh.",
+        formatter_class=cli_values.HelpFormatter,
+        epilog=cli_values.examples(
+            "hullwatch-sim --vehicles 3 --lockstep --duration 200",
+            "hullwatch-sim --targets-only --scenario harbour.toml --zenoh-listen tcp/0.0.0.0:7448",
+        ),
     )
+    cli_values.add_version(p)
     p.add_argument(
         "--vehicles",
         type=_vehicles,
@@ -99,11 +124,18 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument(
         "--case", choices=("sync", "spread"), default=None, help="paper case (default spread)"
     )
-    world.add_argument("--scenario", type=Path, default=None, help="scenario TOML file")
-    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default="unicycle")
+    world.add_argument(
+        "--scenario", type=Path, default=None, help="scenario TOML file (default: the paper case)"
+    )
+    p.add_argument("--vehicle-model", choices=("unicycle", "multirotor"), default="unicycle",
+                   help="the UAVs' dynamics")  # fmt: skip
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--speedup", type=_positive_float, default=1.0, help="sim time / wall time")
-    pace.add_argument("--lockstep", action="store_true", help="step with the companions (§2)")
+    pace.add_argument(
+        "--speedup", type=_positive_float, default=1.0, help="fleet seconds per wall second"
+    )
+    pace.add_argument(
+        "--lockstep", action="store_true", help="step with the companions (default: off)"
+    )
     p.add_argument(
         "--lockstep-wait",
         type=_non_negative_float,
@@ -123,9 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_float,
         default=None,
         metavar="S",
-        help="stop after S sim seconds (default: run until stopped)",
+        help="stop after S seconds of fleet time (default: run until stopped)",
     )
-    p.add_argument("--start", choices=("ground", "airborne"), default="ground")
+    p.add_argument("--start", choices=("airborne", "ground"), default="airborne",
+                   help="the UAVs start airborne at their start height, as in the paper, or "
+                   "landed and disarmed, as a real autopilot")  # fmt: skip
     p.add_argument(
         "--home",
         type=_home,
@@ -133,7 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LAT,LON,ALT",
         help="home of vehicle 1 (others 5 m apart to the east); default: origin",
     )
-    p.add_argument("--link", choices=("udp", "tcp"), default="udp")
+    p.add_argument(
+        "--link",
+        choices=("udp", "tcp"),
+        default="udp",
+        help="companion links: UDP to each companion, or a TCP server each",
+    )
     p.add_argument("--seed", type=_non_negative_int, default=0, help="sensor noise seed")
     p.add_argument(
         "--origin",
@@ -142,7 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LAT,LON,ALT",
         help="fleet origin (decimal degrees, m AMSL); default: the scenario's [origin]",
     )
-    p.add_argument("--record", type=Path, default=None, metavar="DIR", help="write truth.jsonl")
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write truth.jsonl to DIR (default: no record)",
+    )
     cli_values.add_signing_arguments(p)
     p.add_argument(
         "--readiness-delay",
@@ -161,8 +206,22 @@ def build_parser() -> argparse.ArgumentParser:
         default=14580,
         help="source base port of companion links (0: ephemeral)",
     )
-    p.add_argument("--gcs-bind", type=_address, default=("127.0.0.1", 18570), metavar="HOST:PORT")
-    p.add_argument("--gcs-target", type=_address, default=("127.0.0.1", 14550), metavar="HOST:PORT")
+    p.add_argument(
+        "--gcs-bind",
+        type=_endpoint("udpin"),
+        default=("127.0.0.1", 18570),
+        metavar="HOST:PORT",
+        help="the GCS/command port, HOST:PORT or udpin:HOST:PORT: ground stations send here "
+        "(default 127.0.0.1:18570)",
+    )
+    p.add_argument(
+        "--gcs-target",
+        type=_endpoint("udpout"),
+        default=("127.0.0.1", 14550),
+        metavar="HOST:PORT",
+        help="where telemetry for ground stations goes, HOST:PORT or udpout:HOST:PORT, as "
+        "SITL's 14550 (default 127.0.0.1:14550)",
+    )
     p.add_argument("--tcp-port", type=_port, default=5760, help="TCP base port (--link tcp)")
     z = p.add_argument_group("zenoh")
     z.add_argument("--no-zenoh", action="store_true", help="MAVLink only (no ranges, no lockstep)")
@@ -187,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="check the arguments, scenario, key and zenoh config, print the resolved links, "
         "then exit 0 without opening sockets or sessions",
     )
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
     return p
 
 

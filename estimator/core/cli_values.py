@@ -12,9 +12,12 @@ import argparse
 import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from estimator.core.frames import GeodeticOrigin
 from estimator.core.signing import PASSPHRASE_ENV, key_from_passphrase
+
+if TYPE_CHECKING:  # frames imports numpy: at run time only where an origin is parsed
+    from estimator.core.frames import GeodeticOrigin
 
 
 def real(text: str, *, minimum: float | None = None, strict: bool = False) -> float:
@@ -77,6 +80,8 @@ def origin(text: str) -> GeodeticOrigin:
             f"{text!r}: expected LAT,LON,ALT (decimal degrees, metres AMSL)"
         )
     lat, lon, alt = (real(p) for p in parts)
+    from estimator.core.frames import GeodeticOrigin
+
     try:
         return GeodeticOrigin(lat_deg=lat, lon_deg=lon, alt_m=alt)
     except ValueError as exc:
@@ -144,3 +149,70 @@ def signing_key_from_args(
         except ValueError:
             raise ValueError(f"${PASSPHRASE_ENV} is set but empty") from None
     return None
+
+
+# --------------------------------------------------------------------------- help and version
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that shows every option's default, and keeps an ``examples:`` epilog as written.
+
+    An option whose help already says ``default`` is left alone; otherwise its help ends with
+    ``(default: X)`` — ``off`` for a flag, ``none`` for an option that is unset by default.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if not action.option_strings or "default" in text or action.default is argparse.SUPPRESS:
+            return text
+        if isinstance(action, argparse._StoreTrueAction | argparse._StoreFalseAction):
+            shown = "off" if isinstance(action, argparse._StoreTrueAction) else "on"
+        elif isinstance(action, argparse._VersionAction | argparse._HelpAction):
+            return text
+        elif action.default is None:
+            shown = "none"
+        else:
+            shown = "%(default)s"
+        return f"{text} (default: {shown})" if text else f"(default: {shown})"
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if text.startswith("examples:"):
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+
+def examples(*lines: str) -> str:
+    """An epilog of example command lines (shown as written, after the options)."""
+    return "examples:\n" + "".join(f"  {line}\n" for line in lines)
+
+
+def package_version() -> str:
+    """Hullwatch's installed version (package metadata), ``unknown`` when not installed."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("hullwatch")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+class _Version(argparse.Action):
+    """``--version``: reads the package metadata only when asked (it costs ~20 ms to import)."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        print(f"{parser.prog} {package_version()}")  # to stdout, as argparse's version action
+        parser.exit(0)
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    """``--version``: ``PROG VERSION`` from the package metadata, exit 0."""
+    parser.add_argument(
+        "--version", action=_Version, nargs=0, default=argparse.SUPPRESS,
+        help="print the program's version and exit",
+    )  # fmt: skip

@@ -163,7 +163,8 @@ def test_dockerfile_pins_its_base_and_runs_unprivileged() -> None:
     assert name == "python" and tag.startswith("3.11.") and "slim" in tag, base
     users = [ln.split()[1] for ln in lines if ln.upper().startswith("USER ")]
     assert users and users[-1].split(":")[0] not in ("root", "0")
-    assert any(ln.startswith("RUN pip install") and " . " in f"{ln} " for ln in lines)
+    # The package itself with the gcs extra (the monitor's rich): "./[gcs]".
+    assert any(ln.startswith("RUN pip install") and ' "./[gcs]" ' in f"{ln} " for ln in lines)
 
 
 # ----------------------------------------------------------------------------- commands
@@ -224,7 +225,7 @@ def test_wiring_agrees(services: dict[str, Any]) -> None:
     assert url.startswith("udpin:0.0.0.0:") and _port(url) == int(port)
     assert _option(sim, "--gcs-bind").startswith("0.0.0.0:")  # commands from other containers
     # Zenoh: everyone but the router connects to it; the companions and the sim as clients.
-    listen = _option(router, "--listen")
+    listen = _option(router, "--zenoh-listen")
     assert listen.startswith("tcp/0.0.0.0:")
     expected = f"tcp/router:{_port(listen)}"
     for name in SERVICES[1:]:
