@@ -34,7 +34,7 @@ def _subcommands() -> tuple[Callable[[Any], None], ...]:
     """Each subcommand module's ``register(subparsers)``: it adds its parser(s) with
     ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code. Imported here, not at
     module level, because those modules use this module's parser class and exit codes."""
-    from gcs import commands, launch, monitor, record, replay, report, router
+    from gcs import commands, launch, monitor, record, replay, report, router, sweep
 
     return (
         monitor.register,
@@ -44,6 +44,7 @@ def _subcommands() -> tuple[Callable[[Any], None], ...]:
         record.register,
         report.register,
         replay.register,
+        sweep.register,
     )
 
 
