@@ -11,7 +11,7 @@ STAMP := $(VENV)/.hullwatch-installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test,bench]"
+	$(PY) -m pip install --quiet -e ".[test,bench,cluster]"
 	# MAVProxy without its GUI stack (~1.7 GB); these are its runtime needs (tests/sitl).
 	$(PY) -m pip install --quiet --no-deps "mavproxy==1.8.75"
 	$(PY) -m pip install --quiet pyserial defusedxml pynmeagps
