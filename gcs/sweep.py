@@ -19,6 +19,7 @@ import itertools
 import json
 import math
 import multiprocessing as mp
+import os
 import sys
 import time
 import tomllib
@@ -681,7 +682,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("sweep", type=Path, metavar="SWEEP", help="sweep TOML file")
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default runs/sweep-…)")
     p.add_argument(
-        "--workers", type=cli_values.integer_in(1), default=2, help="local processes (default 2)"
+        "--workers",
+        type=cli_values.integer_in(1),
+        default=min(2, os.cpu_count() or 1),
+        help="local processes when no --scheduler",
     )
     p.add_argument(
         "--scheduler",
