@@ -530,6 +530,10 @@ def _run_local(
     return results
 
 
+#: How long ``--scheduler`` tries to reach the scheduler before giving up [s].
+CONNECT_TIMEOUT_S = 10.0
+
+
 class ClusterError(RuntimeError):
     """The Dask cluster could not be reached or lost the work (one line)."""
 
@@ -547,7 +551,7 @@ def _run_dask(
             "--scheduler needs Dask distributed: pip install 'hullwatch[cluster]'"
         ) from None
     try:
-        client = distributed.Client(address, timeout="10s")
+        client = distributed.Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
     except (OSError, TimeoutError) as exc:
         raise ClusterError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
     token = uuid.uuid4().hex[:12]

@@ -180,3 +180,21 @@ def test_worker_killed_mid_sweep_still_gives_the_full_identical_table(
     assert cluster.worker_count() == 1
     assert rows == local_table[0]
     assert csv_bytes == local_table[1]
+
+
+def test_scheduler_that_is_not_there_is_one_line_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from gcs import sweep as sweep_module
+    from gcs.cli import main
+
+    monkeypatch.setattr(sweep_module, "CONNECT_TIMEOUT_S", 2.0)
+    sweep = tmp_path / "s.toml"
+    sweep.write_text("[sweep]\nseeds = 1\n[scenario]\nduration_s = 52.0\n[axes]\ntrackers = [1]\n")
+    address = f"tcp://127.0.0.1:{_free_tcp_port()}"
+    out = tmp_path / "o"
+    code = main(["sweep", str(sweep), "--out", str(out), "--no-progress", "--scheduler", address])
+    errors = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert code == 1
+    assert len(errors) == 1 and address in errors[0], errors
+    assert not (out / "sweep.csv").exists()
