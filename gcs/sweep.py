@@ -516,7 +516,8 @@ def _run_local(
         return results
     # forkserver: the children start clean (no copy of the progress bar's thread).
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method)) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method))
+    try:
         pending: set[Future[UnitResult]] = {
             pool.submit(run_unit, configs[u.point], u.point, u.seed_start, u.seed_stop)
             for u in units
@@ -527,6 +528,8 @@ def _run_local(
                 results.append(f.result())
                 if progress is not None:
                     progress(len(results), total)
+    finally:  # on an error or Ctrl-C, drop the units not started yet
+        pool.shutdown(wait=True, cancel_futures=True)
     return results
 
 
@@ -575,11 +578,24 @@ def _run_dask(
                 results.append(future.result())
             except distributed.KilledWorker as exc:
                 raise ClusterError(f"a work unit killed its workers repeatedly: {exc}") from None
+            except Exception as exc:  # raised on a worker, e.g. hullwatch not installed there
+                raise ClusterError(
+                    f"a work unit failed on the cluster: {_root_cause(exc)} (every worker needs "
+                    "hullwatch and the same package versions as this machine: docs/sweeps.md)"
+                ) from None
             if progress is not None:
                 progress(len(results), total)
     finally:
         client.close()
     return results
+
+
+def _root_cause(exc: BaseException) -> str:
+    """``Type: message`` of the innermost cause, on one line (at most 200 characters)."""
+    while exc.__cause__ is not None:
+        exc = exc.__cause__
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}"[:200]
 
 
 # --- outputs ---------------------------------------------------------------------------------
