@@ -65,6 +65,10 @@ _SWEEP_KEYS = ("seeds", "chunk_seeds", "vehicle_model", "scenario")
 _NOT_AXES = ("tracker_states", "vessels")
 
 
+#: A grid larger than this is refused before anything is built (a typo, not an experiment).
+MAX_GRID_POINTS = 100_000
+
+
 class SweepError(ValueError):
     """A sweep file or axis is invalid; the message is one line naming the key or axis."""
 
@@ -232,6 +236,9 @@ def validate(spec: SweepSpec) -> list[Any]:
         raise SweepError(f"scenario: {exc}") from None
     for axis in spec.axes:
         check_axis_name(axis.name, base)
+    size = math.prod(len(a.values) for a in spec.axes)
+    if size > MAX_GRID_POINTS:
+        raise SweepError(f"axes: {size} grid points, more than {MAX_GRID_POINTS}")
     for axis in spec.axes:
         single = replace(spec, axes=(axis,))
         for value in axis.values:
@@ -488,7 +495,9 @@ def run_sweep(
     """Validate, fly every work unit and return (rows, wall time in s).
 
     ``scheduler``: a Dask scheduler address (``tcp://HOST:PORT``); else a local pool of
-    ``workers`` processes (in this process when 1). Raises :class:`SweepError` on bad input.
+    ``workers`` processes (in this process when 1; a script calling this with more needs the
+    ``if __name__ == "__main__":`` guard, the pool's children import its main module). Raises
+    :class:`SweepError` on bad input, :class:`ClusterError` when the cluster fails.
     """
     configs = validate(spec)
     units = work_units(len(configs), spec.seeds, spec.chunk_seeds)

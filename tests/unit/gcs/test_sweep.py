@@ -119,6 +119,10 @@ BAD_AXES = {
     "empty": ({"trackers": []}, "axis 'trackers'"),
     "twice": ({"trackers": [2, 2]}, "axis 'trackers'"),
     # Each value is fine alone; dt 0.2 with an interval of 0.1 s is not.
+    "huge grid": (
+        {f"control.{k}": list(range(1, 60)) for k in ("k_c", "k_gamma", "alpha_m")},
+        "axes:",
+    ),
     "combination": ({"dt_s": [0.1, 0.2], "sensor.interval_s": [0.1, 2.0]}, "grid point dt_s=0.2"),
 }
 
