@@ -85,11 +85,11 @@ class Axis:
 
     def __post_init__(self) -> None:
         if not self.values:
-            raise SweepError(f"axis '{self.name}': needs at least one value")
+            raise SweepError(f"axis '{_shown(self.name)}': needs at least one value")
         seen: list[Any] = []
         for v in self.values:
             if v in seen:
-                raise SweepError(f"axis '{self.name}': value {_text(v)} is listed twice")
+                raise SweepError(f"axis '{_shown(self.name)}': value {_text(v)} is listed twice")
             seen.append(v)
 
 
@@ -160,7 +160,7 @@ def check_axis_name(name: str, base: Scenario) -> None:
         known = [f.name for f in fields(getattr(base, head))]
         if len(parts) == 2 and parts[1] in known:
             return
-        raise SweepError(f"axis '{name}': unknown field; {head} fields: {', '.join(known)}")
+        raise SweepError(f"axis '{_shown(name)}': unknown field; {head} fields: {', '.join(known)}")
     if head == "vessels":
         if len(parts) == 2 and parts[1] in vessel_fields:
             return
@@ -168,16 +168,18 @@ def check_axis_name(name: str, base: Scenario) -> None:
             ids = [str(v.id) for v in base.vessels]
             if parts[1] in ids:
                 return
-            raise SweepError(f"axis '{name}': no vessel with id {parts[1]} (ids: {', '.join(ids)})")
+            raise SweepError(
+                f"axis '{_shown(name)}': no vessel with id {parts[1]} (ids: {', '.join(ids)})"
+            )
         raise SweepError(
-            f"axis '{name}': use vessels.FIELD or vessels.ID.FIELD; vessel fields: "
+            f"axis '{_shown(name)}': use vessels.FIELD or vessels.ID.FIELD; vessel fields: "
             + ", ".join(vessel_fields)
         )
     scalars = [k for k in top if k not in sections and k not in _NOT_AXES]
     if len(parts) == 1 and head in scalars:
         return
     raise SweepError(
-        f"axis '{name}': unknown field; use vehicle_model, case, "
+        f"axis '{_shown(name)}': unknown field; use vehicle_model, case, "
         f"{', '.join(scalars)}, SECTION.FIELD ({', '.join(sorted(sections))}) or vessels.FIELD"
     )
 
@@ -245,7 +247,9 @@ def validate(spec: SweepSpec) -> list[Any]:
             try:
                 point_config(single, (value,))
             except (ScenarioError, ValueError, TypeError) as exc:
-                raise SweepError(f"axis '{axis.name}': value {_text(value)}: {exc}") from None
+                raise SweepError(
+                    f"axis '{_shown(axis.name)}': value {_text(value)}: {exc}"
+                ) from None
     configs = []
     for values in grid_points(spec.axes):
         try:
@@ -322,7 +326,7 @@ def _flatten_axes(table: Mapping[str, Any], prefix: str) -> Iterable[tuple[str, 
         elif isinstance(value, list):
             yield name, value
         else:
-            raise SweepError(f"axis '{name}': needs a list of values, got {_text(value)}")
+            raise SweepError(f"axis '{_shown(name)}': needs a list of values, got {_text(value)}")
 
 
 def _plain(value: Any) -> Any:
@@ -332,6 +336,11 @@ def _plain(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_plain(v) for v in value]
     return value
+
+
+def _shown(name: str) -> str:
+    """An axis name for a one-line message (control characters escaped)."""
+    return name if name.isprintable() else json.dumps(name)[1:-1]
 
 
 def _text(value: Any) -> str:
