@@ -572,7 +572,7 @@ def _run_dask(
             "--scheduler needs Dask distributed: pip install 'hullwatch[cluster]'"
         ) from None
     try:
-        client = distributed.Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
+        client = distributed.Client(address, timeout=f"{CONNECT_TIMEOUT_S}s", set_as_default=False)
     except (OSError, TimeoutError) as exc:
         raise ClusterError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
     token = uuid.uuid4().hex[:12]
@@ -591,7 +591,7 @@ def _run_dask(
             )
             for i, u in enumerate(units)
         ]
-        for future in distributed.as_completed(futures):
+        for future in distributed.as_completed(futures, loop=client.loop):
             try:
                 results.append(future.result())
             except distributed.KilledWorker as exc:

@@ -112,6 +112,8 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
                     "--no-dashboard",
                     "--death-timeout",
                     "60",
+                    "--name",
+                    f"hullwatch-test-{i}",
                 ],
                 tmp_path / f"worker{i}.log",
             )
@@ -158,26 +160,31 @@ def test_worker_killed_mid_sweep_still_gives_the_full_identical_table(
     cluster: Cluster, local_table: tuple[list[dict[str, Any]], bytes], tmp_path: Path
 ) -> None:
     victim = cluster.workers[0]
-    seen: list[tuple[int, int, bool]] = []
+    seen: list[tuple[int, int]] = []
+    held: list[str] = []  # the units the victim was processing when it was killed
+    with distributed.Client(cluster.address, timeout="10s", set_as_default=False) as watcher:
+        workers = watcher.scheduler_info()["workers"]
+        address = next(a for a, w in workers.items() if str(w["name"]).endswith("-0"))
 
-    def progress(done: int, total: int) -> None:
-        killed = victim.poll() is not None
-        seen.append((done, total, killed))
-        if done >= 2 and not killed:
-            os.killpg(victim.pid, signal.SIGKILL)
-            victim.wait(timeout=10)
+        def progress(done: int, total: int) -> None:
+            seen.append((done, total))
+            if done >= 2 and victim.poll() is None:
+                held.extend(str(k) for k in watcher.processing(workers=[address])[address])
+                os.killpg(victim.pid, signal.SIGKILL)
+                victim.wait(timeout=10)
 
-    rows, csv_bytes = _cluster_table(parse_sweep(SWEEP), cluster.address, tmp_path, progress)
-    # The kill happened while units were still outstanding (the control: the sweep was not
-    # over yet), and the worker is gone.
-    kill_at = next(i for i, (done, _, _) in enumerate(seen) if done >= 2)
-    assert seen[kill_at][0] < seen[kill_at][1]
+        rows, csv_bytes = _cluster_table(parse_sweep(SWEEP), cluster.address, tmp_path, progress)
+        deadline = time.monotonic() + 30.0
+        while len(watcher.scheduler_info()["workers"]) != 1 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(watcher.scheduler_info()["workers"]) == 1
+    # The control: the kill came while units were outstanding and the victim held some, so
+    # Dask had to run them again elsewhere for the table to be complete.
     assert victim.returncode == -signal.SIGKILL
-    assert seen[-1][0] == seen[-1][1] == 8
-    deadline = time.monotonic() + 30.0
-    while cluster.worker_count() != 1 and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert cluster.worker_count() == 1
+    assert held, "the killed worker held no unit"
+    kill_at = next(i for i, (done, _) in enumerate(seen) if done >= 2)
+    assert seen[kill_at][0] < seen[kill_at][1]
+    assert seen[-1] == (8, 8)
     assert rows == local_table[0]
     assert csv_bytes == local_table[1]
 
