@@ -723,6 +723,7 @@ def register(subparsers: Any) -> None:
         "--workers",
         type=cli_values.integer_in(1),
         default=min(2, os.cpu_count() or 1),
+        metavar="N",
         help="local processes when no --scheduler",
     )
     p.add_argument(
