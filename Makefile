@@ -24,7 +24,7 @@ install-gcs: $(DEMO_STAMP)
 # itself last with --no-deps, which skips pip's dependency check (it would report the GUI
 # packages left out as conflicts).
 $(STAMP): pyproject.toml $(DEMO_STAMP)
-	$(PY) -m pip install --quiet -e ".[gcs,test,bench]"
+	$(PY) -m pip install --quiet -e ".[gcs,test,bench,cluster]"
 	$(PY) -m pip install --quiet pyserial defusedxml pynmeagps
 	$(PY) -m pip install --quiet --no-deps "mavproxy==1.8.75"
 	touch $(STAMP)

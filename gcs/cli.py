@@ -63,6 +63,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "gcs.scenario_tool",
         "print the default scenario as commented TOML, or check a scenario file",
     ),
+    "sweep": (
+        "gcs.sweep",
+        "batches over a grid of scenario parameters (local pool or a Dask cluster)",
+    ),
 }
 
 
