@@ -57,6 +57,20 @@ def _address(text: str) -> tuple[str, int]:
     return host, _port(port)
 
 
+def _hosts(text: str) -> tuple[str, ...]:
+    hosts = tuple(h.strip() for h in text.split(","))
+    if not all(hosts):
+        raise argparse.ArgumentTypeError(f"{text!r} must be HOST or HOST,HOST,... (no empty host)")
+    return hosts
+
+
+def _bind_host(hosts: Sequence[str]) -> str:
+    """Loopback companions: bind loopback; any other host: every interface (the route picks
+    the source address the companion answers)."""
+    loopback = all(h == "localhost" or h.startswith("127.") or h == "::1" for h in hosts)
+    return "127.0.0.1" if loopback else "0.0.0.0"
+
+
 def _pose_distance(text: str) -> float:
     value = _positive_float(text)
     if value > LIMIT_MAX_POSE_DISTANCE_M:
@@ -158,7 +172,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--substeps", type=_vehicles, default=1, help="physics substeps per Δt")
     p.add_argument("--fleet", default=None, help="fleet name (default: the scenario's)")
-    p.add_argument("--host", default="127.0.0.1", help="host of the companion links")
+    p.add_argument(
+        "--host",
+        type=_hosts,
+        default=("127.0.0.1",),
+        metavar="HOST[,HOST...]",
+        help="host of the companion links: one for every vehicle, or one per vehicle "
+        "(companions on several machines); default 127.0.0.1",
+    )
+    p.add_argument(
+        "--companion-bind-host",
+        default=None,
+        metavar="HOST",
+        help="source address of the companion links (default 127.0.0.1 when every companion "
+        "host is a loopback address, else 0.0.0.0)",
+    )
     p.add_argument("--companion-port", type=_port, default=14540, help="companion base port")
     p.add_argument(
         "--companion-bind-port",
@@ -245,7 +273,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         endpoint = EndpointConfig(
             vehicles=args.vehicles,
             link=args.link,
-            companion_host=args.host,
+            companion_host=args.host[0],
+            companion_hosts=args.host if len(args.host) > 1 else (),
+            companion_bind_host=args.companion_bind_host or _bind_host(args.host),
             companion_base_port=args.companion_port,
             companion_bind_base_port=args.companion_bind_port,
             gcs_bind=args.gcs_bind,
@@ -348,9 +378,10 @@ def _check_config(options: SimOptions, args: argparse.Namespace) -> int:
                 print(f"vehicle sysid {i + 1}: would serve tcp:{c.tcp_host}:{port}")
                 continue
             bind = c.companion_bind_base_port + i if c.companion_bind_base_port else 0
+            host, port = c.companion_address(i)
             print(
-                f"vehicle sysid {i + 1}: would send to companion udpin:{c.companion_host}:"
-                f"{c.companion_base_port + i} (from {c.companion_bind_host}:{bind}), GCS "
+                f"vehicle sysid {i + 1}: would send to companion udpin:{host}:"
+                f"{port} (from {c.companion_bind_host}:{bind}), GCS "
                 f"udpin:{gcs_target} (from {c.gcs_bind[0]}:{c.gcs_bind[1]})"
             )
     if options.zenoh is None:

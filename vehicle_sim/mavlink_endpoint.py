@@ -237,6 +237,9 @@ class EndpointConfig:
     vehicles: int
     link: Literal["udp", "tcp"] = "udp"
     companion_host: str = "127.0.0.1"
+    #: Per-vehicle companion hosts (vehicle i sends to ``companion_hosts[i]``), e.g. companions
+    #: on several machines; empty: every vehicle sends to ``companion_host``.
+    companion_hosts: tuple[str, ...] = ()
     companion_base_port: int = 14540
     companion_bind_host: str = "127.0.0.1"
     companion_bind_base_port: int = 0  # 0: ephemeral source ports
@@ -254,6 +257,16 @@ class EndpointConfig:
             raise ValueError(f"link must be udp or tcp, got {self.link!r}")
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError("signing_key must be 32 bytes")
+        if self.companion_hosts and len(self.companion_hosts) != self.vehicles:
+            raise ValueError(
+                f"companion_hosts names {len(self.companion_hosts)} host(s) for "
+                f"{self.vehicles} vehicle(s): give one host, or one per vehicle"
+            )
+
+    def companion_address(self, index: int) -> tuple[str, int]:
+        """Where vehicle ``index`` (0-based) sends its companion link."""
+        host = self.companion_hosts[index] if self.companion_hosts else self.companion_host
+        return host, self.companion_base_port + index
 
 
 class _NullFile:
@@ -355,7 +368,7 @@ class Endpoint:
                 _UdpSocket(
                     sock=sock,
                     parser=_new_mav(0, 0, self._key, 0),
-                    fixed_targets=[(c.companion_host, c.companion_base_port + i)],
+                    fixed_targets=[c.companion_address(i)],
                 )
             )
         gcs_targets = [c.gcs_target] if c.gcs_target is not None else []
@@ -389,9 +402,10 @@ class Endpoint:
                 src = self._companion[i].sock.getsockname()
                 gcs = self._gcs.sock.getsockname()
                 target = f"{c.gcs_target[0]}:{c.gcs_target[1]}" if c.gcs_target else "none"
+                host, port = c.companion_address(i)
                 lines.append(
-                    f"vehicle sysid {i + 1}: companion udpin:{c.companion_host}:"
-                    f"{c.companion_base_port + i} (from {src[0]}:{src[1]}), "
+                    f"vehicle sysid {i + 1}: companion udpin:{host}:{port} "
+                    f"(from {src[0]}:{src[1]}), "
                     f"GCS udpin:{target} / udpout:{gcs[0]}:{gcs[1]}"
                 )
         return lines

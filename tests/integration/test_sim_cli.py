@@ -33,6 +33,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
         ["--zenoh-listen", "not-an-endpoint"],
         ["--no-such-flag"],
         ["--lockstep", "--no-zenoh"],
+        ["--vehicles", "3", "--host", "10.0.0.2,10.0.0.3"],  # neither one nor one per vehicle
+        ["--host", "10.0.0.2,,10.0.0.3"],
     ],
 )
 def test_bad_flags_exit_2_with_one_line(
@@ -106,3 +108,22 @@ def test_duration_stops_by_itself(tmp_path: Path) -> None:
     lines = (tmp_path / "truth.jsonl").read_text().splitlines()
     assert len(lines) == 201  # t = 0 … 20 s every 0.1 s
     assert "vehicle sysid 1: companion udpin:127.0.0.1:" in proc.stdout
+
+
+def test_one_companion_host_per_vehicle(capsys: pytest.CaptureFixture[str]) -> None:
+    """Companions on other machines: vehicle i sends to the i-th host, from every interface;
+    loopback companions keep a loopback source."""
+    argv = ["--vehicles", "3", "--companion-port", "14540", "--companion-bind-port", "0"]
+    assert main([*argv, "--host", "10.0.0.2,10.0.0.3,10.0.0.3", "--check-config"]) == 0
+    out = capsys.readouterr().out
+    assert "sysid 1: would send to companion udpin:10.0.0.2:14540 (from 0.0.0.0:0)" in out
+    assert "sysid 2: would send to companion udpin:10.0.0.3:14541 (from 0.0.0.0:0)" in out
+    assert "sysid 3: would send to companion udpin:10.0.0.3:14542 (from 0.0.0.0:0)" in out
+    assert main([*argv, "--check-config"]) == 0
+    out = capsys.readouterr().out
+    assert "sysid 3: would send to companion udpin:127.0.0.1:14542 (from 127.0.0.1:0)" in out
+    assert main([*argv, "--host", "10.0.0.2", "--companion-bind-host", "10.0.0.1",
+                 "--check-config"]) == 0  # fmt: skip
+    assert "sysid 2: would send to companion udpin:10.0.0.2:14541 (from 10.0.0.1:0)" in (
+        capsys.readouterr().out
+    )
