@@ -73,6 +73,11 @@ class Proc:
             self.popen.wait(timeout=10)
 
 
+def spawn(name: str, args: list[str], log: Path) -> Proc:
+    """Start ``args`` (its own session, output to ``log``) from the repository root."""
+    return _spawn(name, args, log)
+
+
 def _spawn(name: str, args: list[str], log: Path) -> Proc:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with log.open("wb") as out:
@@ -267,14 +272,25 @@ class StatusWatcher:
     """The test's own Zenoh peer: every companion's status history, and ``…/cmd`` queries.
 
     ``hub=True`` makes it the rendezvous the companions dial (a test without a simulator);
-    ``sysid`` is the companion that :meth:`latest`, :meth:`history` and :meth:`command` mean
-    when they are not told.
+    ``options`` replaces both (e.g. a client of a router on another host; ``fleet`` may then be
+    None); ``sysid`` is the companion that :meth:`latest`, :meth:`history` and :meth:`command`
+    mean when they are not told.
     """
 
     def __init__(
-        self, fleet: Fleet, *, hub: bool = False, sysid: int = 1, fleet_name: str = "default"
+        self,
+        fleet: Fleet | None,
+        *,
+        hub: bool = False,
+        sysid: int = 1,
+        fleet_name: str = "default",
+        options: ZenohOptions | None = None,
     ) -> None:
-        if hub:
+        if options is not None:
+            pass
+        elif fleet is None:
+            raise ValueError("StatusWatcher needs a fleet or options")
+        elif hub:
             options = ZenohOptions(listen=(fleet.hub(),))
         else:
             options = ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(fleet.hub(),))

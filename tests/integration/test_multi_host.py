@@ -1,0 +1,363 @@
+"""A fleet over three hosts: three network namespaces on one bridge, one Zenoh router each.
+
+Host A runs the simulator and its router; host B companion 1; host C companions 2 and 3. Each
+process is a Zenoh client of its own host's router (``python -m gcs router`` inside the
+namespace); B's router dials A's, C's dials A's and B's. The simulator's MAVLink to each
+companion is UDP across the bridge to the companion's address (``--host`` with one host per
+vehicle). The test itself is a fourth host (a veth from its own namespace into the bridge),
+a client of A's router that watches the companions' status.
+
+One test, two fleets at once, both in lockstep with the same seed:
+
+- a one-host baseline (peer mode on loopback, :class:`companion_testkit.Fleet`), 200 s;
+- the three-host fleet, ``RUN_S`` s: its RMSE over [50, 200] s must be within 10 % of the
+  baseline's; then host C's router is SIGKILLed and started again. C's companions drop out of
+  the live sets (the control: the outage is real) and must come back within
+  ``RECONNECT_WALL_S``, the fleet must keep stepping, and the tracking after the restart must
+  stay within the bounds explained at :data:`RESTART_RMSE_FACTOR`.
+
+Needs root (CAP_NET_ADMIN and ``ip netns``); skipped with the reason otherwise. Every namespace,
+link and process is removed in ``finally``; names carry a per-run token so parallel runs do not
+clash.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import secrets
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from companion_testkit import (
+    Fleet,
+    Proc,
+    StatusWatcher,
+    run_data_from_records,
+    spawn,
+    wait_for,
+)
+
+from estimator.core.scenario import paper_scenario
+from estimator.peer_bus import ZenohOptions
+from gcs.metrics import compute_run_metrics, rmse_series
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+SEED = 3
+BASELINE_S = 200.0
+RUN_S = 260.0
+#: Host C's router is killed once companion 1 has stepped past this fleet time, so the
+#: [50, 200] s window the baseline is compared on is complete before the outage.
+KILL_AFTER_S = 201.0
+RECONNECT_WALL_S = 30.0
+ROUTER_PORT = 7447
+COMPANION_PORT = 14540  # every host has its own port space: fixed ports are safe
+#: Bound on the mean RMSE over [50, RUN_S] s (the whole run, outage included) relative to the
+#: baseline's [50, 200] s figure. While C's companions are cut off they neither step nor
+#: publish, so the steps every companion recorded skip the outage; after the restart they
+#: resume from their last estimate, predicted over the gap, and fuse again. The pre-kill part
+#: (150 of the 210 s) is held to 10 %; the remaining 60 s may be worse while the filters
+#: re-converge, but a fleet that lost track (estimates drifting tens of metres away) would
+#: exceed 1.5× on its own.
+RESTART_RMSE_FACTOR = 1.5
+#: Bound on the RMSE over the last 20 s of the run: back to tracking, not just not diverged.
+FINAL_RMSE_FACTOR = 2.0
+HOSTS = ("a", "b", "c")
+SYSIDS = (1, 2, 3)
+HOST_OF = {1: "b", 2: "c", 3: "c"}
+
+
+def _netns_permitted() -> str | None:
+    """None when this process may create network namespaces, else why not."""
+    if shutil.which("ip") is None:
+        return "the ip command (iproute2) is not installed"
+    if os.geteuid() != 0:
+        return "creating network namespaces needs root (CAP_NET_ADMIN)"
+    probe = f"hwprobe{secrets.token_hex(3)}"
+    made = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    if made.returncode != 0:
+        return f"ip netns add is not permitted here: {made.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    return None
+
+
+def _ip(*args: str) -> None:
+    done = subprocess.run(["ip", *args], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"ip {' '.join(args)}: {done.stderr.strip()}")
+
+
+def _free_subnet() -> ipaddress.IPv4Network:
+    """A random 10.x.y.0/24 that no interface or route of this namespace uses."""
+    used = subprocess.run(["ip", "-4", "route"], capture_output=True, text=True).stdout
+    used += subprocess.run(["ip", "-4", "addr"], capture_output=True, text=True).stdout
+    for _ in range(100):
+        net = ipaddress.IPv4Network(
+            f"10.{secrets.randbelow(100) + 150}.{secrets.randbelow(256)}.0/24"
+        )
+        prefix = str(net.network_address).rsplit(".", 1)[0] + "."
+        if prefix not in used:
+            return net
+    raise RuntimeError("no free 10.x.y.0/24")
+
+
+@dataclass
+class Hosts:
+    """Namespaces ``<token>-{a,b,c}`` on a bridge in ``<token>-br``; the test's own namespace
+    joins the bridge as the fourth host."""
+
+    token: str = field(default_factory=lambda: f"hw{secrets.token_hex(3)}")
+    subnet: ipaddress.IPv4Network = field(default_factory=_free_subnet)
+    made: list[str] = field(default_factory=list)
+    root_link: str = ""
+
+    def ns(self, host: str) -> str:
+        return f"{self.token}-{host}"
+
+    def address(self, host: str) -> str:
+        index = {"a": 1, "b": 2, "c": 3, "test": 9}[host]
+        return str(self.subnet.network_address + index)
+
+    def router(self, host: str) -> str:
+        return f"tcp/{self.address(host)}:{ROUTER_PORT}"
+
+    def create(self) -> None:
+        bridge = self.ns("br")
+        _ip("netns", "add", bridge)
+        self.made.append(bridge)
+        _ip("-n", bridge, "link", "add", "br0", "type", "bridge")
+        _ip("-n", bridge, "link", "set", "br0", "up")
+        for host in HOSTS:
+            name = self.ns(host)
+            _ip("netns", "add", name)
+            self.made.append(name)
+            _ip("-n", name, "link", "set", "lo", "up")
+            _ip("-n", name, "link", "add", "eth0", "type", "veth", "peer", "name", f"v{host}",
+                "netns", bridge)  # fmt: skip
+            self._attach(bridge, f"v{host}")
+            _ip("-n", name, "addr", "add", f"{self.address(host)}/24", "dev", "eth0")
+            _ip("-n", name, "link", "set", "eth0", "up")
+        # The test's namespace: a unique link name (this namespace is shared with other runs).
+        self.root_link = f"{self.token}t"
+        _ip("link", "add", self.root_link, "type", "veth", "peer", "name", "vtest", "netns", bridge)
+        self._attach(bridge, "vtest")
+        _ip("addr", "add", f"{self.address('test')}/24", "dev", self.root_link)
+        _ip("link", "set", self.root_link, "up")
+
+    @staticmethod
+    def _attach(bridge: str, link: str) -> None:
+        _ip("-n", bridge, "link", "set", link, "master", "br0")
+        _ip("-n", bridge, "link", "set", link, "up")
+
+    def spawn(self, host: str, name: str, args: list[str], log: Path) -> Proc:
+        """Run ``python -m …`` inside ``host``'s namespace (``ip netns exec`` execs it, so the
+        process id is the Python process's)."""
+        return spawn(name, ["ip", "netns", "exec", self.ns(host), sys.executable, *args], log)
+
+    def destroy(self) -> None:
+        if self.root_link:
+            subprocess.run(["ip", "link", "del", self.root_link], capture_output=True)
+        for name in reversed(self.made):
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+        self.made.clear()
+
+
+@dataclass
+class MultiHostFleet:
+    hosts: Hosts
+    directory: Path
+    routers: dict[str, Proc] = field(default_factory=dict)
+    sim: Proc | None = None
+    companions: dict[int, Proc] = field(default_factory=dict)
+    old: list[Proc] = field(default_factory=list)
+
+    def start_router(self, host: str, tag: str = "") -> Proc:
+        connect = {"a": (), "b": ("a",), "c": ("a", "b")}[host]
+        args = ["-m", "gcs", "router", "--listen", self.hosts.router(host)]
+        for other in connect:
+            args += ["--connect", self.hosts.router(other)]
+        log = self.directory / f"router-{host}{tag}.log"
+        proc = self.hosts.spawn(host, f"router-{host}", args, log)
+        wait_for(lambda: "listening" in proc.output() or not proc.alive(), 30, f"router {host}")
+        assert proc.alive(), proc.output()
+        self.routers[host] = proc
+        return proc
+
+    def client(self, host: str) -> list[str]:
+        return ["--zenoh-mode", "client", "--zenoh-connect", self.hosts.router(host)]
+
+    def start_companion(self, sysid: int) -> Proc:
+        host = HOST_OF[sysid]
+        args = [
+            "-m", "estimator", "--sysid", str(sysid),
+            "--mavlink", f"udpin:{self.hosts.address(host)}:{COMPANION_PORT + sysid - 1}",
+            *self.client(host), "--record", str(self.directory), "--lockstep", "--autostart",
+        ]  # fmt: skip
+        proc = self.hosts.spawn(host, f"companion-{sysid}", args,
+                                self.directory / f"companion-{sysid}.log")  # fmt: skip
+        self.companions[sysid] = proc
+        return proc
+
+    def start_sim(self) -> Proc:
+        hosts = ",".join(self.hosts.address(HOST_OF[s]) for s in SYSIDS)
+        args = [
+            "-m", "vehicle_sim", "--vehicles", "3", "--host", hosts,
+            "--companion-port", str(COMPANION_PORT), "--companion-bind-port", "0",
+            *self.client("a"), "--record", str(self.directory),
+            "--lockstep", "--start", "airborne", "--case", "spread", "--duration", str(RUN_S),
+            "--seed", str(SEED), "--lockstep-timeout", "5",
+        ]  # fmt: skip
+        self.sim = self.hosts.spawn("a", "sim", args, self.directory / "sim.log")
+        return self.sim
+
+    def procs(self) -> list[Proc]:
+        return [*self.companions.values(), *([self.sim] if self.sim else []),
+                *self.routers.values(), *self.old]  # fmt: skip
+
+    def stop_all(self) -> None:
+        for proc in self.procs():
+            proc.stop(5)
+
+    def logs(self) -> str:
+        return "\n".join(f"===== {p.name}\n{p.output()[-2500:]}" for p in self.procs())
+
+
+def _live(watcher: StatusWatcher, sysid: int) -> set[int]:
+    return set(watcher.latest(sysid).get("live", []))
+
+
+def _all_live(watcher: StatusWatcher, since: float) -> bool:
+    """Every companion's newest status (received after ``since``) lists all three as live."""
+    for s in SYSIDS:
+        history = watcher.history(s)
+        if (
+            not history
+            or history[-1][0] < since
+            or set(history[-1][1].get("live", [])) != set(SYSIDS)
+        ):
+            return False
+    return True
+
+
+@pytest.fixture
+def hosts() -> Iterator[Hosts]:
+    reason = _netns_permitted()
+    if reason is not None:
+        pytest.skip(reason)
+    made = Hosts()
+    try:
+        made.create()
+        yield made
+    finally:
+        made.destroy()
+
+
+def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
+    hosts: Hosts, tmp_path: Path
+) -> None:
+    scenario = paper_scenario("spread", 3, initial_state="paper_safe")
+    baseline = Fleet.allocate(tmp_path / "one-host", 3)
+    fleet = MultiHostFleet(hosts, tmp_path / "three-hosts")
+    fleet.directory.mkdir()
+    watcher: StatusWatcher | None = None
+    try:
+        # The one-host baseline runs beside the three-host fleet (lockstep: the load of one
+        # does not change the numbers of the other).
+        for sysid in SYSIDS:
+            baseline.start_companion(sysid, ["--lockstep", "--autostart"])
+        baseline.start_sim(
+            ["--lockstep", "--start", "airborne", "--case", "spread", "--duration",
+             str(BASELINE_S), "--seed", str(SEED), "--lockstep-timeout", "5"]
+        )  # fmt: skip
+
+        for host in HOSTS:
+            fleet.start_router(host)
+        watcher = StatusWatcher(
+            None, options=ZenohOptions(mode="client", connect=(hosts.router("a"),))
+        )
+        for sysid in SYSIDS:
+            fleet.start_companion(sysid)
+        fleet.start_sim()
+        started = time.monotonic()
+        wait_for(lambda: _all_live(watcher, started) or not fleet.sim.alive(), 60,
+                 "all three companions live in each other's status")  # fmt: skip
+        assert fleet.sim.alive(), fleet.logs()
+
+        kill_k = round(KILL_AFTER_S / scenario.dt_s)
+        wait_for(lambda: int(watcher.latest(1).get("k") or 0) >= kill_k, 120,
+                 f"companion 1 past k = {kill_k}")  # fmt: skip
+        assert _all_live(watcher, started), [watcher.latest(s).get("live") for s in SYSIDS]
+
+        # SIGKILL host C's router: companions 2 and 3 lose the fleet.
+        router_c = fleet.routers.pop("c")
+        router_c.kill()
+        fleet.old.append(router_c)
+        killed = time.monotonic()
+        wait_for(lambda: _live(watcher, 1) == {1}, 15,
+                 "companion 1 to see companions 2 and 3 gone")  # fmt: skip
+        k_outage = int(watcher.latest(1)["k"])
+
+        fleet.start_router("c", tag="-restarted")
+        restarted = time.monotonic()
+        wait_for(lambda: _all_live(watcher, restarted), RECONNECT_WALL_S,
+                 "companions 2 and 3 back in every live set after the restart")  # fmt: skip
+        reconnect_wall_s = time.monotonic() - restarted
+        k_back = int(watcher.latest(2)["k"])
+
+        wait_for(lambda: not baseline.sim.alive(), 120, "the baseline run to finish")
+        wait_for(lambda: not fleet.sim.alive(), 120, "the three-host run to finish")
+        for proc in [*baseline.companions.values(), *fleet.companions.values()]:
+            assert proc.stop(10) == 0, fleet.logs()
+    finally:
+        if watcher is not None:
+            watcher.close()
+        baseline.stop_all()
+        fleet.stop_all()
+
+    base = compute_run_metrics(run_data_from_records(baseline.directory, scenario, SYSIDS))
+    run = run_data_from_records(fleet.directory, scenario, SYSIDS)
+    multi = compute_run_metrics(run)
+    rmse_base = base["position_rmse_m"]["t50_200"]
+    rmse_multi = multi["position_rmse_m"]["t50_200"]
+    series = rmse_series(run)
+    whole = float(np.mean(series[run.t_s >= 50.0]))
+    final = float(np.mean(series[run.t_s >= RUN_S - 20.0]))
+    figures = (
+        f"RMSE[50,200] one host {rmse_base:.2f} m, three hosts {rmse_multi:.2f} m; "
+        f"[50,{RUN_S:g}] {whole:.2f} m, last 20 s {final:.2f} m; outage k {k_outage}, "
+        f"back by k {k_back} ({reconnect_wall_s:.1f} s wall after the restart, "
+        f"{restarted - killed:.1f} s after the kill); "
+        f"{len(run.t_s)} common steps"
+    )
+    print(figures)
+    assert abs(rmse_multi - rmse_base) <= 0.10 * rmse_base, figures
+    assert run.t_s[-1] >= RUN_S - 0.2, figures  # the fleet kept stepping to the end
+    assert whole <= RESTART_RMSE_FACTOR * rmse_base, figures
+    assert final <= FINAL_RMSE_FACTOR * rmse_base, figures
+    # After the restart every companion fused its peers' messages again.
+    records = {s: _records_after(fleet.directory / f"companion-{s}.jsonl", k_back) for s in SYSIDS}
+    for s, recs in records.items():
+        assert recs and all(len(r["fused"]) == 3 for r in recs[-50:]), (s, figures)
+
+
+def _records_after(path: Path, k: int) -> list[dict[str, Any]]:
+    out = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            if int(rec["k"]) > k:
+                out.append(rec)
+    return out
