@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=("127.0.0.1",),
         metavar="HOST[,HOST...]",
         help="host of the companion links: one for every vehicle, or one per vehicle "
-        "(companions on several machines); default 127.0.0.1",
+        "(companions on several machines)",
     )
     p.add_argument(
         "--companion-bind-host",

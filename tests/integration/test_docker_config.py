@@ -7,7 +7,9 @@
 - every service's command, run here with ``--check-config``, exits 0, and each program it names
   is one of the package's console scripts (else the image would not have it);
 - the wiring agrees: MAVLink ports between the simulator, companions and monitor, and every
-  Zenoh client points at the router's port.
+  Zenoh client points at the router's port;
+- docker/compose.multi-host.yaml (three hosts, one router each) passes the same checks, and its
+  hosts, routers and cross-host MAVLink links agree.
 """
 
 from __future__ import annotations
@@ -28,8 +30,22 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = REPO / "docker" / "compose.yaml"
+MULTI_HOST_FILE = REPO / "docker" / "compose.multi-host.yaml"
 DOCKERFILE = REPO / "docker" / "Dockerfile"
 SERVICES = ("router", "sim", "companion-1", "companion-2", "companion-3", "monitor")
+MULTI_HOST_SERVICES = (
+    "router-a",
+    "router-b",
+    "router-c",
+    "sim",
+    "companion-1",
+    "companion-2",
+    "companion-3",
+    "monitor",
+)
+#: Host of each service in the multi-host file (the router whose namespace it shares).
+MULTI_HOST_OF = {"sim": "a", "monitor": "a", "companion-1": "b", "companion-2": "c",
+                 "companion-3": "c"}  # fmt: skip
 #: Console script → the package run by ``python -m`` (pyproject's [project.scripts]).
 MODULES = {
     "hullwatch-gcs": "gcs",
@@ -76,6 +92,19 @@ def services() -> dict[str, Any]:
     assert done.returncode == 0, done.stderr
     resolved: dict[str, Any] = json.loads(done.stdout)["services"]
     return resolved
+
+
+@pytest.fixture(scope="module")
+def multi_host_services() -> dict[str, Any]:
+    done = _compose("config", "--format", "json", file=MULTI_HOST_FILE)
+    assert done.returncode == 0, done.stderr
+    resolved: dict[str, Any] = json.loads(done.stdout)["services"]
+    return resolved
+
+
+def _options(argv: Sequence[str], flag: str) -> list[str]:
+    """Every value given after ``flag``."""
+    return [argv[i + 1] for i, a in enumerate(argv) if a == flag and i + 1 < len(argv)]
 
 
 def _option(argv: Sequence[str], flag: str) -> str:
@@ -232,6 +261,80 @@ def test_wiring_agrees(services: dict[str, Any]) -> None:
     for name in ("sim", "companion-1", "companion-2", "companion-3"):
         assert _option(services[name]["command"], "--zenoh-mode") == "client", name
     assert "router" in services["sim"]["depends_on"]
+
+
+# ----------------------------------------------------------------------------- three hosts
+
+
+def test_multi_host_compose_config_is_valid(tmp_path: Path) -> None:
+    done = _compose("config", "-q", file=MULTI_HOST_FILE)
+    assert done.returncode == 0, done.stderr
+    text = MULTI_HOST_FILE.read_text(encoding="utf-8")
+    assert text.count("\n  sim:\n") == 1
+    broken = tmp_path / "compose.multi-host.yaml"
+    broken.write_text(text.replace("\n  sim:\n", "\n  sim:\n    no_such_key: 1\n"), "utf-8")
+    rejected = _compose("config", "-q", file=broken)
+    assert rejected.returncode != 0 and "no_such_key" in rejected.stderr
+
+
+def test_multi_host_layout(multi_host_services: dict[str, Any]) -> None:
+    """Three hosts = three routers' namespaces, wired pairwise by three networks; every other
+    service lives in its host's namespace."""
+    services = multi_host_services
+    assert set(services) == set(MULTI_HOST_SERVICES)
+    links = {"a": {"ab", "ac"}, "b": {"ab", "bc"}, "c": {"ac", "bc"}}
+    for host, networks in links.items():
+        router = services[f"router-{host}"]
+        assert set(router["networks"]) == networks, host
+        for network in networks:
+            assert router["networks"][network]["aliases"] == [f"host-{host}"], (host, network)
+    for name, host in MULTI_HOST_OF.items():
+        assert services[name]["network_mode"] == f"service:router-{host}", name
+        assert f"router-{host}" in services[name]["depends_on"], name
+
+
+@pytest.mark.parametrize("name", MULTI_HOST_SERVICES)
+def test_multi_host_command_checks_ok(multi_host_services: dict[str, Any], name: str) -> None:
+    program, *args = multi_host_services[name]["command"]
+    argv = [sys.executable, "-m", MODULES[program], *args, "--check-config"]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 0, f"service {name}: {program} {' '.join(args)}\n{done.stderr}"
+    assert "Traceback" not in done.stderr, done.stderr
+
+
+def test_multi_host_wiring_agrees(multi_host_services: dict[str, Any]) -> None:
+    services = multi_host_services
+    command = {name: services[name]["command"] for name in MULTI_HOST_SERVICES}
+    # Routers: B dials A, C dials A and B (a full mesh), each over a network they share.
+    dials = {"a": [], "b": ["tcp/host-a:7447"], "c": ["tcp/host-a:7447", "tcp/host-b:7447"]}
+    for host, expected in dials.items():
+        argv = command[f"router-{host}"]
+        assert _option(argv, "--listen") == "tcp/0.0.0.0:7447", host
+        assert _options(argv, "--connect") == expected, host
+        mine = set(services[f"router-{host}"]["networks"])
+        for endpoint in expected:
+            other = endpoint.split("/")[1].split(":")[0].removeprefix("host-")
+            assert mine & set(services[f"router-{other}"]["networks"]), (host, other)
+    # Every other process is a client of its own host's router.
+    for name in MULTI_HOST_OF:
+        assert _option(command[name], "--zenoh-connect") == "tcp/127.0.0.1:7447", name
+    for name in ("sim", "companion-1", "companion-2", "companion-3"):
+        assert _option(command[name], "--zenoh-mode") == "client", name
+    # MAVLink: vehicle i goes to the i-th --host, which is companion i's host.
+    hosts = _option(command["sim"], "--host").split(",")
+    base = int(_option(command["sim"], "--companion-port"))
+    assert int(_option(command["sim"], "--vehicles")) == len(hosts) == 3
+    for i in (1, 2, 3):
+        name = f"companion-{i}"
+        assert hosts[i - 1] == f"host-{MULTI_HOST_OF[name]}", (i, hosts)
+        assert int(_option(command[name], "--sysid")) == i
+        assert _option(command[name], "--mavlink") == f"udpin:0.0.0.0:{base + i - 1}"
+    # The sim reaches C's companions over ac and B's over ab: A shares a network with each.
+    for host in ("b", "c"):
+        assert set(services["router-a"]["networks"]) & set(services[f"router-{host}"]["networks"])
+    # GCS link inside host A.
+    assert _option(command["sim"], "--gcs-target") == "127.0.0.1:14550"
+    assert _option(command["monitor"], "--mavlink") == "udpin:127.0.0.1:14550"
 
 
 # ----------------------------------------------------------------------------- --check-config
