@@ -494,3 +494,60 @@ def test_check_config_names_a_missing_certificate(
     assert main(["--zenoh-config", str(config_file), "--check-config"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "listen_certificate" in err[0] and "gone.pem" in err[0], err
+
+
+# -------------------------------------------------------------------------- router to router
+
+
+def test_routers_on_two_hosts_link_over_mutual_tls(pki: Pki, tmp_path: Path) -> None:
+    """One router per host: B dials A over TLS with its certificate and password, and a client
+    of each meets the other through both; a router whose certificate another CA signed is
+    refused by A while B, started the same way, is admitted (the control)."""
+    users = {**USERS, "router-b": PASSWORD, "router-c": PASSWORD}
+    dictionary = write_dictionary(tmp_path / "users.txt", users)
+    a_endpoint = f"tls/127.0.0.1:{free_port()}"
+    b_endpoint = f"tls/127.0.0.1:{free_port()}"
+    c_endpoint = f"tls/127.0.0.1:{free_port()}"
+
+    def router_config(name: str, cert: Path, key: Path, listen: str, user: str | None) -> Path:
+        config = secure_config(
+            "router",
+            ca=pki.ca,
+            cert=cert,
+            key=key,
+            dictionary_file=dictionary,
+            user=user,
+            password=None if user is None else PASSWORD,
+            listen=[listen],
+        )
+        return write_config(tmp_path / f"{name}.json5", config)
+
+    a_config = router_config("a", pki.router_cert, pki.router_key, a_endpoint, None)
+    b_config = router_config("b", pki.router_cert, pki.router_key, b_endpoint, "router-b")
+    rogue_cert, rogue_key = pki.clients["rogue"]
+    c_config = router_config("c", rogue_cert, rogue_key, c_endpoint, "router-c")
+    uav1 = _client_config(pki, tmp_path, a_endpoint)
+    cert2, key2 = pki.clients["uav2"]
+    uav2 = write_config(
+        tmp_path / "uav2.json5",
+        secure_config("client", ca=pki.ca, cert=cert2, key=key2, user="uav2",
+                      password=PASSWORD, connect=[b_endpoint]),
+    )  # fmt: skip
+    with (
+        start_router(a_endpoint, "--zenoh-config", str(a_config)) as a,
+        start_router(b_endpoint, "--connect", a_endpoint, "--zenoh-config", str(b_config)) as b,
+    ):
+        b_zid = b.lines[0].split()[4]
+        assert wait_until(lambda: a.has(f"router {b_zid} connected"), 15.0), a.lines
+        with client(a_endpoint, uav1) as on_a, client(b_endpoint, uav2) as on_b:
+            assert_data_flows(on_a, on_b, "hullwatch/itest/uav/1/dekf")
+            assert_data_flows(on_b, on_a, "hullwatch/itest/uav/2/dekf")
+        with start_router(
+            c_endpoint, "--connect", a_endpoint, "--zenoh-config", str(c_config)
+        ) as c:
+            c_zid = c.lines[0].split()[4]
+            # B was admitted within 15 s of its start; C gets as long, and is not.
+            wait_until(lambda: a.has(f"router {c_zid} connected"), 15.0)
+            assert not a.has(f"router {c_zid} connected"), a.lines
+            assert c.proc.poll() is None  # a refused router keeps retrying, no crash
+    assert "security: tls, mtls, usrpwd" in a.lines[0]
