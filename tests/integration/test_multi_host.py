@@ -58,7 +58,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
 SEED = 3
 BASELINE_S = 200.0
-RUN_S = 260.0
+RUN_S = 270.0
 #: Host C's router is killed once companion 1 has stepped past this fleet time, so the
 #: [50, 200] s window the baseline is compared on is complete before the outage.
 KILL_AFTER_S = 201.0
@@ -184,17 +184,22 @@ class MultiHostFleet:
     companions: dict[int, Proc] = field(default_factory=dict)
     old: list[Proc] = field(default_factory=list)
 
-    def start_router(self, host: str, tag: str = "") -> Proc:
-        connect = {"a": (), "b": ("a",), "c": ("a", "b")}[host]
-        args = ["-m", "gcs", "router", "--listen", self.hosts.router(host)]
-        for other in connect:
-            args += ["--connect", self.hosts.router(other)]
-        log = self.directory / f"router-{host}{tag}.log"
-        proc = self.hosts.spawn(host, f"router-{host}", args, log)
-        wait_for(lambda: "listening" in proc.output() or not proc.alive(), 30, f"router {host}")
-        assert proc.alive(), proc.output()
-        self.routers[host] = proc
-        return proc
+    def start_routers(self, *hosts: str, tag: str = "") -> None:
+        """Start these hosts' routers at once (each retries the routers it dials until they
+        are up) and wait until every one listens."""
+        for host in hosts:
+            connect = {"a": (), "b": ("a",), "c": ("a", "b")}[host]
+            args = ["-m", "gcs", "router", "--listen", self.hosts.router(host)]
+            for other in connect:
+                args += ["--connect", self.hosts.router(other)]
+            log = self.directory / f"router-{host}{tag}.log"
+            self.routers[host] = self.hosts.spawn(host, f"router-{host}", args, log)
+        for host in hosts:
+            proc = self.routers[host]
+            wait_for(
+                lambda p=proc: "listening" in p.output() or not p.alive(), 30, f"router {host}"
+            )
+            assert proc.alive(), proc.output()
 
     def client(self, host: str) -> list[str]:
         return ["--zenoh-mode", "client", "--zenoh-connect", self.hosts.router(host)]
@@ -283,8 +288,7 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
              str(BASELINE_S), "--seed", str(SEED), "--lockstep-timeout", "5"]
         )  # fmt: skip
 
-        for host in HOSTS:
-            fleet.start_router(host)
+        fleet.start_routers(*HOSTS)
         watcher = StatusWatcher(
             None, options=ZenohOptions(mode="client", connect=(hosts.router("a"),))
         )
@@ -301,16 +305,14 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
                  f"companion 1 past k = {kill_k}")  # fmt: skip
         assert _all_live(watcher, started), [watcher.latest(s).get("live") for s in SYSIDS]
 
-        # SIGKILL host C's router: companions 2 and 3 lose the fleet.
+        # SIGKILL host C's router and start it again at once: companions 2 and 3 lose the
+        # fleet for as long as a router takes to start (the records show the gap).
         router_c = fleet.routers.pop("c")
         router_c.kill()
         fleet.old.append(router_c)
         killed = time.monotonic()
-        wait_for(lambda: _live(watcher, 1) == {1}, 15,
-                 "companion 1 to see companions 2 and 3 gone")  # fmt: skip
         k_outage = int(watcher.latest(1)["k"])
-
-        fleet.start_router("c", tag="-restarted")
+        fleet.start_routers("c", tag="-restarted")
         restarted = time.monotonic()
         wait_for(lambda: _all_live(watcher, restarted), RECONNECT_WALL_S,
                  "companions 2 and 3 back in every live set after the restart")  # fmt: skip
@@ -335,11 +337,18 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
     series = rmse_series(run)
     whole = float(np.mean(series[run.t_s >= 50.0]))
     final = float(np.mean(series[run.t_s >= RUN_S - 20.0]))
+    records = {
+        s: _records_after(fleet.directory / f"companion-{s}.jsonl", k_outage) for s in SYSIDS
+    }
+    alone = [int(r["k"]) for r in records[1] if r["live"] == [1]]
+    after = {s: [r for r in records[s] if int(r["k"]) > max(alone, default=k_outage)]
+             for s in SYSIDS}  # fmt: skip
     figures = (
         f"RMSE[50,200] one host {rmse_base:.2f} m, three hosts {rmse_multi:.2f} m; "
-        f"[50,{RUN_S:g}] {whole:.2f} m, last 20 s {final:.2f} m; outage k {k_outage}, "
-        f"back by k {k_back} ({reconnect_wall_s:.1f} s wall after the restart, "
-        f"{restarted - killed:.1f} s after the kill); "
+        f"[50,{RUN_S:g}] {whole:.2f} m, last 20 s {final:.2f} m; killed at k {k_outage}, "
+        f"{len(alone)} steps with companion 1 alone, back by k {k_back} "
+        f"({reconnect_wall_s:.1f} s wall after the restart, {restarted - killed:.1f} s to "
+        f"restart), {min(len(r) for r in after.values())} steps after; "
         f"{len(run.t_s)} common steps"
     )
     print(figures)
@@ -347,10 +356,15 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
     assert run.t_s[-1] >= RUN_S - 0.2, figures  # the fleet kept stepping to the end
     assert whole <= RESTART_RMSE_FACTOR * rmse_base, figures
     assert final <= FINAL_RMSE_FACTOR * rmse_base, figures
-    # After the restart every companion fused its peers' messages again.
-    records = {s: _records_after(fleet.directory / f"companion-{s}.jsonl", k_back) for s in SYSIDS}
-    for s, recs in records.items():
-        assert recs and all(len(r["fused"]) == 3 for r in recs[-50:]), (s, figures)
+    # The control: the outage was real. Companion 1 flew steps with only itself live, and
+    # companions 2 and 3 recorded none of those steps.
+    assert len(alone) >= 5, figures
+    for s in (2, 3):
+        assert not {int(r["k"]) for r in records[s]} & set(alone), (s, figures)
+    # After the restart every companion stepped on and fused all three peers' messages again.
+    for s, recs in after.items():
+        assert len(recs) >= 100, (s, len(recs), figures)
+        assert all(len(r["fused"]) == 3 for r in recs[-50:]), (s, figures)
 
 
 def _records_after(path: Path, k: int) -> list[dict[str, Any]]:
