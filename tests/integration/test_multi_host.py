@@ -10,11 +10,11 @@ a client of A's router that watches the companions' status.
 One test, two fleets at once, both in lockstep with the same seed:
 
 - a one-host baseline (peer mode on loopback, :class:`companion_testkit.Fleet`), 200 s;
-- the three-host fleet, ``RUN_S`` s: its RMSE over [50, 200] s must be within 10 % of the
-  baseline's; then host C's router is SIGKILLed and started again. C's companions drop out of
-  the live sets (the control: the outage is real) and must come back within
-  ``RECONNECT_WALL_S``, the fleet must keep stepping, and the tracking after the restart must
-  stay within the bounds explained at :data:`RESTART_RMSE_FACTOR`.
+- the three-host fleet: its RMSE over [50, 200] s must be within 10 % of the baseline's; then
+  host C's router is SIGKILLed and started again. C's companions drop out of the live sets (the
+  control: the outage is real) and must come back within ``RECONNECT_WALL_S``, the fleet must
+  keep stepping (``POST_STEPS`` more steps, then the simulator is stopped), and the tracking
+  after the restart must stay within the bounds explained at :data:`RESTART_RMSE_FACTOR`.
 
 Needs root (CAP_NET_ADMIN and ``ip netns``); skipped with the reason otherwise. Every namespace,
 link and process is removed in ``finally``; names carry a per-run token so parallel runs do not
@@ -58,22 +58,28 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
 SEED = 3
 BASELINE_S = 200.0
-RUN_S = 270.0
+#: The three-host run's --duration: a cap. The test stops the simulator ``POST_STEPS`` steps
+#: after C's companions are back (how long the outage lasts in fleet time depends on the load:
+#: the simulator steps on with companion 1 alone while C's router starts).
+RUN_S = 600.0
+POST_STEPS = 300
 #: Host C's router is killed once companion 1 has stepped past this fleet time, so the
 #: [50, 200] s window the baseline is compared on is complete before the outage.
 KILL_AFTER_S = 201.0
 RECONNECT_WALL_S = 30.0
 ROUTER_PORT = 7447
 COMPANION_PORT = 14540  # every host has its own port space: fixed ports are safe
-#: Bound on the mean RMSE over [50, RUN_S] s (the whole run, outage included) relative to the
-#: baseline's [50, 200] s figure. While C's companions are cut off they neither step nor
-#: publish, so the steps every companion recorded skip the outage; after the restart they
-#: resume from their last estimate, predicted over the gap, and fuse again. The pre-kill part
-#: (150 of the 210 s) is held to 10 %; the remaining 60 s may be worse while the filters
-#: re-converge, but a fleet that lost track (estimates drifting tens of metres away) would
-#: exceed 1.5× on its own.
+#: Bound on the mean RMSE over [50, end] s relative to the baseline's [50, 200] s figure, on
+#: the steps all three companions recorded: while C's companions are cut off they neither step
+#: nor record, so the outage itself (companion 1 alone) is not in it. After the restart they
+#: resume from their last estimate, predicted without ranges over the gap (200-500 steps here),
+#: and re-converge. The 151 s before the kill are held to 10 % above; 1.5x over the ~180 s
+#: then lets the ~30 s after the restart average up to about 4x the baseline (~24 m) while the
+#: filters re-converge, and fails a fleet whose estimates drifted away (tens of metres and
+#: growing). Measured: 1.02-1.09x.
 RESTART_RMSE_FACTOR = 1.5
-#: Bound on the RMSE over the last 20 s of the run: back to tracking, not just not diverged.
+#: Bound on the RMSE over the last 20 s of the run: back to tracking, not only not diverged
+#: (measured 1.2-1.4x, after outages of 190-520 steps).
 FINAL_RMSE_FACTOR = 2.0
 HOSTS = ("a", "b", "c")
 SYSIDS = (1, 2, 3)
@@ -317,10 +323,12 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
         wait_for(lambda: _all_live(watcher, restarted), RECONNECT_WALL_S,
                  "companions 2 and 3 back in every live set after the restart")  # fmt: skip
         reconnect_wall_s = time.monotonic() - restarted
-        k_back = int(watcher.latest(2)["k"])
-
+        k_back = int(watcher.latest(1)["k"])
+        k_end = k_back + POST_STEPS
+        wait_for(lambda: min(int(watcher.latest(s).get("k") or 0) for s in SYSIDS) >= k_end, 120,
+                 f"every companion past k = {k_end}")  # fmt: skip
+        assert fleet.sim.stop(10) == 0, fleet.logs()
         wait_for(lambda: not baseline.sim.alive(), 120, "the baseline run to finish")
-        wait_for(lambda: not fleet.sim.alive(), 120, "the three-host run to finish")
         for proc in [*baseline.companions.values(), *fleet.companions.values()]:
             assert proc.stop(10) == 0, fleet.logs()
     finally:
@@ -336,35 +344,59 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
     rmse_multi = multi["position_rmse_m"]["t50_200"]
     series = rmse_series(run)
     whole = float(np.mean(series[run.t_s >= 50.0]))
-    final = float(np.mean(series[run.t_s >= RUN_S - 20.0]))
+    final = float(np.mean(series[run.t_s >= run.t_s[-1] - 20.0]))
     records = {
         s: _records_after(fleet.directory / f"companion-{s}.jsonl", k_outage) for s in SYSIDS
     }
     alone = [int(r["k"]) for r in records[1] if r["live"] == [1]]
     after = {s: [r for r in records[s] if int(r["k"]) > max(alone, default=k_outage)]
              for s in SYSIDS}  # fmt: skip
+    alone_rmse = _rmse_alone(fleet.directory, records[1], set(alone))
     figures = (
         f"RMSE[50,200] one host {rmse_base:.2f} m, three hosts {rmse_multi:.2f} m; "
-        f"[50,{RUN_S:g}] {whole:.2f} m, last 20 s {final:.2f} m; killed at k {k_outage}, "
-        f"{len(alone)} steps with companion 1 alone, back by k {k_back} "
-        f"({reconnect_wall_s:.1f} s wall after the restart, {restarted - killed:.1f} s to "
-        f"restart), {min(len(r) for r in after.values())} steps after; "
+        f"[50,{run.t_s[-1]:.0f}] {whole:.2f} m, last 20 s {final:.2f} m; killed at k {k_outage}, "
+        f"{len(alone)} steps with companion 1 alone (its RMSE {alone_rmse:.2f} m), back by "
+        f"k {k_back} ({reconnect_wall_s:.1f} s wall after the restart, "
+        f"{restarted - killed:.1f} s to restart), "
+        f"{min(len(r) for r in after.values())} steps after; "
         f"{len(run.t_s)} common steps"
     )
     print(figures)
     assert abs(rmse_multi - rmse_base) <= 0.10 * rmse_base, figures
-    assert run.t_s[-1] >= RUN_S - 0.2, figures  # the fleet kept stepping to the end
+    assert run.t_s[-1] >= k_end * scenario.dt_s - 0.2, figures  # it kept stepping
     assert whole <= RESTART_RMSE_FACTOR * rmse_base, figures
     assert final <= FINAL_RMSE_FACTOR * rmse_base, figures
     # The control: the outage was real. Companion 1 flew steps with only itself live, and
     # companions 2 and 3 recorded none of those steps.
     assert len(alone) >= 5, figures
+    # ... and companion 1 kept tracking on its own ranges meanwhile (a single tracker's
+    # estimate is worse than the fused one, not lost).
+    assert alone_rmse <= 3.0 * rmse_base, figures
     for s in (2, 3):
         assert not {int(r["k"]) for r in records[s]} & set(alone), (s, figures)
     # After the restart every companion stepped on and fused all three peers' messages again.
     for s, recs in after.items():
-        assert len(recs) >= 100, (s, len(recs), figures)
+        assert len(recs) >= POST_STEPS // 2, (s, len(recs), figures)
         assert all(len(r["fused"]) == 3 for r in recs[-50:]), (s, figures)
+
+
+def _rmse_alone(directory: Path, records: list[dict[str, Any]], ks: set[int]) -> float:
+    """RMSE of one companion's estimates against truth over steps ``ks`` [m]."""
+    truth = {}
+    for line in (directory / "truth.jsonl").read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            k = int(rec["k"])
+            if k in ks:
+                truth[k] = {t["id"]: t["position_ned_m"] for t in rec["targets"]}
+    squared = [
+        float(np.sum((np.asarray(e["position_ned_m"]) - truth[int(r["k"])][e["id"]]) ** 2))
+        for r in records
+        if int(r["k"]) in truth
+        for e in r["estimates"]
+    ]
+    assert squared, "no step of the outage in truth.jsonl"
+    return float(np.sqrt(np.mean(squared)))
 
 
 def _records_after(path: Path, k: int) -> list[dict[str, Any]]:
