@@ -9,10 +9,11 @@
 #   docker compose -f docker/compose.multi-host.yaml up -d
 #   docker compose -f docker/compose.multi-host.yaml attach monitor   (detach: Ctrl-P Ctrl-Q)
 #
-# A "host" is one network namespace: its router's container, which the host's other services
-# share (network_mode: service:router-x), so each process reaches its own router on
-# 127.0.0.1:7447 as a Zenoh client. The hosts are wired by three point-to-point networks (ab, ac,
-# bc), on which each router answers to its host's name (host-a, host-b, host-c). Routers B and C
+# A "host" is one network namespace, held by a container that only waits (host-a, host-b,
+# host-c); the host's router and other services share it (network_mode: service:host-x), so
+# each process reaches its own router on 127.0.0.1:7447 as a Zenoh client, and a router can be
+# killed and started again without taking its host's network away. The hosts are wired by
+# three point-to-point networks (ab, ac, bc), on which each answers to its name. Routers B and C
 # dial A, and C dials B, so the routers form a full mesh; a router that restarts dials out again
 # and its clients reconnect. MAVLink crosses hosts: the simulator sends vehicle i's companion link
 # over UDP to the i-th --host (host-b, host-c, host-c), port 14540 + i - 1, where the companion
@@ -38,15 +39,26 @@ x-router-health: &router-health
   retries: 15
   start_period: 5s
 
+x-host: &host
+  <<: *hullwatch
+  command: ["python", "-c", "import signal; signal.pause()"]
+  restart: unless-stopped
+
 services:
+  host-a:
+    <<: *host
+    networks: [ab, ac]
+  host-b:
+    <<: *host
+    networks: [ab, bc]
+  host-c:
+    <<: *host
+    networks: [ac, bc]
+
   router-a:
     <<: *hullwatch
     command: ["hullwatch-gcs", "router", "--listen", "tcp/0.0.0.0:7447"]
-    networks:
-      ab:
-        aliases: [host-a]
-      ac:
-        aliases: [host-a]
+    network_mode: service:host-a
     healthcheck: *router-health
 
   router-b:
@@ -58,11 +70,7 @@ services:
       - tcp/0.0.0.0:7447
       - --connect
       - tcp/host-a:7447
-    networks:
-      ab:
-        aliases: [host-b]
-      bc:
-        aliases: [host-b]
+    network_mode: service:host-b
     healthcheck: *router-health
     depends_on:
       router-a:
@@ -79,11 +87,7 @@ services:
       - tcp/host-a:7447
       - --connect
       - tcp/host-b:7447
-    networks:
-      ac:
-        aliases: [host-c]
-      bc:
-        aliases: [host-c]
+    network_mode: service:host-c
     healthcheck: *router-health
     depends_on:
       router-a:
@@ -113,7 +117,7 @@ services:
       - client
       - --zenoh-connect
       - tcp/127.0.0.1:7447
-    network_mode: service:router-a
+    network_mode: service:host-a
     depends_on:
       router-a:
         condition: service_healthy
@@ -131,7 +135,7 @@ services:
       - client
       - --zenoh-connect
       - tcp/127.0.0.1:7447
-    network_mode: service:router-b
+    network_mode: service:host-b
     depends_on:
       router-b:
         condition: service_healthy
@@ -149,7 +153,7 @@ services:
       - client
       - --zenoh-connect
       - tcp/127.0.0.1:7447
-    network_mode: service:router-c
+    network_mode: service:host-c
     depends_on: &host-c
       router-c:
         condition: service_healthy
@@ -167,7 +171,7 @@ services:
       - client
       - --zenoh-connect
       - tcp/127.0.0.1:7447
-    network_mode: service:router-c
+    network_mode: service:host-c
     depends_on: *host-c
 
   monitor:
@@ -181,7 +185,7 @@ services:
       - tcp/127.0.0.1:7447
     tty: true
     stdin_open: true
-    network_mode: service:router-a
+    network_mode: service:host-a
     depends_on:
       router-a:
         condition: service_healthy

@@ -34,6 +34,9 @@ MULTI_HOST_FILE = REPO / "docker" / "compose.multi-host.yaml"
 DOCKERFILE = REPO / "docker" / "Dockerfile"
 SERVICES = ("router", "sim", "companion-1", "companion-2", "companion-3", "monitor")
 MULTI_HOST_SERVICES = (
+    "host-a",
+    "host-b",
+    "host-c",
     "router-a",
     "router-b",
     "router-c",
@@ -43,9 +46,11 @@ MULTI_HOST_SERVICES = (
     "companion-3",
     "monitor",
 )
-#: Host of each service in the multi-host file (the router whose namespace it shares).
-MULTI_HOST_OF = {"sim": "a", "monitor": "a", "companion-1": "b", "companion-2": "c",
-                 "companion-3": "c"}  # fmt: skip
+#: Host of each service in the multi-host file (the host-x container whose namespace it shares).
+MULTI_HOST_OF = {"router-a": "a", "router-b": "b", "router-c": "c", "sim": "a", "monitor": "a",
+                 "companion-1": "b", "companion-2": "c", "companion-3": "c"}  # fmt: skip
+#: What a host-x container runs: it only holds the host's network namespace.
+HOST_HOLDER = ["python", "-c", "import signal; signal.pause()"]
 #: Console script → the package run by ``python -m`` (pyproject's [project.scripts]).
 MODULES = {
     "hullwatch-gcs": "gcs",
@@ -278,22 +283,25 @@ def test_multi_host_compose_config_is_valid(tmp_path: Path) -> None:
 
 
 def test_multi_host_layout(multi_host_services: dict[str, Any]) -> None:
-    """Three hosts = three routers' namespaces, wired pairwise by three networks; every other
-    service lives in its host's namespace."""
+    """Three hosts = three namespaces held by host-x containers, wired pairwise by three
+    networks; every other service, its router included, lives in its host's namespace (so a
+    router restarts without taking its host's network away)."""
     services = multi_host_services
     assert set(services) == set(MULTI_HOST_SERVICES)
     links = {"a": {"ab", "ac"}, "b": {"ab", "bc"}, "c": {"ac", "bc"}}
     for host, networks in links.items():
-        router = services[f"router-{host}"]
-        assert set(router["networks"]) == networks, host
-        for network in networks:
-            assert router["networks"][network]["aliases"] == [f"host-{host}"], (host, network)
+        holder = services[f"host-{host}"]
+        assert set(holder["networks"]) == networks, host
+        assert holder["command"] == HOST_HOLDER, host
+        assert "network_mode" not in holder, host
     for name, host in MULTI_HOST_OF.items():
-        assert services[name]["network_mode"] == f"service:router-{host}", name
-        assert f"router-{host}" in services[name]["depends_on"], name
+        assert services[name]["network_mode"] == f"service:host-{host}", name
+        assert "networks" not in services[name] or not services[name]["networks"], name
+        if not name.startswith("router-"):
+            assert f"router-{host}" in services[name]["depends_on"], name
 
 
-@pytest.mark.parametrize("name", MULTI_HOST_SERVICES)
+@pytest.mark.parametrize("name", [s for s in MULTI_HOST_SERVICES if not s.startswith("host-")])
 def test_multi_host_command_checks_ok(multi_host_services: dict[str, Any], name: str) -> None:
     program, *args = multi_host_services[name]["command"]
     argv = [sys.executable, "-m", MODULES[program], *args, "--check-config"]
@@ -311,12 +319,12 @@ def test_multi_host_wiring_agrees(multi_host_services: dict[str, Any]) -> None:
         argv = command[f"router-{host}"]
         assert _option(argv, "--listen") == "tcp/0.0.0.0:7447", host
         assert _options(argv, "--connect") == expected, host
-        mine = set(services[f"router-{host}"]["networks"])
+        mine = set(services[f"host-{host}"]["networks"])
         for endpoint in expected:
             other = endpoint.split("/")[1].split(":")[0].removeprefix("host-")
-            assert mine & set(services[f"router-{other}"]["networks"]), (host, other)
+            assert mine & set(services[f"host-{other}"]["networks"]), (host, other)
     # Every other process is a client of its own host's router.
-    for name in MULTI_HOST_OF:
+    for name in [n for n in MULTI_HOST_OF if not n.startswith("router-")]:
         assert _option(command[name], "--zenoh-connect") == "tcp/127.0.0.1:7447", name
     for name in ("sim", "companion-1", "companion-2", "companion-3"):
         assert _option(command[name], "--zenoh-mode") == "client", name
@@ -331,7 +339,7 @@ def test_multi_host_wiring_agrees(multi_host_services: dict[str, Any]) -> None:
         assert _option(command[name], "--mavlink") == f"udpin:0.0.0.0:{base + i - 1}"
     # The sim reaches C's companions over ac and B's over ab: A shares a network with each.
     for host in ("b", "c"):
-        assert set(services["router-a"]["networks"]) & set(services[f"router-{host}"]["networks"])
+        assert set(services["host-a"]["networks"]) & set(services[f"host-{host}"]["networks"])
     # GCS link inside host A.
     assert _option(command["sim"], "--gcs-target") == "127.0.0.1:14550"
     assert _option(command["monitor"], "--mavlink") == "udpin:127.0.0.1:14550"
