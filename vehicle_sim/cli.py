@@ -315,6 +315,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(s, handler)
         drops = sim.dropped()
         print(f"hullwatch-sim: stopped at t = {sim.world.t_s:.1f} s; dropped {drops}", flush=True)
+        mavlink_in = {k: sim.endpoint.counters.get(k, 0) for k in ("datagrams", "received")}
+        print(f"hullwatch-sim: MAVLink input {mavlink_in}", flush=True)
     return 0
 
 
