@@ -324,11 +324,15 @@ class MavlinkLink:
                 continue
             now = self._clock()
             self.last_message_s = now
+            if name.startswith("UNKNOWN"):  # an id outside the dialect: no CRC to check it by
+                self._count("unknown_id")
+                continue
             fields = _fields(msg)
             target = fields.get("target_system")
             if target not in (None, 0, self.sysid):
                 self._count("other_target")
                 continue
+            self._count("received")
             self._note(name, fields, now)
             out.append(LinkMessage(name, fields, self.sysid, AUTOPILOT_COMPONENT, now))
         return out

@@ -7,9 +7,10 @@ from or to other system ids, oversized frames (a length field raised over the by
 several frames and junk in one 2,000-byte datagram) and MAVLink 1 frames.
 
 What a receiver must count is computed here with pymavlink itself (the parser every receiver
-uses): :func:`expected_reset` parses each datagram with a fresh parser (the simulator resets its
-parser per datagram), :func:`expected_stream` feeds the whole sequence to one parser (a
-pymavlink connection, UDP or TCP, keeps what a datagram left unfinished).
+uses): :func:`parse_each` parses each datagram with a fresh ``ardupilotmega`` parser (the
+simulator's, reset per datagram), :func:`parse_stream` feeds the whole sequence to one parser of
+the dialect pymavlink connections use (a connection, UDP or TCP, keeps what a datagram left
+unfinished).
 
 UDP sending is paced by the receiving socket's queue as the kernel reports it
 (``/proc/net/udp``): a datagram is sent only while fewer than ``queue_limit_bytes`` wait, so
@@ -27,10 +28,11 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v10 import ardupilotmega as mavlink1
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 N_DATAGRAMS = 100_000
@@ -44,18 +46,19 @@ class _Null:
         return None
 
 
-def encoder(sysid: int, compid: int, *, v1: bool = False) -> mavlink2.MAVLink:
-    module = mavlink1 if v1 else mavlink2
-    return module.MAVLink(_Null(), srcSystem=sysid, srcComponent=compid)
+def encoder(sysid: int, compid: int) -> mavlink2.MAVLink:
+    return mavlink2.MAVLink(_Null(), srcSystem=sysid, srcComponent=compid)
 
 
-def parser() -> mavlink2.MAVLink:
-    mav = mavlink2.MAVLink(_Null(), srcSystem=0, srcComponent=0)
+def parser(module: Any = mavlink2) -> Any:
+    """A robust parser of ``module``'s dialect (``mavutil.mavlink`` for a pymavlink connection:
+    its default dialect, ``all``, knows more ids than ``ardupilotmega``)."""
+    mav = module.MAVLink(_Null(), srcSystem=0, srcComponent=0)
     mav.robust_parsing = True
     return mav
 
 
-def command_frames(mav: mavlink2.MAVLink, target: int) -> list[bytes]:
+def command_frames(mav: mavlink2.MAVLink, target: int, *, v1: bool = False) -> list[bytes]:
     """Commands and setpoints to vehicle ``target`` with hostile values (as a GCS/companion)."""
     msgs = [
         mav.command_long_encode(target, 1, 400, 0, NAN, 0, 0, 0, 0, 0, 0),
@@ -78,10 +81,10 @@ def command_frames(mav: mavlink2.MAVLink, target: int) -> list[bytes]:
         mav.file_transfer_protocol_encode(0, target, 1, [255] * 251),
         mav.heartbeat_encode(6, 8, 0, 0, 0),
     ]
-    return [m.pack(mav) for m in msgs]
+    return _pack(mav, msgs, v1)
 
 
-def telemetry_frames(mav: mavlink2.MAVLink) -> list[bytes]:
+def telemetry_frames(mav: mavlink2.MAVLink, *, v1: bool = False) -> list[bytes]:
     """Autopilot telemetry with absurd values (as the autopilot would send to a companion/GCS)."""
     msgs = [
         mav.local_position_ned_encode(1000, NAN, 0, 0, 0, 0, 0),
@@ -97,7 +100,14 @@ def telemetry_frames(mav: mavlink2.MAVLink) -> list[bytes]:
         mav.command_ack_encode(400, 255, 255, 2**31 - 1, 77, 190),
         mav.statustext_encode(6, b"\xff" * 50),
     ]
-    return [m.pack(mav) for m in msgs]
+    return _pack(mav, msgs, v1)
+
+
+def _pack(mav: mavlink2.MAVLink, msgs: list[Any], v1: bool) -> list[bytes]:
+    """MAVLink 2 frames, or MAVLink 1 frames of the ids below 256 (the others have none)."""
+    if not v1:
+        return [m.pack(mav) for m in msgs]
+    return [m.pack(mav, force_mavlink1=True) for m in msgs if m.id < 256]
 
 
 def mutate(rng: random.Random, frame: bytes) -> bytes:
@@ -112,11 +122,11 @@ def mutate(rng: random.Random, frame: bytes) -> bytes:
         return bytes(data[: rng.randrange(1, len(data))])
     if choice == 2:  # oversized: the length field says more than the frame carries, junk behind
         data[1] = rng.randrange(data[1] + 1, 256) if data[1] < 255 else 255
-        return bytes(data) + os.urandom(rng.randrange(0, 40))
+        return bytes(data) + rng.randbytes(rng.randrange(0, 40))
     # oversized datagram: frames and junk to ~2,000 bytes
     parts = [bytes(data)]
     while sum(map(len, parts)) < 2000:
-        parts.append(frame if rng.random() < 0.5 else os.urandom(rng.randrange(1, 200)))
+        parts.append(frame if rng.random() < 0.5 else rng.randbytes(rng.randrange(1, 200)))
     return b"".join(parts)
 
 
@@ -135,23 +145,22 @@ def pool(seed: int, sender: Sender, size: int = 4000) -> list[bytes]:
     rng = random.Random(seed)
     own = encoder(sender.sysid, sender.compid)
     other = encoder((sender.sysid % 200) + 7, 42)
-    own_v1 = encoder(sender.sysid, sender.compid, v1=True)
     if sender.telemetry:
         valid = telemetry_frames(own)
         foreign = telemetry_frames(other)
-        v1 = telemetry_frames(own_v1)  # type: ignore[arg-type]
+        v1 = telemetry_frames(own, v1=True)
     else:
         valid = command_frames(own, sender.target)
         foreign = command_frames(own, sender.target + 50) + command_frames(other, sender.target)
-        v1 = command_frames(own_v1, sender.target)  # type: ignore[arg-type]
-    v1 = [f for f in v1 if f[0] == 0xFE]  # ids over 255 have no MAVLink 1 frame
+        v1 = command_frames(own, sender.target, v1=True)
+    assert v1 and all(f[0] == 0xFE for f in v1)
     out: list[bytes] = []
     for _ in range(size):
         kind = rng.randrange(8)
         if kind == 0:
-            out.append(os.urandom(rng.randrange(1, 300)))
+            out.append(rng.randbytes(rng.randrange(1, 300)))
         elif kind == 1:
-            out.append(bytes([0xFD]) + os.urandom(rng.randrange(0, 280)))
+            out.append(bytes([0xFD]) + rng.randbytes(rng.randrange(0, 280)))
         elif kind in (2, 3):
             out.append(mutate(rng, rng.choice(valid + v1)))
         elif kind == 4:
@@ -207,8 +216,9 @@ def parse_each(datagrams: Sequence[bytes]) -> list[list[Parsed] | None]:
 
 
 def parse_stream(chunks: Sequence[bytes]) -> tuple[list[Parsed], int]:
-    """The chunks parsed in order by one parser: (messages, exceptions raised)."""
-    mav = parser()
+    """The chunks parsed in order by one parser of a pymavlink connection's dialect:
+    (messages, exceptions raised)."""
+    mav = parser(mavutil.mavlink)
     out: list[Parsed] = []
     errors = 0
     for data in chunks:
@@ -216,7 +226,7 @@ def parse_stream(chunks: Sequence[bytes]) -> tuple[list[Parsed], int]:
             out.extend(_parsed(m) for m in mav.parse_buffer(data) or [])
         except Exception:
             errors += 1
-            mav = parser()
+            mav = parser(mavutil.mavlink)
     return out, errors
 
 

@@ -8,11 +8,15 @@ exactly what pymavlink makes of the datagrams (computed here with pymavlink: see
 
 from __future__ import annotations
 
+import contextlib
 import re
+import socket
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -20,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "integration"))
 
 import mavlink_fuzz as fz
+from companion_testkit import Fleet, StatusWatcher, wait_for
 from sim_testkit import Client, companion_client, gcs_client, running_sim
 
 pytestmark = [pytest.mark.timeout(240)]
@@ -134,3 +139,202 @@ def test_simulator_links_count_100k_fuzzed_datagrams_each() -> None:
         assert got[key] == expected[key], (key, got, expected)
     assert 0 < got["datagrams"] - expected["datagrams"] <= extra, (got, expected)
     print(f"simulator: 3 x {fz.N_DATAGRAMS} datagrams in {fuzz_s:.1f} s; {dict(expected)}")
+
+
+# --------------------------------------------------------------------------- the companion
+
+
+def _link_expected(messages: list[fz.Parsed], sysid: int) -> Counter[str]:
+    """The companion link's counters (estimator/mavlink_link.py) for a parsed stream."""
+
+    def classify(m: fz.Parsed) -> str:
+        if m.name == "BAD_DATA":
+            return "bad_signature" if "signature" in m.reason else "bad_data"
+        if (m.src_system, m.src_component) != (sysid, 1):
+            return "other_source"
+        if m.name.startswith("UNKNOWN"):
+            return "unknown_id"
+        if m.target_system not in (None, 0, sysid):
+            return "other_target"
+        return "received"
+
+    return fz.tally(messages, classify)
+
+
+# Counts that follow from the bytes alone. How many BAD_DATA pymavlink 2.4.50 makes of the same
+# bytes depends on how they were read: the 100,000 datagrams of seed 21 give 212,414 BAD_DATA
+# drained one datagram at a time and 209,571 read greedily (every frame identical either way).
+_EXACT_KEYS = ("received", "bad_signature", "other_source", "unknown_id", "other_target")
+
+
+def _assert_bad_data(got: int, drained_each: int) -> None:
+    """BAD_DATA counted: within 3 % of the count of a parser drained per datagram."""
+    assert abs(got - drained_each) <= 0.03 * drained_each, (got, drained_each)
+
+
+def _autopilot_heartbeat(sysid: int, custom_mode: int, armed: bool) -> bytes:
+    mav = fz.encoder(sysid, 1)
+    return mav.heartbeat_encode(2, 3, 129 if armed else 1, custom_mode, 4).pack(mav)
+
+
+# pymavlink reads a TCP stream in pieces of the bytes its parser asks for, so hostile bytes are
+# parsed about 780 datagrams/s on this 2-core machine (100,000 took 128 s): the TCP link gets
+# 20,000, the same mix.
+_TCP_DATAGRAMS = 20_000
+
+
+class _TcpAutopilot:
+    """A TCP server the companion dials (``tcp:``); it accepts every (re)connection, keeps the
+    newest, and discards what the companion sends."""
+
+    def __init__(self) -> None:
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.bind(("127.0.0.1", 0))
+        self.server.listen(4)
+        self.port = int(self.server.getsockname()[1])
+        self.peer: socket.socket | None = None
+        self.accepted = 0
+        self._closed = False
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while not self._closed:
+            try:
+                sock, _ = self.server.accept()
+            except OSError:
+                return
+            self.peer = sock
+            self.accepted += 1
+            threading.Thread(target=_discard, args=(sock,), daemon=True).start()
+
+    def send(self, data: bytes) -> None:
+        peer = self.peer
+        if peer is not None:
+            with contextlib.suppress(OSError):  # a reconnect in progress
+                peer.sendall(data)
+
+    def close(self) -> None:
+        self._closed = True
+        self.server.close()
+        if self.peer is not None:
+            self.peer.close()
+
+
+def _settled(watcher: StatusWatcher, sysid: int, key: str) -> dict[str, Any]:
+    """The companion's status once two statuses published after now agree on ``key``."""
+    since = time.monotonic()
+    box: list[dict[str, Any]] = []
+
+    def stable() -> bool:
+        fresh = [b for t, b in watcher.history(sysid) if t > since]
+        if len(fresh) >= 2 and fresh[-1][key] == fresh[-2][key]:
+            box.append(fresh[-1])
+            return True
+        return False
+
+    wait_for(stable, 20, f"{key} to settle")
+    return box[-1]
+
+
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_companion_autopilot_link_counts_100k_fuzzed_datagrams(
+    tmp_path: Path, transport: str
+) -> None:
+    sysid = 1
+    fleet = Fleet.allocate(tmp_path / "run", 1)
+    watcher = StatusWatcher(fleet, hub=True)
+    tcp = _TcpAutopilot() if transport == "tcp" else None
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        seed = 21 if transport == "udp" else 22
+        datagrams = fz.pool(seed, fz.Sender(sysid, 1, 0, telemetry=True))
+        n = fz.N_DATAGRAMS if tcp is None else _TCP_DATAGRAMS
+        chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, n)]
+        expected = _link_expected(fz.parse_stream(chunks)[0], sysid)
+        hello, bye = _autopilot_heartbeat(sysid, 0, False), _autopilot_heartbeat(sysid, 4, True)
+
+        def send(data: bytes) -> None:
+            if tcp is not None:
+                tcp.send(data)
+            else:
+                udp.sendto(data, ("127.0.0.1", fleet.companion_base))
+
+        url = fleet.mavlink_url(sysid) if tcp is None else f"tcp:127.0.0.1:{tcp.port}"
+        proc = fleet.start_companion(sysid, ["--mavlink", url])
+        wait_for(lambda: bool(watcher.latest(sysid)), 30, "the companion's status")
+
+        # Control: a valid HEARTBEAT is taken before the fuzz (sent until it is counted).
+        def counted_hello() -> bool:
+            if watcher.latest(sysid).get("link_counters", {}).get("received", 0) >= 1:
+                return True
+            send(hello)
+            return False
+
+        wait_for(counted_hello, 20, "the first HEARTBEAT counted")
+        before = Counter(_settled(watcher, sysid, "link_counters")["link_counters"])
+        assert watcher.latest(sysid)["mode"] == 0
+        started = time.monotonic()
+        if tcp is not None:
+            for chunk in chunks:
+                tcp.send(chunk)
+        else:
+            drops = fz.send_paced(
+                ("127.0.0.1", fleet.companion_base), chunks, alive=proc.alive, wall_s=90
+            )
+            assert drops == 0, f"the kernel dropped {drops} datagrams"
+        sent_s = time.monotonic() - started
+        want = before + expected
+
+        def counted() -> bool:
+            got = watcher.latest(sysid).get("link_counters", {})
+            return all(got.get(k, 0) >= want[k] for k in _EXACT_KEYS)
+
+        try:
+            wait_for(counted, 30, "the companion to count the fuzz")
+        except AssertionError:
+            got = watcher.latest(sysid).get("link_counters", {})
+            raise AssertionError(
+                f"sent in {sent_s:.1f} s; counted {got}, want {dict(want)}"
+            ) from None
+        fuzz_s = time.monotonic() - started
+        assert proc.alive(), proc.output()[-3000:]
+        # The first HEARTBEAT may complete a frame the fuzz left unfinished (a stream parser
+        # keeps it), as an autopilot's 1 Hz HEARTBEAT would: send it until it is taken.
+        beats = [0]
+
+        def taken() -> bool:
+            if watcher.latest(sysid).get("mode") == 4:
+                return True
+            send(bye)
+            beats[0] += 1
+            return False
+
+        wait_for(taken, 20, "mode 4 after the fuzz")
+        status = watcher.latest(sysid)
+        assert status["armed"] is True
+        got = Counter(status["link_counters"])
+        for key in _EXACT_KEYS:
+            if key != "received":
+                assert got[key] == want[key], (key, dict(got), dict(want))
+        assert 1 <= got["received"] - want["received"] <= beats[0], (dict(got), dict(want))
+        bad = got["bad_data"] - before["bad_data"]
+        if tcp is None:
+            _assert_bad_data(bad, expected["bad_data"])
+        else:  # pymavlink reads a stream a frame's bytes at a time: more, smaller BAD_DATA
+            assert bad >= expected["bad_data"], (bad, dict(expected))
+        assert got.get("recv_error", 0) == 0
+        assert status["dropped"].get("telemetry_value", 0) > 0, status["dropped"]
+        print(f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
+              f"{fuzz_s:.1f} s; {dict(got)}; dropped {status['dropped']}")  # fmt: skip
+    finally:
+        watcher.close()
+        fleet.stop_all()
+        udp.close()
+        if tcp is not None:
+            tcp.close()
+
+
+def _discard(sock: socket.socket) -> None:
+    with contextlib.suppress(OSError):
+        while sock.recv(65536):
+            pass
