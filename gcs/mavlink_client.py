@@ -883,6 +883,8 @@ class MavlinkClient:
         if mtype == "BAD_DATA":
             self.counters.add("bad_data")
             return
+        if mtype.startswith("UNKNOWN"):  # an id outside the dialect: forwarded, recorded, counted
+            self.counters.add("unknown_id")
         link.frames += 1
         raw = msg.get_msgbuf()
         if raw:
@@ -928,12 +930,18 @@ class MavlinkClient:
             view.heartbeats += 1
             view.last_heartbeat_s = now
         elif mtype == "GLOBAL_POSITION_INT":
+            if abs(msg.lat) > 900_000_000 or abs(msg.lon) > 1_800_000_000:
+                self.counters.add("invalid_values")  # a latitude of 214°: not a position
+                return
             view.lat_deg = msg.lat * 1e-7
             view.lon_deg = msg.lon * 1e-7
             view.altitude_m = msg.alt * 1e-3
             view.height_m = msg.relative_alt * 1e-3
             view.ground_speed_mps = float(msg.vx**2 + msg.vy**2) ** 0.5 * 1e-2
         elif mtype == "LOCAL_POSITION_NED":
+            if not all(math.isfinite(float(v)) for v in (msg.x, msg.y, msg.z, msg.vx, msg.vy)):
+                self.counters.add("invalid_values")  # NaN/Inf would reach the JSON snapshot
+                return
             view.local_ned_m = (float(msg.x), float(msg.y), float(msg.z))
             if view.ground_speed_mps is None:
                 view.ground_speed_mps = float(msg.vx**2 + msg.vy**2) ** 0.5
@@ -1129,6 +1137,11 @@ class TlogRecorder:
     def url(self) -> str:
         """The links' URLs, comma separated."""
         return ", ".join(u.text for u in self._client.urls)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """What the links dropped or flagged (``bad_data``, ``unknown_id``, ``recv_errors`` …)."""
+        return dict(self._client.counters.values)
 
     def links(self) -> list[LinkStatus]:
         """Every link's state."""

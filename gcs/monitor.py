@@ -293,11 +293,13 @@ def snapshot(
     fleet: str | None,
     invalid: int = 0,
     links: Sequence[LinkStatus] = (),
+    counters: Mapping[str, int] | None = None,
 ) -> dict[str, Any]:
     """The monitor's state as a JSON-able dict (what ``--json`` prints and the table shows).
 
     ``now_s`` is the same monotonic clock as the views' and statuses' times; ``links`` the
-    client's inputs and outputs (``links`` in the dict).
+    client's inputs and outputs (``links`` in the dict); ``counters`` what the client dropped or
+    flagged (``bad_data``, ``unknown_id``, …; ``mavlink_counters`` in the dict).
     """
     phase = _phase_errors(statuses)
     truth_pos = _truth_targets(truth)
@@ -392,6 +394,7 @@ def snapshot(
             }
             for link in links
         ],
+        "mavlink_counters": dict(counters or {}),
         "vehicles": vehicles,
         "targets": targets,
         "summary": summary,
@@ -635,6 +638,7 @@ def _snap(
         fleet=None if feed is None else feed.fleet,
         invalid=invalid,
         links=client.links(),
+        counters=client.counters.values,
     )
 
 

@@ -195,9 +195,11 @@ def run(args: argparse.Namespace) -> int:
         if status_file is not None:
             status_file.close()
     seen = ", ".join(f"{s}: {n}" for s, n in sorted(recorder.heartbeats.items())) or "none"
+    counters = recorder.counters
     print(
         f"{_PROG}: {recorder.packets} packets ({recorder.bytes_written} bytes); "
-        f"heartbeats per sysid {seen}",
+        f"heartbeats per sysid {seen}; bad data {counters.get('bad_data', 0)}, "
+        f"unknown ids {counters.get('unknown_id', 0)}",
         flush=True,
     )
     return EXIT_OK

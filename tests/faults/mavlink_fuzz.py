@@ -189,17 +189,20 @@ class Parsed:
     src_component: int
     target_system: int | None
     reason: str = ""
+    size: int = 0  # bytes of the frame
 
 
 def _parsed(msg: object) -> Parsed:
     name = msg.get_type()  # type: ignore[attr-defined]
+    size = len(msg.get_msgbuf())  # type: ignore[attr-defined]
     if name == "BAD_DATA":
-        return Parsed(name, -1, -1, None, str(getattr(msg, "reason", "")))
+        return Parsed(name, -1, -1, None, str(getattr(msg, "reason", "")), size)
     return Parsed(
         name,
         int(msg.get_srcSystem()),  # type: ignore[attr-defined]
         int(msg.get_srcComponent()),  # type: ignore[attr-defined]
         getattr(msg, "target_system", None),
+        size=size,
     )
 
 

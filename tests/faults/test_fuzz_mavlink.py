@@ -9,12 +9,17 @@ exactly what pymavlink makes of the datagrams (computed here with pymavlink: see
 from __future__ import annotations
 
 import contextlib
+import json
+import queue
 import re
+import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "integration"))
 
 import mavlink_fuzz as fz
 from companion_testkit import Fleet, StatusWatcher, wait_for
-from sim_testkit import Client, companion_client, gcs_client, running_sim
+from sim_testkit import REPO, Client, companion_client, free_ports, gcs_client, running_sim
 
 pytestmark = [pytest.mark.timeout(240)]
 
@@ -237,9 +242,7 @@ def _settled(watcher: StatusWatcher, sysid: int, key: str) -> dict[str, Any]:
 
 
 @pytest.mark.parametrize("transport", ["udp", "tcp"])
-def test_companion_autopilot_link_counts_100k_fuzzed_datagrams(
-    tmp_path: Path, transport: str
-) -> None:
+def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transport: str) -> None:
     sysid = 1
     fleet = Fleet.allocate(tmp_path / "run", 1)
     watcher = StatusWatcher(fleet, hub=True)
@@ -338,3 +341,185 @@ def _discard(sock: socket.socket) -> None:
     with contextlib.suppress(OSError):
         while sock.recv(65536):
             pass
+
+
+# --------------------------------------------------------------------------- monitor, recorder
+
+
+# The ground-station client parses and handles every frame in pure Python: about 2,000 frames/s
+# for the monitor on this loaded 2-core machine (100,000 datagrams, 116,000 frames, were not
+# through in 60 s): the monitor and the recorder get 30,000 datagrams each, the same mix.
+_GCS_DATAGRAMS = 30_000
+
+
+def _gcs_expected(messages: list[fz.Parsed]) -> Counter[str]:
+    """What a ground-station client (gcs/mavlink_client.py) counts: every frame but BAD_DATA is
+    a frame (forwarded, recorded), ids outside the dialect also count as ``unknown_id``."""
+    out: Counter[str] = Counter()
+    for m in messages:
+        if m.name == "BAD_DATA":
+            out["bad_data"] += 1
+            continue
+        out["frames"] += 1
+        out["tlog_bytes"] += 8 + m.size  # a tlog entry: 8-byte time stamp, the frame
+        if m.name.startswith("UNKNOWN"):
+            out["unknown_id"] += 1
+    return out
+
+
+def _gcs_proc(*argv: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "gcs", *argv],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _stop(proc: subprocess.Popen[str]) -> tuple[str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()
+
+
+def _vehicle_heartbeat(sysid: int, armed: bool) -> bytes:
+    return _autopilot_heartbeat(sysid, 4 if armed else 0, armed)
+
+
+def test_monitor_counts_fuzzed_datagrams() -> None:
+    port = free_ports(1)[0]
+    seed = 31
+    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
+    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
+    hello, bye = _vehicle_heartbeat(99, False), _vehicle_heartbeat(98, True)
+    proc = _gcs_proc("monitor", "--json", "--no-zenoh", "--interval", "0.2",
+                     "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{port}")  # fmt: skip
+    lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.put(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    latest: list[dict[str, Any]] = [{}]
+
+    def snap_until(predicate: Callable[[dict[str, Any]], bool], send: bytes | None) -> int:
+        """Read snapshots until one satisfies ``predicate`` (sending ``send`` meanwhile)."""
+        sent = 0
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                latest[0] = json.loads(lines.get(timeout=0.5))
+            except queue.Empty:
+                assert proc.poll() is None, _stop(proc)
+                continue
+            if predicate(latest[0]):
+                return sent
+            if send is not None:
+                udp.sendto(send, ("127.0.0.1", port))
+                sent += 1
+        raise AssertionError(f"monitor: no such snapshot; last {latest[0]}")
+
+    def armed(snap: dict[str, Any], sysid: int) -> bool | None:
+        own = [v for v in snap.get("vehicles", []) if v["sysid"] == sysid]
+        return bool(own[0]["armed"]) if own else None
+
+    try:
+        # Control: the vehicle appears (disarmed) before the fuzz.
+        hellos = snap_until(lambda s: armed(s, 99) is False, hello)
+        started = time.monotonic()
+        drops = fz.send_paced(("127.0.0.1", port), chunks, alive=lambda: proc.poll() is None,
+                              wall_s=90)  # fmt: skip
+        assert drops == 0, f"the kernel dropped {drops} datagrams"
+        # A vehicle that speaks only after the fuzz shows (armed): pymavlink parses in order, so
+        # everything before it has been counted too.
+        byes = snap_until(lambda s: armed(s, 98) is True, bye)
+        fuzz_s = time.monotonic() - started
+        assert proc.poll() is None
+        snap = latest[0]
+    finally:
+        _, err = _stop(proc)
+        reader.join(timeout=5)
+        udp.close()
+    assert "Traceback" not in err, err
+    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
+    assert errors == 0
+    want = _gcs_expected(messages)
+    counters = snap["mavlink_counters"]
+    frames = snap["links"][0]["frames"]
+    # Snapshots are taken between polls: the last HEARTBEATs may still be on their way.
+    assert want["frames"] - byes <= frames <= want["frames"], (frames, dict(want))
+    assert counters.get("unknown_id", 0) == want["unknown_id"], (counters, dict(want))
+    _assert_bad_data(counters.get("bad_data", 0), want["bad_data"])
+    assert counters.get("recv_errors", 0) == 0, counters
+    assert counters.get("invalid_values", 0) > 0, counters  # NaN positions, 214° latitudes
+    print(f"monitor: {len(chunks)} in {fuzz_s:.1f} s; frames {frames}, {counters}")
+
+
+def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
+    port = free_ports(1)[0]
+    seed = 41
+    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
+    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
+    fuzz_bytes = _gcs_expected(fz.parse_stream(chunks)[0])["tlog_bytes"]
+    tlog = tmp_path / "mavlink.tlog"
+    proc = _gcs_proc("record", str(tmp_path), "--no-zenoh", "--mavlink",
+                     f"udpin:127.0.0.1:{port}")  # fmt: skip
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    hello, bye = _vehicle_heartbeat(99, False), _vehicle_heartbeat(98, True)
+
+    def size() -> int:
+        assert proc.poll() is None, _stop(proc)
+        return tlog.stat().st_size if tlog.exists() else 0
+
+    def until_written(data: bytes, wall_s: float) -> int:
+        """Send ``data`` until the tlog ends with it (flushed every second); how often."""
+        sent = 0
+        deadline = time.monotonic() + wall_s
+        while True:
+            udp.sendto(data, ("127.0.0.1", port))
+            sent += 1
+            grew = time.monotonic() + 2.0
+            start = size()
+            while size() == start and time.monotonic() < grew:
+                time.sleep(0.05)
+            if tlog.exists() and tlog.read_bytes()[-len(data) :] == data:
+                return sent
+            assert time.monotonic() < deadline, f"{data.hex()} never recorded"
+
+    try:
+        wait_for(lambda: fz.udp_socket_state(port) is not None, 20, "the recorder's socket")
+        hellos = until_written(hello, 20)  # control: recorded before the fuzz
+        wait_for(lambda: size() == 29 * hellos, 10, "every HEARTBEAT sent recorded")
+        started = time.monotonic()
+        drops = fz.send_paced(("127.0.0.1", port), chunks, alive=lambda: proc.poll() is None,
+                              wall_s=90)  # fmt: skip
+        assert drops == 0, f"the kernel dropped {drops} datagrams"
+        # pymavlink keeps what it read and has not parsed yet: the file tells when it is done.
+        wait_for(lambda: size() >= 29 * hellos + fuzz_bytes, 90, "the fuzz recorded")
+        fuzz_s = time.monotonic() - started
+        byes = until_written(bye, 20)  # a valid frame after the fuzz is recorded
+    finally:
+        out, err = _stop(proc)
+        udp.close()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
+    assert errors == 0
+    want = _gcs_expected(messages)
+    summary = out.strip().splitlines()[-1]
+    match = re.search(r"(\d+) packets .*bad data (\d+), unknown ids (\d+)", summary)
+    assert match, summary
+    packets, bad, unknown = (int(g) for g in match.groups())
+    assert packets == want["frames"], (summary, dict(want))
+    assert unknown == want["unknown_id"], (summary, dict(want))
+    assert tlog.stat().st_size == want["tlog_bytes"]
+    _assert_bad_data(bad, want["bad_data"])
+    print(f"recorder: {len(chunks)} in {fuzz_s:.1f} s; {summary}")
