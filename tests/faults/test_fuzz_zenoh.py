@@ -39,7 +39,7 @@ from estimator.wire import (
 pytestmark = [pytest.mark.timeout(240)]
 
 FLEET = "default"
-N_PER_KEY = 100_000
+N_PER_KEY = 50_000  # 100,000 per key took 95 s here: the 4-minute budget of tests/faults
 BAD_FLOATS = (float("nan"), float("inf"), float("-inf"))
 
 
