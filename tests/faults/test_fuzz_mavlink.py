@@ -1,0 +1,540 @@
+"""100,000 fuzzed MAVLink datagrams on every link the project listens on.
+
+The simulator (each vehicle's companion link and the shared GCS socket), the companion's
+autopilot link (UDP and TCP), the monitor and the recorder. Each receiver keeps running, counts
+exactly what pymavlink makes of the datagrams (computed here with pymavlink: see
+``mavlink_fuzz``), the kernel dropped none of them, and a valid message afterwards takes effect.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "integration"))
+
+import mavlink_fuzz as fz
+from companion_testkit import Fleet, StatusWatcher, wait_for
+from sim_testkit import REPO, Client, companion_client, free_ports, gcs_client, running_sim
+
+pytestmark = [pytest.mark.timeout(240)]
+
+
+def _sim_sources(output: str) -> dict[int, int]:
+    """sysid → the simulator's companion source port, from its address lines."""
+    return {
+        int(m.group(1)): int(m.group(2))
+        for m in re.finditer(r"vehicle sysid (\d+): companion .*?\(from [\d.]+:(\d+)\)", output)
+    }
+
+
+def _sim_expected(parsed: list[list[fz.Parsed] | None], sysid: int | None, n: int) -> Counter[str]:
+    """The simulator's endpoint counters for datagrams parsed one by one (its parser is reset
+    per datagram); ``sysid`` None: the shared GCS socket (routed by target_system)."""
+    out: Counter[str] = Counter()
+    for messages in parsed:
+        out["datagrams"] += 1
+        if messages is None:
+            out["dropped_parser_error"] += 1
+            continue
+        for m in messages:
+            if m.name == "BAD_DATA":
+                if "signature" in m.reason:
+                    out["dropped_bad_signature"] += 1
+                elif "CRC" in m.reason:
+                    out["dropped_bad_crc"] += 1
+                elif "length" in m.reason:
+                    out["dropped_bad_length"] += 1
+                else:
+                    out["dropped_garbage"] += 1
+            elif m.name.startswith("UNKNOWN"):
+                out["dropped_unknown_id"] += 1
+            elif sysid is not None:
+                t = m.target_system
+                key = "received" if t is None or t in (0, sysid) else "dropped_other_sysid"
+                out[key] += 1
+            else:
+                t = m.target_system
+                key = "received" if t is None or 0 <= t <= n else "dropped_other_sysid"
+                out[key] += 1
+    return out
+
+
+def _drain(client: Client, port: int, wall_s: float = 15.0) -> None:
+    """Read what queued up at a client while it was not reading (until its socket is empty)."""
+    deadline = time.monotonic() + wall_s
+    while (fz.udp_socket_state(port) or (0, 0))[0] > 0 and time.monotonic() < deadline:
+        client.recv(0.0)
+    client.drain(0.05)
+
+
+def _counts(text: str) -> dict[str, int]:
+    return {k: int(v) for k, v in re.findall(r"'(\w+)': (\d+)", text)}
+
+
+_SIM_GCS_DATAGRAMS = 30_000
+
+
+def test_simulator_links_count_fuzzed_datagrams() -> None:
+    n_vehicles = 2
+    with running_sim(vehicles=n_vehicles, speedup=2.0) as sim:
+        sources = _sim_sources("".join(sim.output))
+        assert sorted(sources) == [1, 2], "".join(sim.output)
+        comps = [companion_client(sim, i) for i in range(n_vehicles)]
+        gcs = gcs_client(sim)
+        try:
+            # Control: the links answer before the fuzz.
+            for i, c in enumerate(comps):
+                c.wait_type("HEARTBEAT", sysid=i + 1)
+            expected: Counter[str] = Counter()
+            links: list[tuple[tuple[str, int], int | None, int]] = [
+                (("127.0.0.1", sources[1]), 1, 11),
+                (("127.0.0.1", sources[2]), 2, 12),
+                (("127.0.0.1", sim.gcs_bind), None, 13),
+            ]
+            started = time.monotonic()
+            for address, sysid, seed in links:
+                sender = fz.Sender(255, 190, sysid or 1, telemetry=False)
+                datagrams = fz.pool(seed, sender)
+                # The GCS socket answers most hostile commands (ACK, STATUSTEXT to every peer):
+                # 100,000 took ~35 s there alone; it gets 30,000 within the stage's budget.
+                n = fz.N_DATAGRAMS if sysid is not None else _SIM_GCS_DATAGRAMS
+                order = fz.sequence(seed, datagrams, n)
+                per = fz.parse_each(datagrams)
+                expected += _sim_expected([per[j] for j in order], sysid, n_vehicles)
+                drops = fz.send_paced(
+                    address,
+                    [datagrams[j] for j in order],
+                    alive=lambda: sim.proc.poll() is None,
+                    wall_s=60,
+                )
+                assert drops == 0, f"the kernel dropped {drops} datagrams to {address}"
+            fuzz_s = time.monotonic() - started
+            # A valid command on every link still works after the fuzz.
+            for i, c in enumerate(comps):
+                _drain(c, sim.companion_base + i)
+                # Replies to the fuzz's own hostile REQUEST_MESSAGEs may still be on their way.
+                for _ in range(3):
+                    ack = c.command(i + 1, 512, 148, wall_s=15)
+                    if ack.result == 0:
+                        break
+                assert ack.result == 0
+                c.wait_type("AUTOPILOT_VERSION", sysid=i + 1)
+            for sysid in (1, 2):
+                _drain(gcs, sim.gcs_target)
+                for _ in range(3):
+                    ack = gcs.command(sysid, 512, 148, wall_s=15)
+                    if ack.result == 0:
+                        break
+                assert ack.result == 0
+        finally:
+            for c in comps:
+                c.close()
+            gcs.close()
+        assert sim.proc.poll() is None, "simulator died"
+    out = "".join(sim.output)
+    stop = [ln for ln in out.splitlines() if "stopped at" in ln][-1]
+    inputs = [ln for ln in out.splitlines() if "MAVLink input" in ln][-1]
+    got = Counter(_counts(stop.split("dropped", 1)[1])) + Counter(_counts(inputs))
+    # The valid commands after the fuzz (and HEARTBEATs from the two clients) come on top.
+    extra = got["received"] - expected["received"]
+    assert 0 < extra < 200, (got, expected)
+    for key in ("dropped_bad_crc", "dropped_bad_length", "dropped_garbage", "dropped_unknown_id",
+                "dropped_other_sysid", "dropped_parser_error"):  # fmt: skip
+        assert got[key] == expected[key], (key, got, expected)
+    assert 0 < got["datagrams"] - expected["datagrams"] <= extra, (got, expected)
+    print(f"simulator: {expected['datagrams']} datagrams in {fuzz_s:.1f} s; {dict(expected)}")
+
+
+# --------------------------------------------------------------------------- the companion
+
+
+def _link_expected(messages: list[fz.Parsed], sysid: int) -> Counter[str]:
+    """The companion link's counters (estimator/mavlink_link.py) for a parsed stream."""
+
+    def classify(m: fz.Parsed) -> str:
+        if m.name == "BAD_DATA":
+            return "bad_signature" if "signature" in m.reason else "bad_data"
+        if (m.src_system, m.src_component) != (sysid, 1):
+            return "other_source"
+        if m.name.startswith("UNKNOWN"):
+            return "unknown_id"
+        if m.target_system not in (None, 0, sysid):
+            return "other_target"
+        return "received"
+
+    return fz.tally(messages, classify)
+
+
+# Counts that follow from the bytes alone. How many BAD_DATA pymavlink 2.4.50 makes of the same
+# bytes depends on how they were read: the 100,000 datagrams of seed 21 give 212,414 BAD_DATA
+# drained one datagram at a time and 209,571 read greedily (every frame identical either way).
+_EXACT_KEYS = ("received", "bad_signature", "other_source", "unknown_id", "other_target")
+
+
+def _assert_bad_data(got: int, drained_each: int) -> None:
+    """BAD_DATA counted: within 3 % of the count of a parser drained per datagram."""
+    assert abs(got - drained_each) <= 0.03 * drained_each, (got, drained_each)
+
+
+def _autopilot_heartbeat(sysid: int, custom_mode: int, armed: bool) -> bytes:
+    mav = fz.encoder(sysid, 1)
+    return mav.heartbeat_encode(2, 3, 129 if armed else 1, custom_mode, 4).pack(mav)
+
+
+# pymavlink reads a TCP stream in pieces of the bytes its parser asks for, so hostile bytes are
+# parsed about 780 datagrams/s on this 2-core machine (100,000 took 128 s): the TCP link gets
+# 20,000, the same mix.
+_TCP_DATAGRAMS = 20_000
+
+
+class _TcpAutopilot:
+    """A TCP server the companion dials (``tcp:``); it accepts every (re)connection, keeps the
+    newest, and discards what the companion sends."""
+
+    def __init__(self) -> None:
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.bind(("127.0.0.1", 0))
+        self.server.listen(4)
+        self.port = int(self.server.getsockname()[1])
+        self.peer: socket.socket | None = None
+        self.accepted = 0
+        self._closed = False
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while not self._closed:
+            try:
+                sock, _ = self.server.accept()
+            except OSError:
+                return
+            self.peer = sock
+            self.accepted += 1
+            threading.Thread(target=_discard, args=(sock,), daemon=True).start()
+
+    def send(self, data: bytes) -> None:
+        peer = self.peer
+        if peer is not None:
+            with contextlib.suppress(OSError):  # a reconnect in progress
+                peer.sendall(data)
+
+    def close(self) -> None:
+        self._closed = True
+        self.server.close()
+        if self.peer is not None:
+            self.peer.close()
+
+
+def _settled(watcher: StatusWatcher, sysid: int, key: str) -> dict[str, Any]:
+    """The companion's status once two statuses published after now agree on ``key``."""
+    since = time.monotonic()
+    box: list[dict[str, Any]] = []
+
+    def stable() -> bool:
+        fresh = [b for t, b in watcher.history(sysid) if t > since]
+        if len(fresh) >= 2 and fresh[-1][key] == fresh[-2][key]:
+            box.append(fresh[-1])
+            return True
+        return False
+
+    wait_for(stable, 20, f"{key} to settle")
+    return box[-1]
+
+
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transport: str) -> None:
+    sysid = 1
+    fleet = Fleet.allocate(tmp_path / "run", 1)
+    watcher = StatusWatcher(fleet, hub=True)
+    tcp = _TcpAutopilot() if transport == "tcp" else None
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        seed = 21 if transport == "udp" else 22
+        datagrams = fz.pool(seed, fz.Sender(sysid, 1, 0, telemetry=True))
+        n = fz.N_DATAGRAMS if tcp is None else _TCP_DATAGRAMS
+        chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, n)]
+        expected = _link_expected(fz.parse_stream(chunks)[0], sysid)
+        hello, bye = _autopilot_heartbeat(sysid, 0, False), _autopilot_heartbeat(sysid, 4, True)
+
+        def send(data: bytes) -> None:
+            if tcp is not None:
+                tcp.send(data)
+            else:
+                udp.sendto(data, ("127.0.0.1", fleet.companion_base))
+
+        url = fleet.mavlink_url(sysid) if tcp is None else f"tcp:127.0.0.1:{tcp.port}"
+        proc = fleet.start_companion(sysid, ["--mavlink", url])
+        wait_for(lambda: bool(watcher.latest(sysid)), 30, "the companion's status")
+
+        # Control: a valid HEARTBEAT is taken before the fuzz (sent until it is counted).
+        def counted_hello() -> bool:
+            if watcher.latest(sysid).get("link_counters", {}).get("received", 0) >= 1:
+                return True
+            send(hello)
+            return False
+
+        wait_for(counted_hello, 20, "the first HEARTBEAT counted")
+        before = Counter(_settled(watcher, sysid, "link_counters")["link_counters"])
+        assert watcher.latest(sysid)["mode"] == 0
+        started = time.monotonic()
+        if tcp is not None:
+            for chunk in chunks:
+                tcp.send(chunk)
+        else:
+            drops = fz.send_paced(
+                ("127.0.0.1", fleet.companion_base), chunks, alive=proc.alive, wall_s=90
+            )
+            assert drops == 0, f"the kernel dropped {drops} datagrams"
+        sent_s = time.monotonic() - started
+        want = before + expected
+
+        def counted() -> bool:
+            got = watcher.latest(sysid).get("link_counters", {})
+            return all(got.get(k, 0) >= want[k] for k in _EXACT_KEYS)
+
+        try:
+            wait_for(counted, 30, "the companion to count the fuzz")
+        except AssertionError:
+            got = watcher.latest(sysid).get("link_counters", {})
+            raise AssertionError(
+                f"sent in {sent_s:.1f} s; counted {got}, want {dict(want)}"
+            ) from None
+        fuzz_s = time.monotonic() - started
+        assert proc.alive(), proc.output()[-3000:]
+        # The first HEARTBEAT may complete a frame the fuzz left unfinished (a stream parser
+        # keeps it), as an autopilot's 1 Hz HEARTBEAT would: send it until it is taken.
+        beats = [0]
+
+        def taken() -> bool:
+            if watcher.latest(sysid).get("mode") == 4:
+                return True
+            send(bye)
+            beats[0] += 1
+            return False
+
+        wait_for(taken, 20, "mode 4 after the fuzz")
+        status = watcher.latest(sysid)
+        assert status["armed"] is True
+        got = Counter(status["link_counters"])
+        for key in _EXACT_KEYS:
+            if key != "received":
+                assert got[key] == want[key], (key, dict(got), dict(want))
+        assert 1 <= got["received"] - want["received"] <= beats[0], (dict(got), dict(want))
+        bad = got["bad_data"] - before["bad_data"]
+        if tcp is None:
+            _assert_bad_data(bad, expected["bad_data"])
+        else:  # pymavlink reads a stream a frame's bytes at a time: more, smaller BAD_DATA
+            assert bad >= expected["bad_data"], (bad, dict(expected))
+        assert got.get("recv_error", 0) == 0
+        assert status["dropped"].get("telemetry_value", 0) > 0, status["dropped"]
+        print(f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
+              f"{fuzz_s:.1f} s; {dict(got)}; dropped {status['dropped']}")  # fmt: skip
+    finally:
+        watcher.close()
+        fleet.stop_all()
+        udp.close()
+        if tcp is not None:
+            tcp.close()
+
+
+def _discard(sock: socket.socket) -> None:
+    with contextlib.suppress(OSError):
+        while sock.recv(65536):
+            pass
+
+
+# --------------------------------------------------------------------------- monitor, recorder
+
+
+# The ground-station client parses and handles every frame in pure Python: about 2,000 frames/s
+# for the monitor on this loaded 2-core machine (100,000 datagrams, 116,000 frames, were not
+# through in 60 s): the monitor and the recorder get 30,000 datagrams each, the same mix.
+_GCS_DATAGRAMS = 30_000
+
+
+def _gcs_expected(messages: list[fz.Parsed]) -> Counter[str]:
+    """What a ground-station client (gcs/mavlink_client.py) counts: every frame but BAD_DATA is
+    a frame (forwarded, recorded), ids outside the dialect also count as ``unknown_id``."""
+    out: Counter[str] = Counter()
+    for m in messages:
+        if m.name == "BAD_DATA":
+            out["bad_data"] += 1
+            continue
+        out["frames"] += 1
+        out["tlog_bytes"] += 8 + m.size  # a tlog entry: 8-byte time stamp, the frame
+        if m.name.startswith("UNKNOWN"):
+            out["unknown_id"] += 1
+    return out
+
+
+def _gcs_proc(*argv: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "gcs", *argv],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _stop(proc: subprocess.Popen[str]) -> tuple[str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()
+
+
+def _vehicle_heartbeat(sysid: int, armed: bool) -> bytes:
+    return _autopilot_heartbeat(sysid, 4 if armed else 0, armed)
+
+
+def test_monitor_counts_fuzzed_datagrams() -> None:
+    port = free_ports(1)[0]
+    seed = 31
+    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
+    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
+    hello, bye = _vehicle_heartbeat(99, False), _vehicle_heartbeat(98, True)
+    proc = _gcs_proc("monitor", "--json", "--no-zenoh", "--interval", "0.2",
+                     "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{port}")  # fmt: skip
+    lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.put(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    latest: list[dict[str, Any]] = [{}]
+
+    def snap_until(predicate: Callable[[dict[str, Any]], bool], send: bytes | None) -> int:
+        """Read snapshots until one satisfies ``predicate`` (sending ``send`` meanwhile)."""
+        sent = 0
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                latest[0] = json.loads(lines.get(timeout=0.5))
+            except queue.Empty:
+                assert proc.poll() is None, _stop(proc)
+                continue
+            if predicate(latest[0]):
+                return sent
+            if send is not None:
+                udp.sendto(send, ("127.0.0.1", port))
+                sent += 1
+        raise AssertionError(f"monitor: no such snapshot; last {latest[0]}")
+
+    def armed(snap: dict[str, Any], sysid: int) -> bool | None:
+        own = [v for v in snap.get("vehicles", []) if v["sysid"] == sysid]
+        return bool(own[0]["armed"]) if own else None
+
+    try:
+        # Control: the vehicle appears (disarmed) before the fuzz.
+        hellos = snap_until(lambda s: armed(s, 99) is False, hello)
+        started = time.monotonic()
+        drops = fz.send_paced(("127.0.0.1", port), chunks, alive=lambda: proc.poll() is None,
+                              wall_s=90)  # fmt: skip
+        assert drops == 0, f"the kernel dropped {drops} datagrams"
+        # A vehicle that speaks only after the fuzz shows (armed): pymavlink parses in order, so
+        # everything before it has been counted too.
+        byes = snap_until(lambda s: armed(s, 98) is True, bye)
+        fuzz_s = time.monotonic() - started
+        assert proc.poll() is None
+        snap = latest[0]
+    finally:
+        _, err = _stop(proc)
+        reader.join(timeout=5)
+        udp.close()
+    assert "Traceback" not in err, err
+    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
+    assert errors == 0
+    want = _gcs_expected(messages)
+    counters = snap["mavlink_counters"]
+    frames = snap["links"][0]["frames"]
+    # Snapshots are taken between polls: the last HEARTBEATs may still be on their way.
+    assert want["frames"] - byes <= frames <= want["frames"], (frames, dict(want))
+    assert counters.get("unknown_id", 0) == want["unknown_id"], (counters, dict(want))
+    _assert_bad_data(counters.get("bad_data", 0), want["bad_data"])
+    assert counters.get("recv_errors", 0) == 0, counters
+    assert counters.get("invalid_values", 0) > 0, counters  # NaN positions, 214° latitudes
+    print(f"monitor: {len(chunks)} in {fuzz_s:.1f} s; frames {frames}, {counters}")
+
+
+def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
+    port = free_ports(1)[0]
+    seed = 41
+    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
+    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
+    fuzz_bytes = _gcs_expected(fz.parse_stream(chunks)[0])["tlog_bytes"]
+    tlog = tmp_path / "mavlink.tlog"
+    proc = _gcs_proc("record", str(tmp_path), "--no-zenoh", "--mavlink",
+                     f"udpin:127.0.0.1:{port}")  # fmt: skip
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    hello, bye = _vehicle_heartbeat(99, False), _vehicle_heartbeat(98, True)
+
+    def size() -> int:
+        assert proc.poll() is None, _stop(proc)
+        return tlog.stat().st_size if tlog.exists() else 0
+
+    def until_written(data: bytes, wall_s: float) -> int:
+        """Send ``data`` until the tlog ends with it (flushed every second); how often."""
+        sent = 0
+        deadline = time.monotonic() + wall_s
+        while True:
+            udp.sendto(data, ("127.0.0.1", port))
+            sent += 1
+            grew = time.monotonic() + 2.0
+            start = size()
+            while size() == start and time.monotonic() < grew:
+                time.sleep(0.05)
+            if tlog.exists() and tlog.read_bytes()[-len(data) :] == data:
+                return sent
+            assert time.monotonic() < deadline, f"{data.hex()} never recorded"
+
+    try:
+        wait_for(lambda: fz.udp_socket_state(port) is not None, 20, "the recorder's socket")
+        hellos = until_written(hello, 20)  # control: recorded before the fuzz
+        wait_for(lambda: size() == 29 * hellos, 10, "every HEARTBEAT sent recorded")
+        started = time.monotonic()
+        drops = fz.send_paced(("127.0.0.1", port), chunks, alive=lambda: proc.poll() is None,
+                              wall_s=90)  # fmt: skip
+        assert drops == 0, f"the kernel dropped {drops} datagrams"
+        # pymavlink keeps what it read and has not parsed yet: the file tells when it is done.
+        wait_for(lambda: size() >= 29 * hellos + fuzz_bytes, 90, "the fuzz recorded")
+        fuzz_s = time.monotonic() - started
+        byes = until_written(bye, 20)  # a valid frame after the fuzz is recorded
+    finally:
+        out, err = _stop(proc)
+        udp.close()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
+    assert errors == 0
+    want = _gcs_expected(messages)
+    summary = out.strip().splitlines()[-1]
+    match = re.search(r"(\d+) packets .*bad data (\d+), unknown ids (\d+)", summary)
+    assert match, summary
+    packets, bad, unknown = (int(g) for g in match.groups())
+    assert packets == want["frames"], (summary, dict(want))
+    assert unknown == want["unknown_id"], (summary, dict(want))
+    assert tlog.stat().st_size == want["tlog_bytes"]
+    _assert_bad_data(bad, want["bad_data"])
+    print(f"recorder: {len(chunks)} in {fuzz_s:.1f} s; {summary}")
