@@ -49,7 +49,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     [
         (["--sysid", "0"], "sysid"),
         (["--mavlink", "bogus"], "udpin"),
-        (["--mavlink", "udpin:127.0.0.1:notaport"], "HOST:PORT"),
+        (["--mavlink", "udpin:127.0.0.1:notaport"], "not a number"),
         (["--profile", "attitude"], "profile"),
         (["--zenoh-listen", "tcp/127.0.0.1"], "endpoint"),
         (["--scenario", "/nonexistent/scenario.toml"], "scenario"),
