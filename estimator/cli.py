@@ -164,6 +164,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FRACTION",
         help="free running: fuse after this fraction of a step (default 0.5)",
     )
+    p.add_argument(
+        "--lockstep-peer-wait",
+        type=_positive,
+        default=5.0,
+        metavar="S",
+        help="lockstep: wall s to wait for a step's peer messages, then fuse without (default 5)",
+    )
+    p.add_argument(
+        "--lockstep-pose-wait",
+        type=_positive,
+        default=1.0,
+        metavar="S",
+        help="lockstep: wall s to wait for a STEP's telemetry, then use the last pose (default 1)",
+    )
     add_zenoh_arguments(
         p.add_argument_group("zenoh"),
         listen_help="default tcp/127.0.0.1:<7448+sysid>",
@@ -225,6 +239,8 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
         height_offset_m=args.height_offset,
         min_separation_m=args.min_separation,
         fusion_deadline_fraction=min(1.0, args.fusion_deadline),
+        lockstep_peer_wait_s=args.lockstep_peer_wait,
+        lockstep_pose_wait_s=args.lockstep_pose_wait,
     )
 
 

@@ -354,8 +354,10 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------ identification
 
-    def identify(self, version_timeout_s: float = 2.0) -> Stack | None:
-        """The stack, or None while still finding out (asks for AUTOPILOT_VERSION itself)."""
+    def identify(self, version_timeout_s: float = 5.0) -> Stack | None:
+        """The stack, or None while still finding out (asks for AUTOPILOT_VERSION itself,
+        every 0.5 s: on a lossy link the request or its answer is often lost, and giving up
+        early would take the simulator for the stack its HEARTBEAT names)."""
         ident = self.identity
         if ident.autopilot is None:
             return None

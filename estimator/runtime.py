@@ -201,7 +201,11 @@ class CompanionOptions:
     fusion_deadline_fraction : float
         Free running: fuse what arrived after this fraction of a step's wall duration.
     lockstep_peer_wait_s : float
-        Lockstep: wall bound on waiting for one step's peer messages.
+        Lockstep: wall bound on waiting for one step's peer messages (a lost one is fused
+        without, counted in ``fused_partial``).
+    lockstep_pose_wait_s : float
+        Lockstep: wall bound on waiting for the telemetry of the simulator's STEP k; a lost
+        datagram then steps on the previous pose (counted in ``stale_pose_steps``).
     """
 
     sysid: int
@@ -226,6 +230,7 @@ class CompanionOptions:
     min_separation_m: float = 5.0
     fusion_deadline_fraction: float = 0.5
     lockstep_peer_wait_s: float = 5.0
+    lockstep_pose_wait_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 250:
@@ -244,7 +249,12 @@ class CompanionOptions:
             raise ValueError("fusion_deadline_fraction must be in (0, 1]")
         if not self.fence_min_height_m < self.fence_max_height_m:
             raise ValueError("fence_min_height_m must be < fence_max_height_m")
-        for name in ("fence_radius_m", "min_separation_m", "lockstep_peer_wait_s"):
+        for name in (
+            "fence_radius_m",
+            "min_separation_m",
+            "lockstep_peer_wait_s",
+            "lockstep_pose_wait_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0")
@@ -907,7 +917,7 @@ class Companion:
         """A late starter adopts a neighbour's message of step k as its own (its estimate) and
         the mean of the neighbours' (γ, γ̇) of step k (issue 4 §5)."""
         dekf, gammas = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
-        sources = [s for s in p.neighbours if s in dekf]
+        sources = [s for s in p.neighbours if s in dekf and self._fusable(p, dekf[s])]
         if not sources:
             return  # try again next step (the first one may predate our subscriptions)
         source = dekf[sources[0]]
@@ -1059,13 +1069,26 @@ class Companion:
             return now - p.started_s > self.options.lockstep_peer_wait_s
         return now >= p.deadline_s
 
+    def _fusable(self, p: _Pending, msg: DekfMessage) -> bool:
+        """A peer's step-k message has our own message's shapes.
+
+        Checked on arrival too, but the own filter can change after that (the target model
+        chosen once the autopilot is identified): such a message is dropped, counted.
+        """
+        if np.shape(msg.information_vector) == np.shape(p.own.information_vector) and np.shape(
+            msg.information_matrix
+        ) == np.shape(p.own.information_matrix):
+            return True
+        self._invalid("dekf", "targets")
+        return False
+
     def _finish_step(self, p: _Pending) -> None:
         """Phase B: fuse, law, setpoint, ACK, records."""
         fusing_s = self._clock()
         if self._joining:
             self._join_from_peers(p)
         dekf, gammas = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
-        present = [s for s in p.neighbours if s in dekf]
+        present = [s for s in p.neighbours if s in dekf and self._fusable(p, dekf[s])]
         missing = len(p.neighbours) - len(present)
         if missing:
             self._count("fused_partial")
@@ -1557,7 +1580,8 @@ class Companion:
             if self._pose_ready(t):
                 return k, t
             since = self._lockstep_since_s or self._clock()
-            if self._clock() - since > 1.0 and self._pose.stamp() is not None:
+            waited_s = self._clock() - since
+            if waited_s > self.options.lockstep_pose_wait_s and self._pose.stamp() is not None:
                 self._count("stale_pose_steps")
                 return k, t
             return None

@@ -118,6 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall s to wait for one step's acknowledgements (default 10)",
     )
     p.add_argument(
+        "--lockstep-setpoint-wait",
+        type=_positive_float,
+        default=0.25,
+        metavar="S",
+        help="wall s to wait for the setpoint an acknowledgement names; a lost one leaves the "
+        "previous setpoint held (default 0.25)",
+    )
+    p.add_argument(
         "--duration",
         type=_positive_float,
         default=None,
@@ -273,6 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             zenoh=zenoh,
             lockstep_wait_s=args.lockstep_wait,
             lockstep_step_timeout_s=args.lockstep_timeout,
+            lockstep_setpoint_wait_s=args.lockstep_setpoint_wait,
             substeps=args.substeps,
             readiness_delay_s=args.readiness_delay,
             max_pose_distance_m=args.max_pose_distance,
@@ -314,7 +323,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
         drops = sim.dropped()
-        print(f"hullwatch-sim: stopped at t = {sim.world.t_s:.1f} s; dropped {drops}", flush=True)
+        lockstep = {k: v for k, v in sim.counters.items() if k.startswith("lockstep")}
+        print(f"hullwatch-sim: stopped at t = {sim.world.t_s:.1f} s; dropped {drops}"
+              + (f"; lockstep {lockstep}" if lockstep else ""), flush=True)  # fmt: skip
     return 0
 
 

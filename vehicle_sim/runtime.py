@@ -163,6 +163,10 @@ class SimOptions:
         Wall bound on waiting for the companions before step 0.
     lockstep_step_timeout_s : float
         Wall bound on waiting for one step's ACKs (then the step goes ahead, counted).
+    lockstep_setpoint_wait_s : float
+        Wall bound on waiting for the setpoint an ACK names once the ACK is in: a lost
+        setpoint datagram then leaves the previous setpoint held (counted in
+        ``lockstep_setpoints_lost``) instead of stalling the step until the timeout.
     substeps : int
     readiness_delay_s : float
     max_pose_distance_m : float
@@ -183,6 +187,7 @@ class SimOptions:
     zenoh: ZenohOptions | None = None
     lockstep_wait_s: float = 30.0
     lockstep_step_timeout_s: float = 10.0
+    lockstep_setpoint_wait_s: float = 0.25
     substeps: int = 1
     readiness_delay_s: float = 0.0
     max_pose_distance_m: float = DEFAULT_MAX_POSE_DISTANCE_M
@@ -914,14 +919,23 @@ class Simulator:
     def _wait_acks(self, k: int) -> None:
         assert self.zenoh is not None
         deadline = self._clock() + self.options.lockstep_step_timeout_s
+        acked_at: dict[int, float] = {}  # sysid → when its ACK was first seen without setpoint
+        lost: set[int] = set()
         while not self.stop_event.is_set():
             live = self.zenoh.awaited_sysids() & set(self.config.sysids)
             acks = self.zenoh.acks(k)
-            missing = [
-                s
-                for s in live
-                if s not in acks or acks[s] % 256 not in self.vehicles[s - 1].setpoint_seqs
-            ]
+            now = self._clock()
+            missing = []
+            for s in live:
+                if s not in acks:
+                    missing.append(s)
+                elif acks[s] % 256 not in self.vehicles[s - 1].setpoint_seqs:
+                    since = acked_at.setdefault(s, now)
+                    if now - since <= self.options.lockstep_setpoint_wait_s:
+                        missing.append(s)
+                    elif s not in lost:
+                        lost.add(s)
+                        self._count("lockstep_setpoints_lost")  # the held setpoint stays
             if not missing:
                 self.zenoh.forget_acks_before(k + 1)
                 return

@@ -135,7 +135,9 @@ def test_a_real_stack_without_the_hullwatch_ids(autopilot: int, stack: Stack) ->
         fake.heartbeat(autopilot=autopilot)
         poll_until(link, lambda s: bool(s))
         assert link.identify() is None
-        now[0] = 2.5  # no AUTOPILOT_VERSION within 2 s: go by HEARTBEAT.autopilot
+        now[0] = 4.9
+        assert link.identify() is None  # still asking (lossy links lose some requests)
+        now[0] = 5.5  # no AUTOPILOT_VERSION within 5 s: go by HEARTBEAT.autopilot
         assert link.identify() is stack
     finally:
         link.close()
