@@ -157,6 +157,15 @@ class Fleet:
             return f"tcp:127.0.0.1:{self.tcp_base + 10 * (sysid - 1)}"
         return f"udpin:127.0.0.1:{self.companion_base + sysid - 1}"
 
+    def zenoh_arguments(self, sysid: int) -> list[str]:
+        """The companion's Zenoh endpoints (a subclass routes them through relays)."""
+        return [
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{self.companion_zenoh_base + sysid - 1}",
+            "--zenoh-connect",
+            self.hub(),
+        ]
+
     def start_companion(self, sysid: int, extra: Sequence[str] = (), tag: str = "") -> Proc:
         args = [
             sys.executable,
@@ -166,10 +175,7 @@ class Fleet:
             str(sysid),
             "--mavlink",
             self.mavlink_url(sysid),
-            "--zenoh-listen",
-            f"tcp/127.0.0.1:{self.companion_zenoh_base + sysid - 1}",
-            "--zenoh-connect",
-            self.hub(),
+            *self.zenoh_arguments(sysid),
             "--record",
             str(self.directory),
             *extra,

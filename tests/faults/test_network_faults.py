@@ -1,0 +1,109 @@
+"""Network faults with real sockets (relay processes, ``relays.py``) on a 3-UAV lockstep fleet:
+MAVLink loss on every simulator ↔ companion link (UDP 10 % and 30 %, TCP delays), and 30 %
+loss of the companions' DEKF/γ messages (Zenoh ``udp/`` links). Each run's RMSE over
+[50, 200] s is compared with the fault-free run of the same seed; every process must be alive
+at the end with no Traceback in its log, and no step's record may be missing.
+
+A lost packet must not stall lockstep: the simulator goes ahead on the held setpoint, a
+companion on its last pose or without a peer's message, after a short wait (counted)."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from faultkit import (
+    RunResult,
+    companion_counters,
+    run_fleet,
+    sim_lockstep_counters,
+)
+
+pytestmark = [pytest.mark.timeout(400)]
+
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory: pytest.TempPathFactory) -> RunResult:
+    result = run_fleet(tmp_path_factory.mktemp("baseline"), seed=SEED)
+    assert not result.crashes, result.crashes
+    return result
+
+
+def _check_healthy(result: RunResult) -> None:
+    assert not result.crashes, (result.crashes, result.sim_output[-2000:])
+    assert result.records_lost == 0, result.records_lost
+    counters = sim_lockstep_counters(result.sim_output)
+    # The fault is absorbed step by step, never by the 5 s step timeout (a stall).
+    assert counters.get("lockstep_timeouts", 0) <= 1, counters
+
+
+@pytest.fixture(scope="module")
+def mavlink_runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, RunResult]]:
+    runs: dict[str, RunResult] = {}
+    for name, link, options in (
+        ("udp-10", "udp", ("--drop", "0.1")),
+        ("udp-30", "udp", ("--drop", "0.3")),
+        ("tcp-delay-10", "tcp", ("--delay", "0.1", "--delay-max-ms", "200")),
+    ):
+        runs[name] = run_fleet(tmp_path_factory.mktemp(name), seed=SEED, fault="mavlink",
+                               link=link, relay_options=options)  # fmt: skip
+    yield runs
+
+
+def test_the_fault_free_run_tracks(baseline: RunResult) -> None:
+    _check_healthy(baseline)
+    assert baseline.metrics["targets_inside_fraction"] >= 0.95
+    assert baseline.lost() == 0
+
+
+@pytest.mark.parametrize(("name", "factor"), [("udp-10", 1.1), ("udp-30", 1.3)])
+def test_mavlink_udp_loss(
+    baseline: RunResult, mavlink_runs: dict[str, RunResult], name: str, factor: float
+) -> None:
+    run = mavlink_runs[name]
+    _check_healthy(run)
+    # The relay did drop about the asked share of datagrams (both directions, every link).
+    relay = run.relay_counts["relay-mavlink"]["total"]
+    share = relay["dropped"] / (relay["dropped"] + relay["forwarded"])
+    expected = float(name.split("-")[1]) / 100
+    assert abs(share - expected) < 0.03, share
+    # ...and the fleet saw it: steps on a previous pose, held setpoints.
+    stale = sum(companion_counters(o).get("stale_pose_steps", 0)
+                for o in run.companion_outputs.values())  # fmt: skip
+    assert stale > 0.5 * expected * 3 * 2000, stale
+    assert sim_lockstep_counters(run.sim_output).get("lockstep_setpoints_lost", 0) > 0
+    assert run.rmse_m <= factor * baseline.rmse_m, (run.rmse_m, baseline.rmse_m)
+    assert run.metrics["targets_inside_fraction"] >= 0.9
+
+
+def test_mavlink_tcp_delays(baseline: RunResult, mavlink_runs: dict[str, RunResult]) -> None:
+    run = mavlink_runs["tcp-delay-10"]
+    _check_healthy(run)
+    relay = run.relay_counts["relay-mavlink"]["total"]
+    assert relay["delayed"] > 0 and relay["dropped"] == 0, relay
+    assert run.rmse_m <= 1.1 * baseline.rmse_m, (run.rmse_m, baseline.rmse_m)
+    assert run.metrics["targets_inside_fraction"] >= 0.9
+
+
+def test_zenoh_peer_message_loss(
+    baseline: RunResult, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    run = run_fleet(tmp_path_factory.mktemp("zenoh-loss"), seed=SEED, fault="zenoh-loss",
+                    relay_options=("--drop", "0.3"))  # fmt: skip
+    _check_healthy(run)
+    relay = run.relay_counts["relay-zenoh-udp"]["total"]
+    share = relay["dropped"] / (relay["dropped"] + relay["forwarded"])
+    assert abs(share - 0.3) < 0.03, share
+    # The companions fused without the lost messages: the peer traffic went through the relay.
+    partial = [companion_counters(o).get("fused_partial", 0)
+               for o in run.companion_outputs.values()]  # fmt: skip
+    assert min(partial) > 0.3 * 2000, partial
+    assert run.rmse_m <= 1.3 * baseline.rmse_m, (run.rmse_m, baseline.rmse_m)
+    assert run.metrics["targets_inside_fraction"] >= 0.9
