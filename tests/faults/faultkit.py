@@ -50,9 +50,9 @@ SYSIDS = (1, 2, 3)
 #: datagrams arrive in well under a millisecond; a later one counts as lost (the fault only
 #: gets harsher). The peer wait is longer than the pose wait unless peer messages are lost:
 #: a companion waiting for its telemetry must not make its peers fuse without it.
-SIM_LOCKSTEP = ("--lockstep-timeout", "5", "--lockstep-setpoint-wait", "0.02")
-COMPANION_LOCKSTEP = ("--lockstep-pose-wait", "0.02", "--lockstep-peer-wait", "1")
-LOSSY_PEERS = ("--lockstep-peer-wait", "0.02")
+SIM_LOCKSTEP = ("--lockstep-timeout", "5", "--lockstep-setpoint-wait", "0.01")
+COMPANION_LOCKSTEP = ("--lockstep-pose-wait", "0.01", "--lockstep-peer-wait", "1")
+LOSSY_PEERS = ("--lockstep-peer-wait", "0.01")
 
 _NO_GOSSIP = "{ scouting: { gossip: { enabled: false } } }\n"
 
@@ -427,10 +427,10 @@ def run_partition(
     dt = scenario().dt_s
     try:
         relay = zenoh_isolatable(fleet, isolated, "--partition-mode", mode)
-        links = len(SYSIDS)  # the isolated one's hub link and one per peer
+        peers = len(SYSIDS) - 1  # the isolated one's hub link waits for the simulator
 
         def connected() -> None:
-            wait_for(lambda: relay.counts().get("accepted", 0) >= links, 60, "links via relay")
+            wait_for(lambda: relay.counts().get("accepted", 0) >= peers, 60, "links via relay")
 
         start_fleet(fleet, seed=seed, duration_s=duration_s, before_sim=connected)
         wait_for(lambda: last_k(records) >= round(partition_at_s / dt), wall_s, "the partition")

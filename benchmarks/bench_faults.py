@@ -1,0 +1,210 @@
+"""Fault injection over a few seeds: each fault case (network faults here; process faults from
+``benchmarks/fault_cases_process.py`` when present) runs a 3-UAV lockstep fleet with the fault,
+and is compared with the fault-free run of the same seed. Writes ``docs/results/faults.md``
+(a table) and ``docs/results/faults.json`` (the rows; keys in ``benchmarks/fault_rows.py``).
+
+    python benchmarks/bench_faults.py [--seeds 3] [--cases udp-loss-10,...] [--out docs/results]
+
+One fleet at a time (4 processes plus relays); each 200 s lockstep run takes 0.5–3 min of wall
+time on 2 cores, depending on the fault and the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "faults"))
+sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO))
+
+import faultkit as fk  # noqa: E402
+from fault_rows import FAULT_ROW_DOC, FAULT_ROW_KEYS, empty_row  # noqa: E402
+
+Case = Callable[[int, Path], dict[str, object]]
+
+
+def _dropped_total(output: str) -> int:
+    """Sum of the ``dropped {...}`` counts on a process's stop line."""
+    for line in reversed(output.splitlines()):
+        if "stopped at" in line and "dropped {" in line:
+            text = line.split("dropped ", 1)[1].split("}", 1)[0] + "}"
+            try:
+                counts = json.loads(text.replace("'", '"'))
+            except ValueError:
+                return 0
+            if "invalid" in counts:  # the companion's total; the rest are its reasons
+                return int(counts["invalid"]) + int(counts.get("stale", 0))
+            return sum(int(v) for v in counts.values())
+    return 0
+
+
+def row_from_result(fault: str, seed: int, result: fk.RunResult) -> dict[str, object]:
+    row = empty_row(fault, seed)
+    m = result.metrics
+    row["rmse_m"] = m["position_rmse_m"]["t50_200"]
+    row["targets_inside_fraction"] = m["targets_inside_fraction"]
+    row["phase_error_deg"] = m["phase_error_deg"]["t50_200"]
+    row["min_separation_m"] = m["min_separation_m"]
+    row["messages_lost"] = result.lost()
+    row["messages_rejected"] = _dropped_total(result.sim_output) + sum(
+        _dropped_total(o) for o in result.companion_outputs.values()
+    )
+    row["crashes"] = len(result.crashes)
+    row["records_lost"] = result.records_lost
+    row["wall_s"] = round(result.wall_s, 1)
+    notes: dict[str, int] = dict(fk.sim_lockstep_counters(result.sim_output))
+    for output in result.companion_outputs.values():
+        for key, value in fk.companion_counters(output).items():
+            if key in ("stale_pose_steps", "fused_partial", "joined", "missed_steps"):
+                notes[key] = notes.get(key, 0) + value
+    row["notes"] = ", ".join(f"{k} {v}" for k, v in sorted(notes.items()))
+    return row
+
+
+def _mavlink(link: str, *options: str) -> Case:
+    def case(seed: int, workdir: Path) -> dict[str, object]:
+        result = fk.run_fleet(workdir, seed=seed, fault="mavlink", link=link,
+                              relay_options=options)  # fmt: skip
+        return row_from_result("", seed, result)
+
+    return case
+
+
+def _zenoh_loss(seed: int, workdir: Path) -> dict[str, object]:
+    result = fk.run_fleet(workdir, seed=seed, fault="zenoh-loss", relay_options=("--drop", "0.3"))
+    return row_from_result("", seed, result)
+
+
+def _partition(seed: int, workdir: Path) -> dict[str, object]:
+    run = fk.run_partition(workdir, seed=seed, duration_s=fk.SIMULATED_S)
+    row = row_from_result("", seed, run.result)
+    rejoin = None if run.rejoin_seen_wall_s is None else run.rejoin_seen_wall_s - run.heal_wall_s
+    extra = f"rejoin seen {rejoin:.1f} s wall after the heal" if rejoin is not None else "no rejoin"
+    row["notes"] = f"{row['notes']}; {extra}" if row["notes"] else extra
+    return row
+
+
+#: Network fault cases: name → (seed, workdir) → row.
+CASES: dict[str, Case] = {
+    "mavlink-udp-loss-10": _mavlink("udp", "--drop", "0.1"),
+    "mavlink-udp-loss-30": _mavlink("udp", "--drop", "0.3"),
+    "mavlink-udp-dup-reorder-10": _mavlink("udp", "--dup", "0.1", "--reorder", "0.1"),
+    "mavlink-tcp-delay-10": _mavlink("tcp", "--delay", "0.1", "--delay-max-ms", "200"),
+    "zenoh-udp-loss-30": _zenoh_loss,
+    "zenoh-partition-30s": _partition,
+}
+
+
+def all_cases() -> dict[str, Case]:
+    cases = dict(CASES)
+    try:
+        from fault_cases_process import CASES as PROCESS_CASES  # type: ignore[import-not-found]
+    except ImportError:
+        return cases
+    cases.update(PROCESS_CASES)
+    return cases
+
+
+def _fmt(value: object, digits: int = 2) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def markdown(rows: list[dict[str, object]], meta: dict[str, Any]) -> str:
+    lines = [
+        "# Fault injection",
+        "",
+        f"`python benchmarks/bench_faults.py --seeds {meta['seeds']}` on {meta['machine']}, "
+        f"{meta['date']}: a 3-UAV lockstep fleet (spreading case, `paper_safe` airborne start, "
+        "200 s of fleet time) per fault and seed, against the fault-free run of the same seed. "
+        "Network faults go through relay processes on real sockets (`tests/faults/relays.py`).",
+        "",
+        "| fault | seed | RMSE [50, 200] s (m) | fault-free (m) | ratio | targets inside | "
+        "phase error (°) | min separation (m) | lost | rejected | crashes | records lost | "
+        "wall (s) | notes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['fault']} | {r['seed']} | {_fmt(r['rmse_m'])} | {_fmt(r['baseline_rmse_m'])} | "
+            f"{_fmt(r['rmse_ratio'], 3)} | {_fmt(r['targets_inside_fraction'], 3)} | "
+            f"{_fmt(r['phase_error_deg'])} | {_fmt(r['min_separation_m'], 1)} | "
+            f"{_fmt(r['messages_lost'])} | {_fmt(r['messages_rejected'])} | "
+            f"{_fmt(r['crashes'])} | {_fmt(r['records_lost'])} | {_fmt(r['wall_s'], 0)} | "
+            f"{r['notes'] or ''} |"
+        )
+    lines += ["", "Columns:", ""]
+    lines += [f"- `{key}`: {doc}" for key, doc in FAULT_ROW_DOC.items()]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (default 3)")
+    parser.add_argument("--cases", default=None, help="comma-separated case names (default all)")
+    parser.add_argument("--out", type=Path, default=REPO / "docs" / "results")
+    args = parser.parse_args(argv)
+    cases = all_cases()
+    names = list(cases) if args.cases is None else args.cases.split(",")
+    unknown = [n for n in names if n not in cases]
+    if unknown:
+        print(f"bench_faults: unknown case(s) {', '.join(unknown)}; known: {', '.join(cases)}")
+        return 2
+    rows: list[dict[str, object]] = []
+    started = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="bench-faults-") as tmp:
+        work = Path(tmp)
+        for seed in range(args.seeds):
+            t0 = time.monotonic()
+            base = fk.run_fleet(work / f"baseline-{seed}", seed=seed)
+            baseline = row_from_result("none", seed, base)
+            baseline["baseline_rmse_m"], baseline["rmse_ratio"] = baseline["rmse_m"], 1.0
+            rows.append(baseline)
+            print(f"seed {seed}: fault-free RMSE {_fmt(baseline['rmse_m'])} m "
+                  f"({time.monotonic() - t0:.0f} s)", flush=True)  # fmt: skip
+            for name in names:
+                t0 = time.monotonic()
+                try:
+                    row = dict(cases[name](seed, work / f"{name}-{seed}"))
+                except Exception as exc:  # a case that fails is a row, not the end of the bench
+                    row = empty_row(name, seed)
+                    row["notes"] = f"case failed: {type(exc).__name__}: {str(exc)[:200]}"
+                row["fault"], row["seed"] = name, seed
+                if row.get("baseline_rmse_m") is None:
+                    row["baseline_rmse_m"] = baseline["rmse_m"]
+                rmse, ref = row.get("rmse_m"), row.get("baseline_rmse_m")
+                if row.get("rmse_ratio") is None and isinstance(rmse, float) and ref:
+                    row["rmse_ratio"] = rmse / float(ref)  # type: ignore[arg-type]
+                rows.append({key: row.get(key) for key in FAULT_ROW_KEYS})
+                print(f"seed {seed}: {name}: RMSE {_fmt(row.get('rmse_m'))} m, ratio "
+                      f"{_fmt(row.get('rmse_ratio'), 3)}, crashes {row.get('crashes')} "
+                      f"({time.monotonic() - t0:.0f} s)", flush=True)  # fmt: skip
+    meta = {
+        "seeds": args.seeds,
+        "machine": f"{platform.machine()}, {platform.python_implementation()} "
+        f"{platform.python_version()}",
+        "date": time.strftime("%Y-%m-%d", time.gmtime()),
+        "wall_s": round(time.monotonic() - started, 1),
+        "row_keys": list(FAULT_ROW_KEYS),
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "faults.json").write_text(json.dumps({**meta, "rows": rows}, indent=1) + "\n")
+    (args.out / "faults.md").write_text(markdown(rows, meta))
+    print(f"wrote {args.out / 'faults.md'} and faults.json ({meta['wall_s']:.0f} s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
