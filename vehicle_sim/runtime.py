@@ -255,6 +255,7 @@ class Simulator:
         self.counters: dict[str, int] = {}
         self.stop_event = threading.Event()
         self._busy_fraction = 0.0
+        self._polls = 0  # _pump calls (each reads every socket once)
         self._truth_due = False
         self.epoch_unix_s = scenario.epoch_unix_s
         self._home_geodetic = ned_to_geodetic(self.config.home_ned_m, self.config.origin)
@@ -919,7 +920,10 @@ class Simulator:
     def _wait_acks(self, k: int) -> None:
         assert self.zenoh is not None
         deadline = self._clock() + self.options.lockstep_step_timeout_s
-        acked_at: dict[int, float] = {}  # sysid → when its ACK was first seen without setpoint
+        # sysid → (wall s, polls) when its ACK was first seen without its setpoint: the setpoint
+        # is lost once the wait is over and the socket was read since (a descheduled loop
+        # must not take a datagram waiting in the socket for a lost one).
+        acked_at: dict[int, tuple[float, int]] = {}
         lost: set[int] = set()
         while not self.stop_event.is_set():
             live = self.zenoh.awaited_sysids() & set(self.config.sysids)
@@ -930,8 +934,9 @@ class Simulator:
                 if s not in acks:
                     missing.append(s)
                 elif acks[s] % 256 not in self.vehicles[s - 1].setpoint_seqs:
-                    since = acked_at.setdefault(s, now)
-                    if now - since <= self.options.lockstep_setpoint_wait_s:
+                    since, polls = acked_at.setdefault(s, (now, self._polls))
+                    waited = now - since > self.options.lockstep_setpoint_wait_s
+                    if not waited or self._polls - polls < 2:
                         missing.append(s)
                     elif s not in lost:
                         lost.add(s)
@@ -968,6 +973,7 @@ class Simulator:
         return self._clock() - t0
 
     def _pump(self, timeout_s: float) -> None:
+        self._polls += 1
         if self.zenoh is None:
             self.endpoint.wait(timeout_s)
         else:

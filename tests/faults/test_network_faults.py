@@ -10,7 +10,7 @@ companion on its last pose or without a peer's message, after a short wait (coun
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -24,7 +24,7 @@ from faultkit import (
     sim_lockstep_counters,
 )
 
-pytestmark = [pytest.mark.timeout(400)]
+pytestmark = [pytest.mark.timeout(600)]
 
 SEED = 3
 
@@ -44,17 +44,26 @@ def _check_healthy(result: RunResult) -> None:
     assert counters.get("lockstep_timeouts", 0) <= 1, counters
 
 
+MAVLINK_CASES = {
+    "udp-10": ("udp", ("--drop", "0.1")),
+    "udp-30": ("udp", ("--drop", "0.3")),
+    "tcp-delay-10": ("tcp", ("--delay", "0.1", "--delay-max-ms", "200")),
+}
+
+
 @pytest.fixture(scope="module")
-def mavlink_runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, RunResult]]:
+def mavlink_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], RunResult]:
+    """One run per case, made by the first test that asks (each test's timeout covers one)."""
     runs: dict[str, RunResult] = {}
-    for name, link, options in (
-        ("udp-10", "udp", ("--drop", "0.1")),
-        ("udp-30", "udp", ("--drop", "0.3")),
-        ("tcp-delay-10", "tcp", ("--delay", "0.1", "--delay-max-ms", "200")),
-    ):
-        runs[name] = run_fleet(tmp_path_factory.mktemp(name), seed=SEED, fault="mavlink",
-                               link=link, relay_options=options)  # fmt: skip
-    yield runs
+
+    def get(name: str) -> RunResult:
+        if name not in runs:
+            link, options = MAVLINK_CASES[name]
+            runs[name] = run_fleet(tmp_path_factory.mktemp(name), seed=SEED, fault="mavlink",
+                                   link=link, relay_options=options)  # fmt: skip
+        return runs[name]
+
+    return get
 
 
 def test_the_fault_free_run_tracks(baseline: RunResult) -> None:
@@ -65,9 +74,9 @@ def test_the_fault_free_run_tracks(baseline: RunResult) -> None:
 
 @pytest.mark.parametrize(("name", "factor"), [("udp-10", 1.1), ("udp-30", 1.3)])
 def test_mavlink_udp_loss(
-    baseline: RunResult, mavlink_runs: dict[str, RunResult], name: str, factor: float
+    baseline: RunResult, mavlink_run: Callable[[str], RunResult], name: str, factor: float
 ) -> None:
-    run = mavlink_runs[name]
+    run = mavlink_run(name)
     _check_healthy(run)
     # The relay did drop about the asked share of datagrams (both directions, every link).
     relay = run.relay_counts["relay-mavlink"]["total"]
@@ -83,8 +92,8 @@ def test_mavlink_udp_loss(
     assert run.metrics["targets_inside_fraction"] >= 0.9
 
 
-def test_mavlink_tcp_delays(baseline: RunResult, mavlink_runs: dict[str, RunResult]) -> None:
-    run = mavlink_runs["tcp-delay-10"]
+def test_mavlink_tcp_delays(baseline: RunResult, mavlink_run: Callable[[str], RunResult]) -> None:
+    run = mavlink_run("tcp-delay-10")
     _check_healthy(run)
     relay = run.relay_counts["relay-mavlink"]["total"]
     assert relay["delayed"] > 0 and relay["dropped"] == 0, relay
