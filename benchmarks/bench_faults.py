@@ -79,9 +79,19 @@ def _mavlink(link: str, *options: str) -> Case:
     return case
 
 
-def _zenoh_loss(seed: int, workdir: Path) -> dict[str, object]:
-    result = fk.run_fleet(workdir, seed=seed, fault="zenoh-loss", relay_options=("--drop", "0.3"))
-    return row_from_result("", seed, result)
+def _zenoh_loss(*options: str) -> Case:
+    def case(seed: int, workdir: Path) -> dict[str, object]:
+        result = fk.run_fleet(workdir, seed=seed, fault="zenoh-loss", relay_options=options)
+        row = row_from_result("", seed, result)
+        reopened = sum(
+            max(0, int(link.get("clients", 0)) - 1)
+            for c in result.relay_counts.values()
+            for link in c.get("links", {}).values()
+        )
+        row["notes"] = f"{row['notes']}; peer links re-opened {reopened} times"
+        return row
+
+    return case
 
 
 def _partition(seed: int, workdir: Path) -> dict[str, object]:
@@ -99,7 +109,10 @@ CASES: dict[str, Case] = {
     "mavlink-udp-loss-30": _mavlink("udp", "--drop", "0.3"),
     "mavlink-udp-dup-reorder-10": _mavlink("udp", "--dup", "0.1", "--reorder", "0.1"),
     "mavlink-tcp-delay-10": _mavlink("tcp", "--delay", "0.1", "--delay-max-ms", "200"),
-    "zenoh-udp-loss-30": _zenoh_loss,
+    "zenoh-udp-data-loss-30": _zenoh_loss(
+        "--drop", "0.3", "--drop-min-bytes", str(fk.DATA_MIN_BYTES)
+    ),
+    "zenoh-udp-loss-30-all": _zenoh_loss("--drop", "0.3"),
     "zenoh-partition-30s": _partition,
 }
 

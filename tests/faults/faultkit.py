@@ -46,6 +46,11 @@ RELAYS = _HERE / "relays.py"
 SIMULATED_S = 200.0
 SYSIDS = (1, 2, 3)
 
+#: Zenoh peer-link loss: datagrams of at least this many bytes (DEKF messages) are dropped;
+#: smaller ones (keep-alives, declarations) pass, or the sessions themselves flap (measured:
+#: with every datagram at 30 %, links closed and re-opened ~10 times in a 200 s run).
+DATA_MIN_BYTES = 200
+
 #: Lockstep bounds of a fault run: how long a lost packet may hold a step (wall s). Loopback
 #: datagrams arrive in well under a millisecond; a later one counts as lost (the fault only
 #: gets harsher). The peer wait is longer than the pose wait unless peer messages are lost:
@@ -156,6 +161,7 @@ class RunResult:
     relay_counts: dict[str, dict[str, Any]]
     crashes: list[str]
     records_lost: int
+    missing_ks: list[int]  # steps missing from some companion's records
     sim_output: str
     companion_outputs: dict[int, str]
     wall_s: float
@@ -282,15 +288,19 @@ def finish(fleet: FaultFleet, wall_s: float, started: float) -> RunResult:
     run = run_data_from_records(fleet.directory, scenario(), SYSIDS)
     expected = round(SIMULATED_S / scenario().dt_s)
     records_lost = 0
+    missing: set[int] = set()
     for s in SYSIDS:
         ks = {int(r["k"]) for r in read_jsonl(fleet.directory / f"companion-{s}.jsonl")}
-        records_lost += sum(1 for k in range(expected) if k not in ks)
+        gone = [k for k in range(expected) if k not in ks]
+        records_lost += len(gone)
+        missing.update(gone)
     return RunResult(
         directory=fleet.directory,
         metrics=compute_run_metrics(run),
         relay_counts=counts,
         crashes=crashes,
         records_lost=records_lost,
+        missing_ks=sorted(missing),
         sim_output=sim_output,
         companion_outputs=outputs,
         wall_s=time.monotonic() - started,

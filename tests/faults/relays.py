@@ -53,6 +53,7 @@ class FaultModel:
     delay_max_ms: float = 200.0
     duplicate: float = 0.0
     reorder: float = 0.0
+    drop_min_bytes: int = 0  # only datagrams at least this long may be dropped
 
     def __post_init__(self) -> None:
         for name in ("drop", "delay", "duplicate", "reorder"):
@@ -101,7 +102,7 @@ class Direction:
         # Every draw is made for every datagram, so one probability does not shift the others.
         drop, delay, reorder, dup = rng.random(), rng.random(), rng.random(), rng.random()
         delay_s = rng.uniform(0.0, m.delay_max_ms) / 1000.0
-        if drop < m.drop:
+        if drop < m.drop and len(data) >= m.drop_min_bytes:
             self.counts["dropped"] += 1
             return
         copies = 2 if dup < m.duplicate else 1
@@ -490,6 +491,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--drop", type=_probability, default=0.0, help="udp only")
     parser.add_argument("--delay", type=_probability, default=0.0)
     parser.add_argument("--delay-max-ms", type=float, default=200.0)
+    parser.add_argument(
+        "--drop-min-bytes",
+        type=int,
+        default=0,
+        metavar="N",
+        help="udp: drop only datagrams of at least N bytes (spares keep-alives)",
+    )
     parser.add_argument("--dup", type=_probability, default=0.0, help="udp only")
     parser.add_argument("--reorder", type=_probability, default=0.0, help="udp only")
     parser.add_argument("--seed", type=int, default=0)
@@ -498,7 +506,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         model = FaultModel(drop=args.drop, delay=args.delay, delay_max_ms=args.delay_max_ms,
-                           duplicate=args.dup, reorder=args.reorder)  # fmt: skip
+                           duplicate=args.dup, reorder=args.reorder,
+                           drop_min_bytes=args.drop_min_bytes)  # fmt: skip
         if args.kind == "tcp" and (args.drop or args.dup or args.reorder):
             raise ValueError("a TCP stream cannot drop, duplicate or reorder: use --delay")
         relay: Relay
