@@ -213,6 +213,14 @@ def main(argv: list[str] | None = None) -> int:
         "row_keys": list(FAULT_ROW_KEYS),
     }
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.cases is not None:  # a partial run replaces its own rows, keeps the others
+        ran = {(r["fault"], r["seed"]) for r in rows}
+        try:
+            previous = json.loads((args.out / "faults.json").read_text())["rows"]
+        except (OSError, ValueError, KeyError):
+            previous = []
+        rows = [r for r in previous if (r["fault"], r["seed"]) not in ran] + rows
+        rows.sort(key=lambda r: (int(r["seed"]), str(r["fault"]) != "none"))  # type: ignore[call-overload]
     (args.out / "faults.json").write_text(json.dumps({**meta, "rows": rows}, indent=1) + "\n")
     (args.out / "faults.md").write_text(markdown(rows, meta))
     print(f"wrote {args.out / 'faults.md'} and faults.json ({meta['wall_s']:.0f} s)", flush=True)
