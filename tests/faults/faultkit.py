@@ -57,7 +57,7 @@ DATA_MIN_BYTES = 200
 #: a companion waiting for its telemetry must not make its peers fuse without it.
 SIM_LOCKSTEP = ("--lockstep-timeout", "5", "--lockstep-setpoint-wait", "0.01")
 COMPANION_LOCKSTEP = ("--lockstep-pose-wait", "0.01", "--lockstep-peer-wait", "1")
-LOSSY_PEERS = ("--lockstep-peer-wait", "0.01")
+LOSSY_PEERS = ("--lockstep-peer-wait", "0.05")
 
 _NO_GOSSIP = "{ scouting: { gossip: { enabled: false } } }\n"
 
