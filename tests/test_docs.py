@@ -18,7 +18,7 @@ DOCUMENTS = sorted(
 README_MAX_BYTES = 12_500
 #: Pages written on other branches: a link to one is accepted while the file is not there yet.
 #: Delete this set once they are merged.
-WRITTEN_ELSEWHERE = {ROOT / "docs" / "security.md", ROOT / "docs" / "results" / "faults.md"}
+WRITTEN_ELSEWHERE: set[Path] = set()  # pages another change writes (none now)
 _FENCE = re.compile(r"^```.*?^```", re.MULTILINE | re.DOTALL)
 _CODE = re.compile(r"`[^`\n]*`")
 _LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")

@@ -163,6 +163,10 @@ class SimOptions:
         Wall bound on waiting for the companions before step 0.
     lockstep_step_timeout_s : float
         Wall bound on waiting for one step's ACKs (then the step goes ahead, counted).
+    lockstep_setpoint_wait_s : float
+        Wall bound on waiting for the setpoint an ACK names once the ACK is in: a lost
+        setpoint datagram then leaves the previous setpoint held (counted in
+        ``lockstep_setpoints_lost``) instead of stalling the step until the timeout.
     substeps : int
     readiness_delay_s : float
     max_pose_distance_m : float
@@ -183,6 +187,7 @@ class SimOptions:
     zenoh: ZenohOptions | None = None
     lockstep_wait_s: float = 30.0
     lockstep_step_timeout_s: float = 10.0
+    lockstep_setpoint_wait_s: float = 0.25
     substeps: int = 1
     readiness_delay_s: float = 0.0
     max_pose_distance_m: float = DEFAULT_MAX_POSE_DISTANCE_M
@@ -251,6 +256,7 @@ class Simulator:
         self.stop_event = threading.Event()
         self._busy_fraction = 0.0
         self._stepped_with_companions = False  # lockstep: some step was acknowledged
+        self._polls = 0  # _pump calls (each reads every socket once)
         self._truth_due = False
         self.epoch_unix_s = scenario.epoch_unix_s
         self._home_geodetic = ned_to_geodetic(self.config.home_ned_m, self.config.origin)
@@ -937,14 +943,27 @@ class Simulator:
         if self._stepped_with_companions:
             self._hold_while_alone(k, t_s)
         deadline = self._clock() + self.options.lockstep_step_timeout_s
+        # sysid → (wall s, polls) when its ACK was first seen without its setpoint: the setpoint
+        # is lost once the wait is over and the socket was read since (a descheduled loop
+        # must not take a datagram waiting in the socket for a lost one).
+        acked_at: dict[int, tuple[float, int]] = {}
+        lost: set[int] = set()
         while not self.stop_event.is_set():
             live = self.zenoh.awaited_sysids() & set(self.config.sysids)
             acks = self.zenoh.acks(k)
-            missing = [
-                s
-                for s in live
-                if s not in acks or acks[s] % 256 not in self.vehicles[s - 1].setpoint_seqs
-            ]
+            now = self._clock()
+            missing = []
+            for s in live:
+                if s not in acks:
+                    missing.append(s)
+                elif acks[s] % 256 not in self.vehicles[s - 1].setpoint_seqs:
+                    since, polls = acked_at.setdefault(s, (now, self._polls))
+                    waited = now - since > self.options.lockstep_setpoint_wait_s
+                    if not waited or self._polls - polls < 2:
+                        missing.append(s)
+                    elif s not in lost:
+                        lost.add(s)
+                        self._count("lockstep_setpoints_lost")  # the held setpoint stays
             if not missing:
                 self._stepped_with_companions = self._stepped_with_companions or bool(live)
                 self.zenoh.forget_acks_before(k + 1)
@@ -978,6 +997,7 @@ class Simulator:
         return self._clock() - t0
 
     def _pump(self, timeout_s: float) -> None:
+        self._polls += 1
         if self.zenoh is None:
             self.endpoint.wait(timeout_s)
         else:
