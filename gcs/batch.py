@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from estimator.core import dekf
+from estimator.core.consistency import nees
 from estimator.core.reference_path import phase_slots
 from estimator.core.rotation import euler_rates, euler_to_rotation, rotation_to_euler
 from estimator.core.scenario import (
@@ -33,7 +34,7 @@ from estimator.core.scenario import (
 )
 from estimator.core.tracker import (
     InformationMessage,
-    correct,
+    correct_with_check,
     fuse_predict_control,
     initial_tracker_state,
 )
@@ -43,8 +44,10 @@ from vehicle_sim.core.kinematics import UnicycleLimits, unicycle_step
 from vehicle_sim.core.multirotor import MultirotorParams, multirotor_step
 from vehicle_sim.core.range_sensor import (
     RangeSensorParams,
+    draw_outlier_epochs,
     draw_sensor_epochs,
     measure_ranges,
+    outlier_rng,
     sensor_rngs,
 )
 from vehicle_sim.core.vessel import VesselSpec, vessel_states
@@ -81,6 +84,9 @@ def sensor_params(scenario: Scenario) -> RangeSensorParams:
         interval_s=s.interval_s,
         dropout_probability=s.dropout_probability,
         max_range_m=s.max_range_m,
+        outlier_probability=s.outlier_probability,
+        outlier_min_m=s.outlier_min_m,
+        outlier_max_m=s.outlier_max_m,
     )
 
 
@@ -135,6 +141,10 @@ def _history_shapes(n_agents: int, n_rows: int, T: int, m: int) -> dict[str, tup
         "cen": (T, n_agents, 3),
         "rad": (T, n_agents),
         "gam": (T, n_agents),
+        "nees_p": (T, n_agents, m),
+        "nees_x": (T, n_agents, m),
+        "nis": (T, n_agents, m),
+        "rw": (T, n_agents, m),
         "truth_p": (n_rows, T, m, 3),
         "truth_v": (n_rows, T, m, 3),
     }
@@ -182,6 +192,7 @@ def _fly(
     agent_row: list[int] = []
     noise: list[FloatArray] = []
     uniform: list[FloatArray] = []
+    outliers: list[FloatArray] = []
     pos0: list[FloatArray] = []
     att0: list[FloatArray] = []
     gam0: list[float] = []
@@ -198,11 +209,13 @@ def _fly(
         truth_pos.append(tp)
         truth_vel.append(tv)
         z, u = draw_sensor_epochs(sensor_rngs(seed), n_epochs, n, m)  # (E, N, M)
+        o = draw_outlier_epochs(outlier_rng(seed), n_epochs, n, m)  # (E, N, M, 2)
         base = len(agent_row)
         for i in range(n):
             agent_row.append(r)
             noise.append(z[:, i])
             uniform.append(u[:, i])
+            outliers.append(o[:, i])
             pos0.append(p[i])
             att0.append(a[i])
             gam0.append(g[i])
@@ -221,6 +234,8 @@ def _fly(
     row_of = np.asarray(agent_row)
     NOISE = np.stack(noise)[:, :, None, :]  # (A, E, 1, M)
     UNIF = np.stack(uniform)[:, :, None, :]
+    OUTL = np.stack(outliers)[:, :, None, :, :]  # (A, E, 1, M, 2)
+    TV = np.stack(truth_vel)  # (R, T, M, 3)
     idx_a = np.asarray(nbr_idx)  # (A, K)
     w_a = np.asarray(nbr_w)
     mask_a = np.asarray(nbr_mask)
@@ -250,11 +265,13 @@ def _fly(
         if k % every == 0:
             e = k // every
             ranges = measure_ranges(
-                position[:, None, :], TP[row_of, k], NOISE[:, e], UNIF[:, e], sensor
+                position[:, None, :], TP[row_of, k], NOISE[:, e], UNIF[:, e], sensor, OUTL[:, e]
             )[:, 0]
         else:
             ranges = nan_ranges
-        state, msg = correct(params, state, ranges, position)
+        state, msg, check = correct_with_check(params, state, ranges, position)
+        h["nis"][k] = check.nis
+        h["rw"][k] = np.where(check.present, check.weight, np.nan)
         # The network hop: every agent receives its own and its neighbours' step-k messages.
         received = InformationMessage(
             information_vector=msg.information_vector[idx_a],
@@ -280,6 +297,13 @@ def _fly(
         h["ref"][k] = diag.reference_point_ned_m
         h["cen"][k] = diag.centre_ned_m
         h["rad"][k] = diag.radius_m
+        h["nees_p"][k], h["nees_x"][k] = nees(
+            params.model,
+            diag.estimate_mean,
+            diag.estimate_covariance,
+            TP[row_of, k],
+            TV[row_of, k],
+        )
         if k == T - 1:
             break
         if vehicle_model == "unicycle":
@@ -296,7 +320,7 @@ def _fly(
         if progress is not None and k % 50 == 0:
             progress(50 * len(rows))
     out["truth_p"][row_offset : row_offset + len(rows)] = TP
-    out["truth_v"][row_offset : row_offset + len(rows)] = np.stack(truth_vel)
+    out["truth_v"][row_offset : row_offset + len(rows)] = TV
     return out
 
 
@@ -345,9 +369,28 @@ def _split_runs(plan: _Plan, h: dict[str, FloatArray]) -> list[RunData]:
                 slot_rad=np.broadcast_to(slot, (s, T, n)).copy(),
                 u_min=np.asarray(sc.unicycle.u_min, dtype=np.float64),
                 u_max=np.asarray(sc.unicycle.u_max, dtype=np.float64),
+                nees_position=cut("nees_p"),
+                nees_state=cut("nees_x"),
+                nis=cut("nis"),
+                range_weight=cut("rw"),
+                label=_config_label(sc),
             )
         )
     return out
+
+
+def _config_label(sc: Scenario) -> str:
+    """The non-default estimation options of a scenario, for labels ("" when none)."""
+    parts = []
+    if sc.control.margin_sigma_gain > 0:
+        parts.append(f"kappa{sc.control.margin_sigma_gain:g}")
+    if sc.control.feasible_omega:
+        parts.append("feasible")
+    if sc.sensor.outlier_probability > 0:
+        parts.append(f"outliers{sc.sensor.outlier_probability:g}")
+    if sc.filter.robust != "none":
+        parts.append(sc.filter.robust)
+    return "-".join(parts)
 
 
 def _merge_key(config: BatchConfig) -> tuple[object, ...]:
@@ -360,7 +403,7 @@ def _merge_key(config: BatchConfig) -> tuple[object, ...]:
         sc.dt_s,
         sc.steps,
         len(sc.vessels),
-        (f.target_model, f.q_tilde, f.convergence_sigma_m),
+        (f.target_model, f.q_tilde, f.convergence_sigma_m, f.robust, f.gate_nis, f.huber_k),
         sc.sensor,
         sc.control,
         sc.unicycle,

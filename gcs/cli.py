@@ -101,6 +101,29 @@ def build_parser() -> OneLineParser:
     b.add_argument("--gamma-dynamics", choices=["normalised", "literal"])
     b.add_argument("--centre", choices=["mean", "hull_centroid", "min_circle"])
     b.add_argument("--duration", type=_positive_float, metavar="S", help="seconds of fleet time")
+    b.add_argument(
+        "--margin-sigma-gain",
+        type=float,
+        metavar="K",
+        help="circle margin α = α₀ + K·σ_h (control.margin_sigma_gain)",
+    )
+    b.add_argument(
+        "--feasible-omega",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="lower ω̄ so ω̄·r <= 0.8·v_max (control.feasible_omega)",
+    )
+    b.add_argument(
+        "--outlier-probability",
+        type=float,
+        metavar="P",
+        help="share of multipath outlier ranges, +50…200 m (sensor.outlier_probability)",
+    )
+    b.add_argument(
+        "--robust",
+        choices=["none", "gate", "huber"],
+        help="robust range correction (filter.robust)",
+    )
     b.add_argument("--out", type=Path, metavar="DIR", help="output folder (default runs/batch-…)")
     b.add_argument(
         "--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="processes"
@@ -141,6 +164,17 @@ def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
                 sc = replace(sc, control=replace(sc.control, centre_method=args.centre))
             if args.duration:
                 sc = replace(sc, duration_s=args.duration)
+            if args.margin_sigma_gain is not None:
+                gain = args.margin_sigma_gain
+                sc = replace(sc, control=replace(sc.control, margin_sigma_gain=gain))
+            if args.feasible_omega is not None:
+                feasible = bool(args.feasible_omega)
+                sc = replace(sc, control=replace(sc.control, feasible_omega=feasible))
+            if args.outlier_probability is not None:
+                p_out = args.outlier_probability
+                sc = replace(sc, sensor=replace(sc.sensor, outlier_probability=p_out))
+            if args.robust:
+                sc = replace(sc, filter=replace(sc.filter, robust=args.robust))
             configs.append(BatchConfig(scenario=sc, seeds=seeds, vehicle_model=vehicle_model))
     return configs, configs[0].scenario
 

@@ -14,15 +14,31 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from estimator.core.consistency import chi2_band
 from estimator.core.geometry import convex_hull_2d
 from estimator.core.types import FloatArray
-from gcs.metrics import RunData, rmse_series
+from gcs.metrics import (
+    RunData,
+    nees_series,
+    path_error_m,
+    phase_deviation_rad,
+    position_dof,
+    rmse_series,
+)
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["FIGURE_DPI", "FIGURE_SIZE_IN", "plot_inputs", "plot_rmse", "plot_top_view"]
+__all__ = [
+    "FIGURE_DPI",
+    "FIGURE_SIZE_IN",
+    "plot_inputs",
+    "plot_nees",
+    "plot_path_phase",
+    "plot_rmse",
+    "plot_top_view",
+]
 
 FIGURE_SIZE_IN = (9.0, 6.0)
 FIGURE_DPI = 120
@@ -175,6 +191,62 @@ def plot_rmse(runs: Sequence[RunData], path: str | Path, title: str) -> Path:
     ax.set_title(title)
     ax.grid(True, alpha=0.4)
     ax.legend(loc="upper right")
+    figure.tight_layout()
+    return _save(figure, path)
+
+
+def plot_nees(runs: Sequence[RunData], path: str | Path, title: str) -> Path:
+    """Position NEES vs time (log scale), one line per run, with the 95 % band of each dof.
+
+    Each line is the NEES averaged over seeds, then over trackers and targets; the dashed
+    lines are the 95 % χ² band of an average over S seeds (its expected value is the dof).
+    """
+    if not runs or any(r.nees_position is None for r in runs):
+        raise ValueError("runs must hold at least one RunData with NEES")
+    figure, axes = _new_figure()
+    ax = axes[0]
+    bands: set[tuple[int, int]] = set()
+    for run in runs:
+        series = np.maximum(nees_series(run, "position"), 1e-3)
+        ax.plot(run.t_s, series, lw=1.0, label=_rmse_label(run, runs))
+        bands.add((position_dof(run), run.seeds))
+    for dof, seeds in sorted(bands):
+        lo, hi = chi2_band(dof, seeds)
+        ax.axhline(dof, color="k", lw=0.8)
+        for y in (lo, hi):
+            ax.axhline(y, color="k", lw=0.8, ls="--")
+        ax.text(run.t_s[-1], hi, f" 95 % band, dof {dof}, {seeds} seeds", va="bottom", ha="right")
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("average position NEES")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="upper right")
+    figure.tight_layout()
+    return _save(figure, path)
+
+
+def plot_path_phase(
+    runs: Sequence[RunData], labels: Sequence[str], path: str | Path, title: str
+) -> Path:
+    """Path error (mean over seeds and trackers) and |phase error| vs time, one line per run."""
+    if not runs or len(labels) != len(runs):
+        raise ValueError("one label per run is required")
+    figure, axes = _new_figure(2, sharex=True)
+    for run, label in zip(runs, labels, strict=True):
+        axes[0].plot(run.t_s, np.mean(path_error_m(run), axis=(0, 2)), lw=1.0, label=label)
+        if run.trackers > 1:
+            phase = np.degrees(np.mean(np.abs(phase_deviation_rad(run)), axis=(0, 2)))
+            axes[1].plot(run.t_s, phase, lw=1.0, label=label)
+    axes[0].set_ylabel("path error [m]")
+    axes[0].set_yscale("log")
+    axes[1].set_ylabel("|phase error| [deg]")
+    axes[1].set_yscale("log")
+    axes[1].set_xlabel("t [s]")
+    axes[0].set_title(title)
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="upper right")
     figure.tight_layout()
     return _save(figure, path)
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from estimator.core.consistency import consistency_summary
 from estimator.core.types import BoolArray, FloatArray, as_finite
 
 __all__ = [
@@ -69,6 +70,10 @@ _ARRAY_SHAPES: tuple[tuple[str, tuple[str | int, ...]], ...] = (
 )
 
 
+#: Optional (S, T, N, M) arrays; NaN allowed (no range at that sample).
+_OPTIONAL_SNM = ("nees_position", "nees_state", "nis", "range_weight")
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RunData:
     """Everything one configuration's run (all its seeds) leaves behind, sampled every Δt.
@@ -104,6 +109,14 @@ class RunData:
         Unwrapped path parameter γ and phase slot γ₀ (rad).
     u_min, u_max : (4,)
         Input saturation limits, same order as ``control_u``.
+    nees_position, nees_state : (S, T, N, M), optional
+        NEES of each fused estimate x̂_{k|k} against the truth, position and full state.
+    nis : (S, T, N, M), optional
+        NIS ν²/S of each range before its correction; NaN where no range was measured.
+    range_weight : (S, T, N, M), optional
+        Robust weight w of each range (1 = used, 0 = gated); NaN where none was measured.
+    label : str
+        Non-default estimation options ("" for none), appended to file names.
     """
 
     case: str
@@ -128,6 +141,11 @@ class RunData:
     slot_rad: FloatArray
     u_min: FloatArray
     u_max: FloatArray
+    nees_position: FloatArray | None = None
+    nees_state: FloatArray | None = None
+    nis: FloatArray | None = None
+    range_weight: FloatArray | None = None
+    label: str = ""
 
     def __post_init__(self) -> None:
         for name in ("case", "target_model", "vehicle_model", "initial_state"):
@@ -176,6 +194,15 @@ class RunData:
                     f"{name} must have shape ({labels}) = {expected} "
                     f"(S = seeds, T = len(t_s), N = trackers, M = targets), got {shape}"
                 )
+        expected_snm = (sizes["S"], sizes["T"], sizes["N"], sizes["M"])
+        for name in _OPTIONAL_SNM:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            array = np.asarray(value, dtype=np.float64)
+            if array.shape != expected_snm:
+                raise ValueError(f"{name} must have shape (S, T, N, M), got {array.shape}")
+            object.__setattr__(self, name, array)
 
     @property
     def targets(self) -> int:
@@ -387,7 +414,53 @@ def compute_run_metrics(run: RunData) -> dict[str, Any]:
         "phase_error_deg": {"t50_200": phase_error},
         "max_surge_mps": float(np.max(run.control_u[..., 0])),
         "min_separation_m": _min_separation_m(run),
+        "radius_m": {"t50_200": _mean_or_none(run.radius_m[:, window])},
+        "options": run.label,
+        **_consistency_metrics(run, window),
     }
+
+
+def position_dof(run: RunData) -> int:
+    """Degrees of freedom of the position NEES: 2 (surface model) or 3."""
+    return 2 if run.target_model == "surface" else 3
+
+
+def _consistency_metrics(run: RunData, window: BoolArray) -> dict[str, Any]:
+    """``consistency`` (NEES/NIS over 50–200 s) and ``ranges`` (counts over the whole run).
+
+    Each summary (:func:`estimator.core.consistency.consistency_summary`) averages over seeds
+    first: ``mean`` is the mean of the seed-averaged values over samples, trackers and targets
+    in the window; ``band`` is the 95 % χ² band of an average over S seeds; ``outside_fraction``
+    the share of (sample, tracker, target) whose seed average lies outside it. NIS uses the
+    ranges' epochs only.
+    """
+    out: dict[str, Any] = {}
+    if run.nees_position is not None and run.nees_state is not None:
+        d = position_dof(run)
+        nis = None if run.nis is None else consistency_summary(run.nis[:, window], 1)
+        out["consistency"] = {
+            "window_s": [WINDOW_START_S, HORIZON_S],
+            "nees_position": consistency_summary(run.nees_position[:, window], d),
+            "nees_state": consistency_summary(run.nees_state[:, window], 2 * d),
+            "nis": nis,
+        }
+    if run.range_weight is not None:
+        w = run.range_weight
+        present = np.isfinite(w)
+        out["ranges"] = {
+            "measured": int(np.count_nonzero(present)),
+            "gated": int(np.count_nonzero(present & (np.where(present, w, 1.0) <= 0.0))),
+            "down_weighted": int(np.count_nonzero(present & (np.where(present, w, 1.0) < 1.0))),
+        }
+    return out
+
+
+def nees_series(run: RunData, which: str = "position") -> FloatArray:
+    """Seed-averaged NEES at each sample, then averaged over trackers and targets, (T,)."""
+    values = run.nees_position if which == "position" else run.nees_state
+    if values is None:
+        raise ValueError("the run has no NEES")
+    return np.asarray(np.mean(values, axis=(0, 2, 3)), dtype=np.float64)
 
 
 def metrics_document(

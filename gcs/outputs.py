@@ -46,6 +46,8 @@ def run_label(run: RunData) -> str:
         label += f"-{run.target_model}"
     if run.vehicle_model != "unicycle":
         label += f"-{run.vehicle_model}"
+    if run.label:
+        label += f"-{run.label}"
     return label
 
 
@@ -96,6 +98,9 @@ def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
         written.append(figures.plot_rmse(case_runs, out_dir / f"{number}_rmse_{case}.png", title))
         top = max(case_runs, key=lambda r: r.trackers)
         written.append(figures.plot_top_view(top, out_dir / f"top_view_{run_label(top)}.png"))
+        if all(r.nees_position is not None for r in case_runs):
+            nees_title = f"Position NEES, {titles.get(case, case)}"
+            written.append(figures.plot_nees(case_runs, out_dir / f"nees_{case}.png", nees_title))
     return written
 
 

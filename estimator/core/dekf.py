@@ -137,6 +137,7 @@ def correct(
     ranges_m: FloatArray,
     tracker_position_ned_m: FloatArray,
     range_sigma_m: float,
+    range_weight: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Correction, Algorithm 1 lines 6–11 (V read as R⁻¹ = 1/σ², docs/design.md §3).
 
@@ -153,6 +154,9 @@ def correct(
         The measuring tracker's position at the sensing time (..., 3).
     range_sigma_m:
         Range noise standard deviation σ.
+    range_weight:
+        Optional w ∈ [0, 1] per range (..., M) scaling its information w/σ² (robust
+        corrections, :mod:`estimator.core.consistency`); None = 1 for every range.
 
     Returns
     -------
@@ -174,6 +178,8 @@ def correct(
     # line 8: ỹ = y − d(x̂) + C x̂ ; missing ranges contribute nothing (line 11)
     y_tilde = np.where(present, ranges_m, 0.0) - predicted + (C * mean).sum(axis=-1)
     weight = np.where(present, 1.0 / range_sigma_m**2, 0.0)
+    if range_weight is not None:
+        weight = weight * np.where(present, np.asarray(range_weight, dtype=np.float64), 0.0)
     z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
     omega_tilde = omega + weight[..., None, None] * (C[..., :, None] * C[..., None, :])  # line 10
     return z_tilde, omega_tilde

@@ -49,6 +49,12 @@ class SensorConfig:
     interval_s: float = 2.0
     dropout_probability: float = 0.0
     max_range_m: float = math.inf
+    #: Share of ranges replaced by a multipath outlier (true range + U(min, max) m); 0 = none.
+    outlier_probability: float = 0.0
+    #: Smallest excess of an outlier range over the true range (m).
+    outlier_min_m: float = 50.0
+    #: Largest excess of an outlier range over the true range (m).
+    outlier_max_m: float = 200.0
 
     def __post_init__(self) -> None:
         _positive("sensor.sigma_m", self.sigma_m)
@@ -57,6 +63,14 @@ class SensorConfig:
             raise ScenarioError("sensor.dropout_probability must be in [0, 1)")
         if not self.max_range_m > 0:
             raise ScenarioError("sensor.max_range_m must be > 0")
+        if not 0.0 <= self.outlier_probability < 1.0:
+            raise ScenarioError("sensor.outlier_probability must be in [0, 1)")
+        if not (
+            math.isfinite(self.outlier_min_m)
+            and math.isfinite(self.outlier_max_m)
+            and 0.0 <= self.outlier_min_m <= self.outlier_max_m
+        ):
+            raise ScenarioError("sensor.outlier_min_m/outlier_max_m must be 0 <= min <= max")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -74,10 +88,20 @@ class FilterConfig:
     )
     #: P₀ diagonal [n, e, d, vn, ve, vd] (paper: diag{100, 100, 100, 1, 1, 0.1}).
     prior_variance_ned: tuple[float, ...] = (100.0, 100.0, 100.0, 1.0, 1.0, 0.1)
+    #: Robust range correction: none (paper), χ² gate on the NIS, or Huber weights.
+    robust: Literal["none", "gate", "huber"] = "none"
+    #: NIS ν²/S above which robust = "gate" drops a range (9 = 3σ).
+    gate_nis: float = 9.0
+    #: Huber threshold k (innovation σ) beyond which robust = "huber" weights a range k/|ν/√S|.
+    huber_k: float = 1.5
 
     def __post_init__(self) -> None:
         if self.target_model not in ("paper", "surface"):
             raise ScenarioError("filter.target_model must be 'paper' or 'surface'")
+        if self.robust not in ("none", "gate", "huber"):
+            raise ScenarioError("filter.robust must be 'none', 'gate' or 'huber'")
+        _positive("filter.gate_nis", self.gate_nis)
+        _positive("filter.huber_k", self.huber_k)
         _positive("filter.q_tilde", self.q_tilde)
         _positive("filter.convergence_sigma_m", self.convergence_sigma_m)
         if not self.prior_mean_ned:
@@ -105,6 +129,10 @@ class ControlConfig:
     gamma_dynamics: Literal["normalised", "literal"] = "normalised"
     literal_substep_max: float = 0.5
     centre_method: Literal["mean", "hull_centroid", "min_circle"] = "mean"
+    #: κ of the circle margin α(k) = α_m + κ·σ_h(k), σ_h the largest horizontal σ (0 = paper).
+    margin_sigma_gain: float = 0.0
+    #: Lower ω̄ so that ω̄·r ≤ 0.8·v_max (the slot stays flyable on a large circle).
+    feasible_omega: bool = False
 
     def __post_init__(self) -> None:
         if self.epsilon_body_m[0] == 0:
@@ -117,6 +145,8 @@ class ControlConfig:
             raise ScenarioError("control.k_p must be 3 positive gains")
         if not (math.isfinite(self.alpha_m) and self.alpha_m >= 0):
             raise ScenarioError("control.alpha_m must be >= 0")
+        if not (math.isfinite(self.margin_sigma_gain) and self.margin_sigma_gain >= 0):
+            raise ScenarioError("control.margin_sigma_gain must be >= 0")
         if self.gamma_dynamics not in ("normalised", "literal"):
             raise ScenarioError("control.gamma_dynamics must be 'normalised' or 'literal'")
         if self.centre_method not in ("mean", "hull_centroid", "min_circle"):
@@ -363,6 +393,11 @@ def tracker_params(scenario: Scenario) -> TrackerParams:
         literal_substep_max=c.literal_substep_max,
         centre_method=c.centre_method,
         convergence_sigma_m=f.convergence_sigma_m,
+        margin_sigma_gain=c.margin_sigma_gain,
+        feasible_omega=c.feasible_omega,
+        robust=f.robust,
+        gate_nis=f.gate_nis,
+        huber_k=f.huber_k,
     )
 
 

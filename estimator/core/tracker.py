@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 
 from estimator.core import dekf, guidance
+from estimator.core.consistency import RobustMethod, range_innovation, robust_weights
 from estimator.core.geometry import centre_and_radius
 from estimator.core.models import TargetModel
 from estimator.core.reference_path import path_tangent, reference_point
@@ -53,6 +54,20 @@ class TrackerParams:
     literal_substep_max: float
     centre_method: CentreMethod
     convergence_sigma_m: float
+    #: κ: circle margin α(k) = α₀ + κ·σ_h(k) (0 = the paper's fixed α).
+    margin_sigma_gain: float = 0.0
+    #: Lower ω̄ to 0.8·v_max/r when ω̄·r would exceed 0.8·v_max.
+    feasible_omega: bool = False
+    #: Robust correction of the ranges: none, χ² gate, or Huber weights.
+    robust: RobustMethod = "none"
+    #: NIS above which ``gate`` drops a range.
+    gate_nis: float = 9.0
+    #: Huber threshold k in innovation standard deviations.
+    huber_k: float = 1.5
+
+
+#: Share of the surge limit the path speed ω̄·r may use with ``feasible_omega``.
+FEASIBLE_SPEED_SHARE = 0.8
 
 
 def make_tracker_params(
@@ -74,6 +89,11 @@ def make_tracker_params(
     literal_substep_max: float = 0.5,
     centre_method: CentreMethod = "mean",
     convergence_sigma_m: float = 30.0,
+    margin_sigma_gain: float = 0.0,
+    feasible_omega: bool = False,
+    robust: RobustMethod = "none",
+    gate_nis: float = 9.0,
+    huber_k: float = 1.5,
 ) -> TrackerParams:
     """Validated tracker parameters with the precomputed F, Q and Δ̄ (Section IV defaults)."""
     for name, value in (
@@ -89,6 +109,13 @@ def make_tracker_params(
             raise ValueError(f"{name} must be finite and > 0")
     if not (np.isfinite(alpha_m) and alpha_m >= 0):
         raise ValueError("alpha_m must be finite and >= 0")
+    if not (np.isfinite(margin_sigma_gain) and margin_sigma_gain >= 0):
+        raise ValueError("margin_sigma_gain must be finite and >= 0")
+    if robust not in ("none", "gate", "huber"):
+        raise ValueError("robust must be 'none', 'gate' or 'huber'")
+    for name, value in (("gate_nis", gate_nis), ("huber_k", huber_k)):
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and > 0")
     kp = as_finite("k_p", k_p)
     if kp.shape != (3,) or np.any(kp <= 0):
         raise ValueError("k_p must be 3 positive gains (K_p positive definite)")
@@ -123,6 +150,11 @@ def make_tracker_params(
         literal_substep_max=float(literal_substep_max),
         centre_method=centre_method,
         convergence_sigma_m=float(convergence_sigma_m),
+        margin_sigma_gain=float(margin_sigma_gain),
+        feasible_omega=bool(feasible_omega),
+        robust=robust,
+        gate_nis=float(gate_nis),
+        huber_k=float(huber_k),
     )
 
 
@@ -167,6 +199,37 @@ class StepDiagnostics:
     pursuit_error_body_m: FloatArray  # ê_p (eq. 15)
     omega_d_rad_s: FloatArray  # eq. (12)
     u_unsaturated: FloatArray  # eq. (16)
+    horizontal_sigma_m: FloatArray  # σ_h (...): largest horizontal σ among the targets
+    omega_bar_rad_s: FloatArray  # ω̄ used (...): lowered with feasible_omega
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RangeCheck:
+    """Each range of a correction against the prediction, all (..., M); NaN/0 where none.
+
+    innovation_m = y − d(x̂_{k|k-1}); innovation_variance_m2 = C P Cᵀ + σ²;
+    nis = ν²/S; weight = the robust weight w applied (1 = full range, 0 = dropped).
+    """
+
+    innovation_m: FloatArray
+    innovation_variance_m2: FloatArray
+    nis: FloatArray
+    weight: FloatArray
+
+    @property
+    def present(self) -> BoolArray:
+        """Where a range was measured."""
+        return np.asarray(np.isfinite(self.innovation_m))
+
+    @property
+    def gated(self) -> BoolArray:
+        """Ranges measured but dropped (w = 0) by the gate."""
+        return np.asarray(self.present & (self.weight <= 0.0))
+
+    @property
+    def down_weighted(self) -> BoolArray:
+        """Ranges measured with w < 1 (gated or Huber-weighted)."""
+        return np.asarray(self.present & (self.weight < 1.0))
 
 
 def initial_tracker_state(
@@ -210,15 +273,60 @@ def correct(
     The state is returned unchanged (the corrected information is the message itself); the
     message is what the tracker sends to its neighbours and fuses with their messages.
     """
+    new_state, message, _ = correct_with_check(params, state, ranges_m, position_ned_m)
+    return new_state, message
+
+
+def correct_with_check(
+    params: TrackerParams,
+    state: TrackerState,
+    ranges_m: FloatArray,
+    position_ned_m: FloatArray,
+) -> tuple[TrackerState, InformationMessage, RangeCheck]:
+    """:func:`correct`, plus each range's innovation, NIS and robust weight (``params.robust``)."""
+    ranges = np.asarray(ranges_m, dtype=np.float64)
+    position = as_finite("position_ned_m", position_ned_m)
+    innovation, variance = range_innovation(
+        params.model, state.mean, state.covariance, ranges, position, params.range_sigma_m
+    )
+    weight = robust_weights(params.robust, innovation, variance, params.gate_nis, params.huber_k)
     z, omega = dekf.correct(
         params.model,
         state.mean,
         state.covariance,
-        ranges_m,
-        position_ned_m,
+        ranges,
+        position,
         params.range_sigma_m,
+        None if params.robust == "none" else weight,
     )
-    return state, InformationMessage(information_vector=z, information_matrix=omega)
+    check = RangeCheck(
+        innovation_m=innovation,
+        innovation_variance_m2=variance,
+        nis=innovation * innovation / variance,
+        weight=weight,
+    )
+    return state, InformationMessage(information_vector=z, information_matrix=omega), check
+
+
+def horizontal_sigma_m(model: TargetModel, covariance: FloatArray) -> FloatArray:
+    """σ_h (...): the largest horizontal position σ among the targets, sqrt(λ_max(P_ne)).
+
+    ``covariance`` (..., M, n, n); north/east are the first two states of both models.
+    """
+    a = covariance[..., 0, 0]
+    b = covariance[..., 0, 1]
+    c = covariance[..., 1, 1]
+    lam = 0.5 * (a + c) + np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
+    return np.asarray(np.sqrt(np.maximum(lam, 0.0)).max(axis=-1), dtype=np.float64)
+
+
+def feasible_omega_bar(
+    omega_bar_rad_s: float, radius_m: FloatArray, max_speed_mps: float
+) -> FloatArray:
+    """ω̄ lowered so the slot's path speed ω̄·r stays ≤ 0.8·v_max: min(ω̄, 0.8·v_max / r)."""
+    r = np.maximum(np.asarray(radius_m, dtype=np.float64), 1e-9)
+    cap = FEASIBLE_SPEED_SHARE * max_speed_mps / r
+    return np.asarray(np.minimum(omega_bar_rad_s, cap), dtype=np.float64)
 
 
 def fuse_predict_control(
@@ -273,6 +381,9 @@ def fuse_predict_control(
 
     # Centre and radius (eq. 7–8); hold the last trusted circle until every σ is small.
     centre_now, radius_now = centre_and_radius(positions, params.alpha_m, params.centre_method)
+    sigma_h = horizontal_sigma_m(model, cov_kk)
+    if params.margin_sigma_gain > 0:  # α(k) = α₀ + κ·σ_h(k)
+        radius_now = radius_now + params.margin_sigma_gain * sigma_h
     converged: BoolArray = np.asarray((sigma <= params.convergence_sigma_m).all(axis=-1))
     centre = np.where(converged[..., None], centre_now, state.held_centre_ned_m)
     radius = np.where(converged, radius_now, state.held_radius_m)
@@ -285,7 +396,11 @@ def fuse_predict_control(
     gamma_rate = state.gamma_rate_rad_s
     v_c = guidance.consensus_speed(gamma, gamma_n, neighbour_mask, params.k_c)
     v_c_rate = guidance.consensus_speed(gamma_rate, gamma_rate_n, neighbour_mask, params.k_c)
-    omega_d = params.omega_bar_rad_s + v_c
+    if params.feasible_omega:
+        omega_bar = feasible_omega_bar(params.omega_bar_rad_s, radius, float(params.u_max[0]))
+    else:
+        omega_bar = np.full(np.shape(radius), params.omega_bar_rad_s)
+    omega_d = omega_bar + v_c
 
     # Pursuit error and law (eq. 15–17)
     p_d = reference_point(gamma, slot, radius, params.r_z_m, centre)
@@ -345,6 +460,8 @@ def fuse_predict_control(
         pursuit_error_body_m=e_p,
         omega_d_rad_s=omega_d,
         u_unsaturated=u_raw,
+        horizontal_sigma_m=sigma_h,
+        omega_bar_rad_s=omega_bar,
     )
     return new_state, u, new_state.gamma_rad, diagnostics
 

@@ -12,6 +12,12 @@ Random numbers: one definition shared by the batch runner and the real-time simu
 when the dropout probability is 0, so the streams never shift — indexed [tracker i = sysid − 1,
 target j]. Drawing E epochs at once as ``standard_normal((E, N, M))`` gives the same numbers
 (:func:`draw_sensor_epochs`).
+
+Multipath outliers (``outlier_probability`` > 0) use a third stream, :func:`outlier_rng`, so the
+noise and dropout streams are the same with and without them: each epoch draws
+``random((N, M, 2))`` from it (occurrence, size), and a range with ``draw[..., 0] <
+outlier_probability`` reads ``outlier_min_m + (outlier_max_m − outlier_min_m)·draw[..., 1]``
+metres long.
 """
 
 from __future__ import annotations
@@ -27,11 +33,13 @@ from estimator.core.types import BoolArray, FloatArray, IntArray, as_finite
 
 __all__ = [
     "RangeSensorParams",
+    "draw_outlier_epochs",
     "draw_sensor_epoch",
     "draw_sensor_epochs",
     "is_measurement_step",
     "measure_ranges",
     "measurement_period_steps",
+    "outlier_rng",
     "sensor_rngs",
 ]
 
@@ -53,12 +61,19 @@ class RangeSensorParams:
         Probability that a measurement is missing, in [0, 1).
     max_range_m : float
         True ranges beyond this give no measurement, m (> 0; inf = unlimited).
+    outlier_probability : float
+        Probability that a measured range is a multipath outlier, in [0, 1).
+    outlier_min_m, outlier_max_m : float
+        An outlier is the range plus U(min, max) m (0 <= min <= max).
     """
 
     sigma_m: float = 10.0
     interval_s: float = 2.0
     dropout_probability: float = 0.0
     max_range_m: float = math.inf
+    outlier_probability: float = 0.0
+    outlier_min_m: float = 50.0
+    outlier_max_m: float = 200.0
 
     def __post_init__(self) -> None:
         for name in ("sigma_m", "interval_s", "dropout_probability", "max_range_m"):
@@ -75,6 +90,16 @@ class RangeSensorParams:
             )
         if not self.max_range_m > 0.0:
             raise ValueError(f"max_range_m must be > 0, got {self.max_range_m!r}")
+        if not 0.0 <= self.outlier_probability < 1.0:
+            raise ValueError(
+                f"outlier_probability must be in [0, 1), got {self.outlier_probability!r}"
+            )
+        if not (
+            math.isfinite(self.outlier_min_m)
+            and math.isfinite(self.outlier_max_m)
+            and 0.0 <= self.outlier_min_m <= self.outlier_max_m
+        ):
+            raise ValueError("outlier_min_m/outlier_max_m must satisfy 0 <= min <= max")
 
 
 def measurement_period_steps(dt_s: float, interval_s: float) -> int:
@@ -138,6 +163,18 @@ def sensor_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return np.random.default_rng([int(seed), 0]), np.random.default_rng([int(seed), 1])
 
 
+def outlier_rng(seed: int) -> np.random.Generator:
+    """The multipath-outlier generator of run seed ``seed``: ``default_rng([seed, 3])``."""
+    return np.random.default_rng([int(seed), 3])
+
+
+def draw_outlier_epochs(
+    rng: np.random.Generator, n_epochs: int, n_trackers: int, n_targets: int
+) -> FloatArray:
+    """Outlier draws of ``n_epochs`` epochs, (E, N, M, 2) uniforms [occurrence, size]."""
+    return rng.random((n_epochs, n_trackers, n_targets, 2))
+
+
 def draw_sensor_epoch(
     rngs: tuple[np.random.Generator, np.random.Generator], n_trackers: int, n_targets: int
 ) -> tuple[FloatArray, FloatArray]:
@@ -171,6 +208,7 @@ def measure_ranges(
     noise: ArrayLike,
     uniform: ArrayLike,
     params: RangeSensorParams,
+    outlier: ArrayLike | None = None,
 ) -> FloatArray:
     """Noisy ranges, eq. (4): ``y[i, j] = ‖p_i − q_j‖ + σ · noise[i, j]``.
 
@@ -187,6 +225,8 @@ def measure_ranges(
     uniform : array_like, shape (..., N, M)
         Uniform [0, 1) draws for the dropout.
     params : RangeSensorParams
+    outlier : array_like, shape (..., N, M, 2), optional
+        :func:`draw_outlier_epochs` draws; needed when ``params.outlier_probability`` > 0.
 
     Returns
     -------
@@ -202,6 +242,12 @@ def measure_ranges(
             raise ValueError(f"{name} must have shape (..., K, 3), got {array.shape}")
     true_range = np.linalg.norm(trackers[..., :, None, :] - targets[..., None, :, :], axis=-1)
     measured = true_range + params.sigma_m * z
+    if params.outlier_probability > 0.0:
+        if outlier is None:
+            raise ValueError("outlier draws are required when outlier_probability > 0")
+        o = as_finite("outlier", outlier)
+        excess = params.outlier_min_m + (params.outlier_max_m - params.outlier_min_m) * o[..., 1]
+        measured = np.where(o[..., 0] < params.outlier_probability, true_range + excess, measured)
     missing = (u < params.dropout_probability) | (true_range > params.max_range_m)
     result: FloatArray = np.where(missing, np.nan, measured)
     return result

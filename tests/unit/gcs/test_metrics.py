@@ -286,6 +286,8 @@ def test_output_keys_and_json_serialisable() -> None:
         "phase_error_deg",
         "max_surge_mps",
         "min_separation_m",
+        "radius_m",
+        "options",
     }
     assert set(m["position_rmse_m"]) == {"t50_200", "t0_200", "t50_200_p05", "t50_200_p95"}
     assert (m["case"], m["trackers"], m["seeds"]) == ("spread", 2, 2)
