@@ -74,9 +74,11 @@ from estimator.core.scenario import (
 )
 from estimator.core.tracker import (
     InformationMessage,
+    RangeCheck,
     StepDiagnostics,
     TrackerState,
     correct,
+    correct_with_check,
     fuse_predict_control,
     initial_tracker_state,
     predict_only,
@@ -965,8 +967,11 @@ class Companion:
         ranges, used = self._take_ranges(k)
         try:
             with np.errstate(all="ignore"):
-                corrected, own = correct(self.params, self.state, ranges, position)
+                corrected, own, check = correct_with_check(
+                    self.params, self.state, ranges, position
+                )
             _check_finite(own.information_vector, own.information_matrix)
+            self._note_range_check(check, used)
         except (ValueError, np.linalg.LinAlgError) as exc:
             # Never crash on input: skip this step's ranges (counted) and go on.
             self._count("step_errors")
@@ -1266,6 +1271,21 @@ class Companion:
             _LOG.warning("sysid %d: separation to a peer %.1f m < %.1f m", self.sysid, d,
                          self.options.min_separation_m)  # fmt: skip
         self._separation_warned = d < self.options.min_separation_m
+
+    def _note_range_check(self, check: RangeCheck, used: list[dict[str, Any]]) -> None:
+        """Count gated / down-weighted ranges; add each used range's NIS and weight."""
+        gated = int(np.count_nonzero(check.gated))
+        if gated:
+            self._count("ranges_gated", gated)
+        weighted = int(np.count_nonzero(check.down_weighted))
+        if weighted:
+            self._count("ranges_down_weighted", weighted)
+        index = {int(t): j for j, t in enumerate(self.target_ids.tolist())}
+        for entry in used:
+            j = index.get(int(entry["id"]))
+            if j is not None and bool(check.present[j]):
+                entry["nis"] = float(check.nis[j])
+                entry["weight"] = float(check.weight[j])
 
     def _count(self, key: str, n: int = 1) -> None:
         self.counters[key] = self.counters.get(key, 0) + n

@@ -41,10 +41,12 @@ from vehicle_sim.core.multirotor import MultirotorParams
 from vehicle_sim.core.pose_check import DEFAULT_MAX_POSE_DISTANCE_M, PoseBounds, check_pose
 from vehicle_sim.core.range_sensor import (
     RangeSensorParams,
+    draw_outlier_epochs,
     draw_sensor_epoch,
     draw_sensor_epochs,
     is_measurement_step,
     measurement_period_steps,
+    outlier_rng,
     sensor_rngs,
 )
 from vehicle_sim.core.world import (
@@ -247,6 +249,8 @@ class Simulator:
         )
         self._previous_rotation = self.world.rotation
         self._sensor_rngs = sensor_rngs(options.seed)
+        self._outlier_rng = outlier_rng(options.seed)
+        self._outliers = scenario.sensor
         self.counters: dict[str, int] = {}
         self.stop_event = threading.Event()
         self._busy_fraction = 0.0
@@ -772,6 +776,9 @@ class Simulator:
             interval_s=t["HW_RNG_INTVL"],
             dropout_probability=t["HW_RNG_DROP"],
             max_range_m=t["HW_RNG_MAX"] if t["HW_RNG_MAX"] > 0 else math.inf,
+            outlier_probability=self._outliers.outlier_probability,
+            outlier_min_m=self._outliers.outlier_min_m,
+            outlier_max_m=self._outliers.outlier_max_m,
         )
 
     def begin_step(self) -> None:
@@ -821,10 +828,11 @@ class Simulator:
         if measuring.any():
             n, m = self.config.vehicles, len(self.config.vessel_ids)
             noise, uniform = draw_sensor_epoch(self._sensor_rngs, n, m)
+            outlier = draw_outlier_epochs(self._outlier_rng, 1, n, m)[0]
             ranges: Any
             try:
                 with np.errstate(all="ignore"):  # an overflow is an inf range, left out below
-                    ranges = measure(self.world, noise, uniform, sensors)
+                    ranges = measure(self.world, noise, uniform, sensors, outlier)
             except ValueError as exc:
                 for i in np.flatnonzero(measuring):
                     self._drop(self.config.sysids[i], "dropped_range_bound",
@@ -1108,8 +1116,12 @@ class TargetsOnly:
             interval_s=sensor.interval_s,
             dropout_probability=sensor.dropout_probability,
             max_range_m=sensor.max_range_m,
+            outlier_probability=sensor.outlier_probability,
+            outlier_min_m=sensor.outlier_min_m,
+            outlier_max_m=sensor.outlier_max_m,
         )
         self._rngs = sensor_rngs(options.seed)
+        self._outlier_rng = outlier_rng(options.seed)
         self.stop_event = threading.Event()
         self.counters: dict[str, int] = {}
         self.next_k: int | None = None
@@ -1196,6 +1208,7 @@ class TargetsOnly:
         while epochs > 0:
             count = min(epochs, chunk)
             draw_sensor_epochs(self._rngs, count, n, m)
+            draw_outlier_epochs(self._outlier_rng, count, n, m)
             epochs -= count
 
     def poll(self) -> int:
@@ -1246,7 +1259,7 @@ class TargetsOnly:
     ) -> None:
         """Vehicle i's ranges at step k; anything the wire refuses is dropped and counted."""
         sysid = self.sysids[i]
-        noise, uniform = draws
+        noise, uniform, outlier = draws
         try:
             with np.errstate(all="ignore"):  # an overflow is an inf range, left out below
                 ranges = measure(
@@ -1262,6 +1275,7 @@ class TargetsOnly:
                     noise[i : i + 1],
                     uniform[i : i + 1],
                     [self.sensor],
+                    outlier[i : i + 1],
                 )[0]
         except ValueError as exc:
             self._drop(sysid, "dropped_range_bound", f"ranges at k = {k} not measured: {exc}")
@@ -1281,7 +1295,8 @@ class TargetsOnly:
                 positions[s - 1] = p
         known = np.all(np.isfinite(positions), axis=1)
         if is_measurement_step(k, self.dt_s, self.sensor.interval_s):
-            draws = draw_sensor_epoch(self._rngs, n, m)
+            noise, uniform = draw_sensor_epoch(self._rngs, n, m)
+            draws = (noise, uniform, draw_outlier_epochs(self._outlier_rng, 1, n, m)[0])
             for i in np.flatnonzero(known):
                 self._measure_and_publish(int(i), k, t, positions[i], (vessel_p, vessel_v), draws)
         record = {

@@ -544,10 +544,12 @@ def measure(
     noise: ArrayLike,
     uniform: ArrayLike,
     params: Sequence[RangeSensorParams],
+    outlier: ArrayLike | None = None,
 ) -> FloatArray:
     """Ranges (N, M) of eq. (4) from the true positions at this step (NaN = no measurement).
 
-    ``noise``/``uniform`` are one epoch's (N, M) draws; ``params`` each vehicle's sensor.
+    ``noise``/``uniform`` are one epoch's (N, M) draws; ``params`` each vehicle's sensor;
+    ``outlier`` the epoch's (N, M, 2) multipath draws (``range_sensor.draw_outlier_epochs``).
     """
     z = as_finite("noise", noise)
     u = as_finite("uniform", uniform)
@@ -555,7 +557,10 @@ def measure(
     if len(params) != n:
         raise ValueError(f"params needs one entry per vehicle ({n})")
     if all(p == params[0] for p in params):
-        return measure_ranges(state.position_ned_m, state.vessel_position_ned_m, z, u, params[0])
+        return measure_ranges(
+            state.position_ned_m, state.vessel_position_ned_m, z, u, params[0], outlier
+        )
+    o = None if outlier is None else as_finite("outlier", outlier)
     rows = [
         measure_ranges(
             state.position_ned_m[i : i + 1],
@@ -563,6 +568,7 @@ def measure(
             z[i : i + 1],
             u[i : i + 1],
             p,
+            None if o is None else o[i : i + 1],
         )[0]
         for i, p in enumerate(params)
     ]
