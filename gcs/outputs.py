@@ -92,6 +92,7 @@ def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
     fig4 = preferred[0]
     written.append(figures.plot_inputs(fig4, out_dir / f"fig4_inputs_{run_label(fig4)}.png"))
     titles = {"sync": "synchronized targets (Fig. 5)", "spread": "spreading targets (Fig. 6)"}
+    case_names = {"sync": "synchronized targets", "spread": "spreading targets"}
     for case, case_runs in by_case.items():
         number = {"sync": "fig5", "spread": "fig6"}.get(case, "rmse")
         title = f"Average estimation error, {titles.get(case, case)}"
@@ -99,7 +100,7 @@ def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
         top = max(case_runs, key=lambda r: r.trackers)
         written.append(figures.plot_top_view(top, out_dir / f"top_view_{run_label(top)}.png"))
         if all(r.nees_position is not None for r in case_runs):
-            nees_title = f"Position NEES, {titles.get(case, case)}"
+            nees_title = f"Position NEES, {case_names.get(case, case)}"
             written.append(figures.plot_nees(case_runs, out_dir / f"nees_{case}.png", nees_title))
     return written
 
