@@ -12,9 +12,17 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from estimator.core.consistency import chi2_band
 from estimator.core.scenario import Scenario
 from gcs import figures
-from gcs.metrics import RunData, compute_run_metrics, metrics_document, write_time_series_csv
+from gcs.metrics import (
+    RunData,
+    compute_run_metrics,
+    metrics_document,
+    nees_series,
+    position_dof,
+    write_time_series_csv,
+)
 
 
 def scenario_parameters(scenario: Scenario, vehicle_model: str) -> dict[str, Any]:
@@ -102,7 +110,32 @@ def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
         if all(r.nees_position is not None for r in case_runs):
             nees_title = f"Position NEES, {case_names.get(case, case)}"
             written.append(figures.plot_nees(case_runs, out_dir / f"nees_{case}.png", nees_title))
+            written.append(write_nees_series(case_runs, out_dir / f"nees_{case}.json"))
     return written
+
+
+def write_nees_series(runs: Sequence[RunData], path: Path) -> Path:
+    """The series of a NEES figure (one sample a second) as JSON: per run, the position and
+    full-state NEES averaged over seeds, trackers and targets, with their 95 % χ² bands."""
+    first = runs[0]
+    step = max(1, round(1.0 / float(first.t_s[1] - first.t_s[0]))) if first.t_s.size > 1 else 1
+    document: dict[str, Any] = {"t_s": first.t_s[::step].tolist(), "runs": []}
+    for run in runs:
+        d = position_dof(run)
+        document["runs"].append(
+            {
+                "label": run_label(run),
+                "trackers": run.trackers,
+                "target_model": run.target_model,
+                "seeds": run.seeds,
+                "nees_position": nees_series(run, "position")[::step].tolist(),
+                "nees_position_band": list(chi2_band(d, run.seeds)),
+                "nees_state": nees_series(run, "state")[::step].tolist(),
+                "nees_state_band": list(chi2_band(2 * d, run.seeds)),
+            }
+        )
+    path.write_text(json.dumps(document, allow_nan=False) + "\n")
+    return path
 
 
 def results_markdown(documents: Sequence[dict[str, Any]]) -> str:
