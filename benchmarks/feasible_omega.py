@@ -25,15 +25,18 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--trackers", type=int, default=3)
     parser.add_argument("--duration", type=float, default=400.0)
+    parser.add_argument("--omega-bar", type=float, default=0.1, help="ω̄ (rad/s)")
     parser.add_argument("--out", type=Path, default=Path("runs/feasible_omega"))
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     base = replace(paper_scenario("spread", args.trackers), duration_s=args.duration)
+    base = replace(base, control=replace(base.control, omega_bar_rad_s=args.omega_bar))
+    stem = "feasible_omega" if args.omega_bar == 0.1 else f"feasible_omega_{args.omega_bar:g}"
     runs, labels, series, summary = [], [], {}, {}
     for feasible in (False, True):
         sc = replace(base, control=replace(base.control, feasible_omega=feasible))
         (run,), wall = run_batch([BatchConfig(scenario=sc, seeds=args.seeds)], workers=1)
-        label = "feasible ω̄" if feasible else "paper ω̄ = 0.1 rad/s"
+        label = f"feasible ω̄ ≤ {args.omega_bar:g}" if feasible else f"ω̄ = {args.omega_bar:g} rad/s"
         runs.append(run)
         labels.append(label)
         every = max(1, round(1.0 / sc.dt_s))
@@ -65,13 +68,17 @@ def main() -> int:
         "trackers": args.trackers,
         "seeds": args.seeds,
         "duration_s": args.duration,
+        "omega_bar_rad_s": args.omega_bar,
         "t_s": runs[0].t_s[:: max(1, round(1.0 / base.dt_s))].tolist(),
         "series": series,
         "summary": summary,
     }
-    (args.out / "feasible_omega.json").write_text(json.dumps(document, indent=1) + "\n")
-    title = f"Spreading case, N = {args.trackers}, {args.seeds} seeds: path and phase error"
-    plot_path_phase(runs, labels, args.out / "feasible_omega.png", title)
+    (args.out / f"{stem}.json").write_text(json.dumps(document, indent=1) + "\n")
+    title = (
+        f"Spreading case, N = {args.trackers}, {args.seeds} seeds, ω̄ = {args.omega_bar:g} rad/s:"
+        " path and phase error"
+    )
+    plot_path_phase(runs, labels, args.out / f"{stem}.png", title)
     return 0
 
 
