@@ -21,6 +21,15 @@ BAD_SCENARIOS = {
     "interval below dt": ("[sensor]\ninterval_s = 0.05\n", "sensor.interval_s"),
     "float trackers": ("trackers = 2.5\n", "trackers"),
     "invalid toml": ("trackers = = 3\n", "invalid TOML"),
+    "outlier probability 1": (
+        "[sensor]\noutlier_probability = 1.0\n",
+        "sensor.outlier_probability",
+    ),
+    "outlier sizes reversed": ("[sensor]\noutlier_min_m = 90.0\noutlier_max_m = 60.0\n", "outlier"),
+    "unknown robust method": ('[filter]\nrobust = "median"\n', "filter.robust"),
+    "gate <= 0": ("[filter]\ngate_nis = 0.0\n", "filter.gate_nis"),
+    "negative margin gain": ("[control]\nmargin_sigma_gain = -1.0\n", "control.margin_sigma_gain"),
+    "feasible_omega not bool": ("[control]\nfeasible_omega = 1\n", "control.feasible_omega"),
 }
 
 
@@ -124,3 +133,33 @@ process_noise_q_tilde = 0.0025
     doc = json.loads((out / "metrics.json").read_text())
     (run,) = doc["runs"]
     assert run["case"] == "two_boats" and run["target_model"] == "surface"
+
+
+def test_estimation_flags_reach_the_scenario() -> None:
+    from gcs.cli import _configs, build_parser
+
+    flags = ["batch", "--margin-sigma-gain", "0.5", "--feasible-omega"]
+    flags += ["--outlier-probability", "0.05", "--robust", "gate"]
+    configs, _ = _configs(build_parser().parse_args(flags))
+    sc = configs[0].scenario
+    assert sc.control.margin_sigma_gain == 0.5 and sc.control.feasible_omega
+    assert sc.sensor.outlier_probability == 0.05 and sc.filter.robust == "gate"
+    # control: without the flags the paper's values
+    (plain, *_), _ = _configs(build_parser().parse_args(["batch"]))
+    assert plain.scenario.control.margin_sigma_gain == 0.0
+    assert not plain.scenario.control.feasible_omega
+    assert plain.scenario.sensor.outlier_probability == 0.0
+    assert plain.scenario.filter.robust == "none"
+
+
+@pytest.mark.parametrize(
+    ("flags", "key"),
+    [(["--outlier-probability", "1.5"], "outlier_probability"),
+     (["--margin-sigma-gain", "-2"], "margin_sigma_gain")],
+)  # fmt: skip
+def test_bad_estimation_flag_is_one_line(
+    flags: list[str], key: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["batch", *flags, "--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and key in err[0], err
