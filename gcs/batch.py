@@ -303,6 +303,7 @@ def _fly(
             diag.estimate_covariance,
             TP[row_of, k],
             TV[row_of, k],
+            diag.estimate_information_matrix,
         )
         if k == T - 1:
             break

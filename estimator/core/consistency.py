@@ -53,12 +53,40 @@ def normalised_error_squared(error: FloatArray, covariance: FloatArray) -> Float
     return np.asarray((e * x).sum(axis=-1), dtype=np.float64)
 
 
+def _inverse_small(matrix: FloatArray) -> FloatArray:
+    """Inverse of 2×2 or 3×3 matrices (..., d, d) by cofactors (NaN where singular)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    d = m.shape[-1]
+    if d == 2:
+        a, b, c, e = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+        det = a * e - b * c
+        adj = np.stack([np.stack([e, -b], -1), np.stack([-c, a], -1)], -2)
+    elif d == 3:
+        adj = np.empty_like(m)
+        for i in range(3):
+            for j in range(3):
+                r = [x for x in range(3) if x != j]
+                q = [x for x in range(3) if x != i]
+                minor = (
+                    m[..., r[0], q[0]] * m[..., r[1], q[1]]
+                    - m[..., r[0], q[1]] * m[..., r[1], q[0]]
+                )
+                adj[..., i, j] = (-1) ** (i + j) * minor
+        det = (m[..., 0, :] * adj[..., :, 0]).sum(axis=-1)
+    else:
+        raise ValueError("_inverse_small handles 2×2 and 3×3 matrices")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = adj / np.where(det == 0.0, np.nan, det)[..., None, None]
+    return np.asarray(out, dtype=np.float64)
+
+
 def nees(
     model: TargetModel,
     mean: FloatArray,
     covariance: FloatArray,
     true_position_ned_m: FloatArray,
     true_velocity_ned_mps: FloatArray,
+    information_matrix: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Position NEES (dof = axes) and full-state NEES (dof = n) of estimates (..., n).
 
@@ -70,6 +98,8 @@ def nees(
         Estimates x̂ (..., n) and P (..., n, n).
     true_position_ned_m, true_velocity_ned_mps:
         The true targets (..., 3), NED.
+    information_matrix:
+        Optional Ω = P⁻¹ (..., n, n) when the caller has it (saves a solve per estimate).
 
     Returns
     -------
@@ -79,9 +109,14 @@ def nees(
     error = np.asarray(mean, dtype=np.float64) - true_state(
         model, true_position_ned_m, true_velocity_ned_mps
     )
-    pos = normalised_error_squared(error[..., :a], covariance[..., :a, :a])
-    full = normalised_error_squared(error, covariance)
-    return pos, full
+    e_pos = error[..., :a]
+    pos_info = _inverse_small(np.asarray(covariance)[..., :a, :a])
+    pos = np.einsum("...i,...ij,...j->...", e_pos, pos_info, e_pos)
+    if information_matrix is None:
+        full = normalised_error_squared(error, covariance)
+    else:
+        full = np.einsum("...i,...ij,...j->...", error, information_matrix, error)
+    return np.asarray(pos, dtype=np.float64), np.asarray(full, dtype=np.float64)
 
 
 def range_innovation(

@@ -201,6 +201,7 @@ class StepDiagnostics:
     u_unsaturated: FloatArray  # eq. (16)
     horizontal_sigma_m: FloatArray  # σ_h (...): largest horizontal σ among the targets
     omega_bar_rad_s: FloatArray  # ω̄ used (...): lowered with feasible_omega
+    estimate_information_matrix: FloatArray  # Ω_{k|k} = P_{k|k}⁻¹ (..., M, n, n)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -286,9 +287,13 @@ def correct_with_check(
     """:func:`correct`, plus each range's innovation, NIS and robust weight (``params.robust``)."""
     ranges = np.asarray(ranges_m, dtype=np.float64)
     position = as_finite("position_ned_m", position_ned_m)
-    innovation, variance = range_innovation(
-        params.model, state.mean, state.covariance, ranges, position, params.range_sigma_m
-    )
+    if np.isfinite(ranges).any():
+        innovation, variance = range_innovation(
+            params.model, state.mean, state.covariance, ranges, position, params.range_sigma_m
+        )
+    else:  # no range this step (most steps): nothing to check
+        innovation = np.full(ranges.shape, np.nan)
+        variance = np.full(ranges.shape, np.nan)
     weight = robust_weights(params.robust, innovation, variance, params.gate_nis, params.huber_k)
     z, omega = dekf.correct(
         params.model,
@@ -462,6 +467,7 @@ def fuse_predict_control(
         u_unsaturated=u_raw,
         horizontal_sigma_m=sigma_h,
         omega_bar_rad_s=omega_bar,
+        estimate_information_matrix=omega,
     )
     return new_state, u, new_state.gamma_rad, diagnostics
 

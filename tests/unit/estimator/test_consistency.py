@@ -200,3 +200,20 @@ def test_outliers_replace_a_share_of_ranges_and_leave_the_noise_stream_alone() -
     )
     with pytest.raises(ValueError, match="outlier draws"):
         measure_ranges(trackers, targets, z, u, dirty_params)
+
+
+def test_nees_from_the_information_matrix_and_the_small_inverse_agree_with_solve() -> None:
+    rng = np.random.default_rng(3)
+    for model in (PAPER_MODEL, SURFACE_MODEL):
+        n, a = model.dim, model.axes
+        A = rng.normal(size=(5, n, n))
+        P = A @ np.swapaxes(A, -1, -2) + np.eye(n)
+        mean = rng.normal(size=(5, n))
+        tp, tv = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+        pos, full = nees(model, mean, P, tp, tv)
+        pos_i, full_i = nees(model, mean, P, tp, tv, np.linalg.inv(P))
+        e = mean - np.concatenate([tp[:, :a], tv[:, :a]], axis=-1)
+        np.testing.assert_allclose(pos, normalised_error_squared(e[:, :a], P[:, :a, :a]))
+        np.testing.assert_allclose(full, normalised_error_squared(e, P))
+        np.testing.assert_allclose(pos_i, pos)
+        np.testing.assert_allclose(full_i, full, rtol=1e-9)
