@@ -277,6 +277,9 @@ def run_data_from_records(
             ("slot", ()),
         )
     }
+    nis = np.full((1, n_t, n_n, n_m), np.nan)
+    weight = np.full((1, n_t, n_n, n_m), np.nan)
+    column = {tid: j for j, tid in enumerate(ids)}
     for ti, k in enumerate(steps):
         where = f"{records.directory / TRUTH_FILE}: step {k}"
         target_p[0, ti] = _targets(truth[k], ids, "targets", "position_ned_m", where)
@@ -297,6 +300,7 @@ def run_data_from_records(
             per["cen"][0, ti, ni] = _array(_field(line, "centre_ned_m", w), (3,), f"{w}: centre")
             for key, name in (("rad", "radius_m"), ("gam", "gamma_rad"), ("slot", "slot_rad")):
                 per[key][0, ti, ni] = _array(_field(line, name, w), (), f"{w}: {name}")
+            _range_checks(line.get("ranges"), column, nis[0, ti, ni], weight[0, ti, ni])
     return RunData(
         case=case,
         trackers=n_n,
@@ -320,4 +324,22 @@ def run_data_from_records(
         slot_rad=per["slot"],
         u_min=np.asarray(u_min, dtype=np.float64),
         u_max=np.asarray(u_max, dtype=np.float64),
+        nis=nis if np.isfinite(weight).any() else None,
+        range_weight=weight if np.isfinite(weight).any() else None,
     )
+
+
+def _range_checks(
+    ranges: Any, column: dict[int, int], nis_out: FloatArray, weight_out: FloatArray
+) -> None:
+    """Each recorded range's NIS and robust weight into (M,) rows (records without them: NaN)."""
+    if not isinstance(ranges, list):
+        return
+    for entry in ranges:
+        if not isinstance(entry, dict):
+            continue
+        j = column.get(entry.get("id"))  # type: ignore[arg-type]
+        nis, weight = entry.get("nis"), entry.get("weight")
+        if j is None or not isinstance(nis, int | float) or not isinstance(weight, int | float):
+            continue
+        nis_out[j], weight_out[j] = float(nis), float(weight)

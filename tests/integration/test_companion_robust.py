@@ -9,6 +9,9 @@ from pathlib import Path
 import pytest
 from companion_testkit import Fleet, StatusWatcher, read_jsonl, wait_for
 
+from gcs.metrics import compute_run_metrics
+from gcs.records import load_run_records, run_data_from_records
+
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
 SCENARIO = """
@@ -36,14 +39,26 @@ def test_gated_ranges_are_counted_and_recorded(tmp_path: Path) -> None:
             return int(w.latest().get("counters", {}).get("ranges_gated", 0))
 
         wait_for(lambda: gated() >= 3, 60, f"gated ranges in status\n{fleet.logs()}")
-        records = read_jsonl(fleet.directory / "companion-1.jsonl")
     finally:
         if watcher is not None:
             watcher.close()
         fleet.stop_all()
+    records = read_jsonl(fleet.directory / "companion-1.jsonl")
     ranges = [r for rec in records for r in rec["ranges"] if "weight" in r]
     dropped = [r for r in ranges if r["weight"] == 0.0]
     used = [r for r in ranges if r["weight"] == 1.0]
     assert dropped and all(r["nis"] > 9.0 for r in dropped), dropped
     # control: the gate keeps the ordinary ranges
     assert len(used) > len(dropped) and all(r["nis"] <= 9.0 for r in used)
+    # the records give the same counts to the metrics (hullwatch-gcs report)
+    run = run_data_from_records(
+        load_run_records(fleet.directory),
+        dt_s=0.1,
+        u_min=(0.0, -1.0, -1.0, -1.0),
+        u_max=(10.0, 1.0, 1.0, 1.0),
+        case="spread",
+    )
+    counted = compute_run_metrics(run)["ranges"]
+    # (the steps the truth file shares with the records: all, or all but the last few)
+    assert 0 < counted["gated"] <= len(dropped), counted
+    assert 0.8 * len(ranges) <= counted["measured"] <= len(ranges), counted
