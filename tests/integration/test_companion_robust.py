@@ -38,7 +38,10 @@ def test_gated_ranges_are_counted_and_recorded(tmp_path: Path) -> None:
         def gated() -> int:
             return int(w.latest().get("counters", {}).get("ranges_gated", 0))
 
-        wait_for(lambda: gated() >= 3, 60, f"gated ranges in status\n{fleet.logs()}")
+        def enough() -> bool:  # 30 s of fleet time: about 45 ranges, 13 of them outliers
+            return gated() >= 3 and int(w.latest().get("k") or 0) >= 300
+
+        wait_for(enough, 60, f"gated ranges in status\n{fleet.logs()}")
     finally:
         if watcher is not None:
             watcher.close()
