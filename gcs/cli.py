@@ -17,16 +17,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn, cast
+from typing import TYPE_CHECKING, Any, cast
 
 from estimator.core import cli_values
+from gcs.cli_base import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, OneLineParser
 
 if TYPE_CHECKING:  # the scenario pulls in numpy and the tracker: imported where it is used
     from estimator.core.scenario import GraphConfig, Scenario
-
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
 
 #: Every subcommand, in the order of the help: the module whose ``register(subparsers)`` adds
 #: it (with ``set_defaults(func=...)``, ``func(args) -> int`` being the exit code) and its
@@ -71,20 +68,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _register(module: str) -> Callable[[Any], None]:
-    """The ``register`` of a subcommand module (imported now: it uses this module's parser)."""
+    """The ``register`` of a subcommand module (imported only when its command is wanted)."""
     return cast("Callable[[Any], None]", importlib.import_module(module).register)
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line (and exit code 2); its help shows every
-    option's default and keeps the examples epilog as written."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        kwargs.setdefault("formatter_class", cli_values.HelpFormatter)
-        super().__init__(*args, **kwargs)
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 _positive_int = cli_values.integer_in(1)

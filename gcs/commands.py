@@ -23,23 +23,34 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from estimator.core import cli_values
 from estimator.core.cli_values import examples
 from estimator.core.mavlink_url import UrlError, mavlink_url_arg, sysid_arg
-from estimator.peer_bus import (
-    BusError,
-    ZenohOptions,
-    add_zenoh_arguments,
-    zenoh_options_from_args,
+from estimator.peer_bus import BusError, ZenohOptions
+from gcs.cli_base import (
+    EXIT_FAILURE,
+    EXIT_NO_VEHICLE,
+    EXIT_OK,
+    EXIT_REFUSED,
+    EXIT_TIMEOUT,
+    EXIT_USAGE,
+    OneLineParser,
+)
+from gcs.fleet_args import (
+    DEFAULT_COMMAND_URL,
+    DEFAULT_ZENOH_CONNECT,
+    build_zenoh_options,
+    fleet_arg,
+    resolve_fleet,
+    signing_key,
+    zenoh_options,
 )
 
 if TYPE_CHECKING:  # pymavlink and numpy (wire) are imported where a command runs: fast start
@@ -66,15 +77,6 @@ __all__ = [
     "zenoh_options",
 ]
 
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
-EXIT_REFUSED = 3
-EXIT_TIMEOUT = 4
-EXIT_NO_VEHICLE = 5
-
-DEFAULT_COMMAND_URL = "udpout:127.0.0.1:18570"
-DEFAULT_ZENOH_CONNECT = "tcp/127.0.0.1:7448"
 _FORCE_MAGIC = 21196.0  # ArduPilot's "force" value of ARM_DISARM param2
 # Zenoh: after the first peer connects, liveliness history needs this long to arrive.
 _ZENOH_SETTLE_S = 0.5
@@ -82,15 +84,6 @@ _PROG = "hullwatch-gcs"
 
 
 # --------------------------------------------------------------------------- argument types
-
-
-def fleet_arg(text: str) -> str:
-    from estimator.wire import validate_fleet
-
-    try:
-        return validate_fleet(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _timeout_arg(text: str) -> float:
@@ -156,57 +149,6 @@ def _mavlink_options(p: argparse.ArgumentParser) -> None:
         f"{DEFAULT_COMMAND_URL})",
     )
     cli_values.add_signing_arguments(p)
-
-
-def signing_key(args: argparse.Namespace) -> bytes | None:
-    """The key of ``--signing-key`` / ``--signing-passphrase`` / the environment, or None."""
-    return cli_values.signing_key_from_args(args, read_bytes=Path.read_bytes, environ=os.environ)
-
-
-def zenoh_options(p: argparse.ArgumentParser) -> None:
-    """--fleet and the Zenoh options (shared with the monitor and the recorder)."""
-    p.add_argument(
-        "--fleet",
-        type=fleet_arg,
-        default=None,
-        help="fleet name (default: the --scenario's fleet, else 'default')",
-    )
-    p.add_argument(
-        "--scenario",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="scenario TOML file whose fleet name is the default of --fleet (default: none)",
-    )
-    add_zenoh_arguments(
-        p,
-        listen_help="zenoh endpoint to listen on (default tcp/127.0.0.1:0)",
-        connect_help=f"zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_CONNECT})",
-    )
-
-
-def resolve_fleet(args: argparse.Namespace) -> str | None:
-    """Set ``args.fleet``: ``--fleet``, else the ``--scenario``'s fleet, else ``default``.
-
-    Returns None, or the one-line error of a scenario that cannot be read.
-    """
-    if getattr(args, "fleet", None) is not None:
-        return None
-    args.fleet = "default"
-    if getattr(args, "scenario", None) is not None:
-        from estimator.core.scenario import ScenarioError, load_scenario
-
-        try:
-            args.fleet = load_scenario(args.scenario).fleet
-        except (ScenarioError, OSError, ValueError) as exc:
-            return str(exc)
-    return None
-
-
-def build_zenoh_options(args: argparse.Namespace) -> ZenohOptions:
-    return zenoh_options_from_args(
-        args, ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(DEFAULT_ZENOH_CONNECT,))
-    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -518,8 +460,6 @@ def _answer(prog: str, sysid: int, command: str, payload: bytes) -> int:
 
 
 def _standalone(argv: Sequence[str] | None = None) -> int:
-    from gcs.cli import OneLineParser
-
     parser = OneLineParser(prog=_PROG)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     register(sub)

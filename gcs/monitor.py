@@ -44,11 +44,8 @@ from estimator.wire import (
     key_all,
     key_truth,
 )
-from gcs.commands import (
-    EXIT_FAILURE,
-    EXIT_NO_VEHICLE,
-    EXIT_OK,
-    EXIT_USAGE,
+from gcs.cli_base import EXIT_FAILURE, EXIT_NO_VEHICLE, EXIT_OK, EXIT_USAGE, OneLineParser
+from gcs.fleet_args import (
     build_zenoh_options,
     mavlink_url_arg,
     resolve_fleet,
@@ -741,8 +738,6 @@ def _loop(
 
 
 def _standalone(argv: Sequence[str] | None = None) -> int:
-    from gcs.cli import OneLineParser
-
     parser = OneLineParser(prog="hullwatch-gcs")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     register(sub)

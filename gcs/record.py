@@ -29,11 +29,9 @@ from typing import Any
 from estimator.core import cli_values
 from estimator.peer_bus import BusError, PeerBus
 from estimator.wire import StatusMessage, WireError, decode_sample, key_all
-from gcs.commands import (
+from gcs.cli_base import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
+from gcs.fleet_args import (
     DEFAULT_COMMAND_URL,
-    EXIT_FAILURE,
-    EXIT_OK,
-    EXIT_USAGE,
     build_zenoh_options,
     mavlink_url_arg,
     resolve_fleet,

@@ -39,6 +39,7 @@ from estimator.peer_bus import (
     endpoint_argument,
     validate_endpoint,
 )
+from gcs.cli_base import OneLineParser
 
 __all__ = [
     "RouterPlan",
@@ -520,8 +521,6 @@ def _serve(bus: PeerBus, stop: threading.Event) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m gcs.router ARGS`` = ``hullwatch-gcs router ARGS``."""
-    from gcs.cli import OneLineParser  # late: gcs.cli registers this module
-
     parser = OneLineParser(prog="hullwatch-gcs")
     register(parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser))
     args = parser.parse_args(["router", *(sys.argv[1:] if argv is None else argv)])

@@ -36,6 +36,7 @@ import numpy as np
 from estimator.core import cli_values
 from estimator.core.scenario import Scenario, ScenarioError, scenario_from_mapping
 from estimator.core.types import FloatArray
+from gcs.cli_base import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 from gcs.metrics import RunData, compute_run_metrics, rmse_series
 
 __all__ = [
@@ -754,8 +755,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
-
-    from gcs.cli import EXIT_FAILURE, EXIT_OK, EXIT_USAGE
 
     console = Console(stderr=True)
     try:

@@ -128,3 +128,40 @@ def test_one_zenoh_module_and_one_pymavlink_adapter_per_package() -> None:
             if "pymavlink" in {n.split(".")[0] for n in _imports(p)}
         ]
         assert len(users) <= 1, f"pymavlink imported by several {package} modules: {users}"
+
+
+# gcs.cli imports the subcommand modules (lazily, through its COMMANDS table); they take the
+# parser and the exit codes from gcs.cli_base, below them, and never import gcs.cli back.
+GCS_CLI_IMPORTERS = {"gcs/cli.py", "gcs/__main__.py"}
+
+
+def _imports_gcs_cli(source: str, importer: str, *, is_package: bool = False) -> bool:
+    """Whether ``source`` imports ``gcs.cli`` in any form (``import gcs.cli``, ``from gcs.cli
+    import x``, ``from gcs import cli``, relative forms, inside a function too)."""
+    names = _imports_in(source, importer, is_package=is_package)
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module == "gcs":
+            names.update(f"gcs.{alias.name}" for alias in node.names)
+    return any(name == "gcs.cli" or name.startswith("gcs.cli.") for name in names)
+
+
+def test_no_gcs_module_but_the_entry_points_imports_gcs_cli() -> None:
+    offenders = [
+        _rel(p)
+        for p in sorted((ROOT / "gcs").rglob("*.py"))
+        if _rel(p) not in GCS_CLI_IMPORTERS
+        and _imports_gcs_cli(p.read_text(), _module_name(p), is_package=p.name == "__init__.py")
+    ]
+    assert offenders == []
+
+
+def test_an_import_of_gcs_cli_is_caught() -> None:
+    """Control: every form of the import is seen; gcs.cli_base and siblings are not it."""
+    late = "def _standalone() -> None:\n    from gcs.cli import OneLineParser\n"
+    for source in (late, "import gcs.cli\n", "from gcs import cli\n", "from . import cli\n",
+                   "from .cli import main\n"):  # fmt: skip
+        assert _imports_gcs_cli(source, "gcs.monitor"), source
+    fine = "from gcs.cli_base import EXIT_OK\nfrom gcs import commands\nfrom . import fleet_args\n"
+    assert not _imports_gcs_cli(fine, "gcs.monitor")
+    entry = ROOT / "gcs" / "__main__.py"  # an allowed importer, seen by the same check
+    assert _imports_gcs_cli(entry.read_text(), _module_name(entry))
