@@ -14,210 +14,74 @@ Per step k (t = k·Δt, sim time):
 
 With ``--speedup X`` steps start on wall deadlines k·Δt/X (a monotonic rate limiter that counts
 overruns); incoming messages are handled while waiting for the next deadline.
+
+This module is the step loop and its wiring. The parts it composes share one
+:class:`~vehicle_sim.sim_state.SimState` (world, autopilots, links, counters), each in its own
+module: :mod:`vehicle_sim.telemetry` (streams and requested messages),
+:mod:`vehicle_sim.mavlink_handling` (commands, setpoints, parameters),
+:mod:`vehicle_sim.lockstep` (the handshake with the companions). :class:`SimOptions` and
+:class:`TargetsOnly` (``--targets-only``) are re-exported from :mod:`vehicle_sim.options` and
+:mod:`vehicle_sim.targets_only`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Literal
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
-from estimator.core.frames import ned_to_geodetic
-from estimator.core.scenario import Scenario
-from estimator.peer_bus import ZenohOptions
-from estimator.wire import MAX_RANGE_M, PoseMessage
 from vehicle_sim.clock import RateLimiter
 from vehicle_sim.core import autopilot as ap
-from vehicle_sim.core.kinematics import UnicycleLimits
-from vehicle_sim.core.multirotor import MultirotorParams
-from vehicle_sim.core.pose_check import DEFAULT_MAX_POSE_DISTANCE_M, PoseBounds, check_pose
 from vehicle_sim.core.range_sensor import (
     RangeSensorParams,
     draw_outlier_epochs,
     draw_sensor_epoch,
-    draw_sensor_epochs,
     is_measurement_step,
-    measurement_period_steps,
     outlier_rng,
     sensor_rngs,
 )
 from vehicle_sim.core.world import (
-    VesselTrack,
     WorldConfig,
     WorldState,
     body_rates_between,
     build_world,
     demands_to_arrays,
-    interpolate_position,
     measure,
     step_world,
     truth_record,
-    vessel_from_config,
-    vessel_track,
 )
+from vehicle_sim.drops import DROP_REPORT_S, publish_ranges_guarded
+from vehicle_sim.lockstep import Lockstep
 from vehicle_sim.mavlink_endpoint import (
     COMPANION_DEFAULT_RATES_HZ,
     GCS_DEFAULT_RATES_HZ,
-    HULLWATCH_PRODUCT_ID,
-    HULLWATCH_VENDOR_ID,
     Endpoint,
     EndpointConfig,
     Incoming,
-    LinkId,
     LinkKind,
     StreamSchedule,
-    data_stream_messages,
-    message_name,
 )
+from vehicle_sim.mavlink_handling import MessageHandler
+from vehicle_sim.options import SimOptions
+from vehicle_sim.sim_state import SimState, SimVehicle
+from vehicle_sim.targets_only import TargetsOnly
+from vehicle_sim.telemetry import Telemetry
 from vehicle_sim.zenoh_side import TruthRecorder, ZenohSide
 
-__all__ = ["SimOptions", "Simulator", "TargetsOnly"]
+__all__ = ["SimOptions", "Simulator", "TargetsOnly"]  # the first and last re-exported
 
 logger = logging.getLogger(__name__)
 
-# MAV_CMD numbers handled here.
-CMD_NAV_RETURN_TO_LAUNCH = 20
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_COMPONENT_ARM_DISARM = 400
-CMD_GET_HOME_POSITION = 410
-CMD_GET_MESSAGE_INTERVAL = 510
-CMD_SET_MESSAGE_INTERVAL = 511
-CMD_REQUEST_MESSAGE = 512
-CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
-MSG_ID_SET_MODE = 11
-
-# HEARTBEAT constants (MAVLink common).
-_MAV_TYPE_FIXED_WING = 1  # the unicycle: constant-speed forward flight steered by body rates
-_MAV_TYPE_QUADROTOR = 2
-_MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-_FLAG_CUSTOM_MODE = 1
-_FLAG_GUIDED = 8
-_FLAG_STABILIZE = 16
-_FLAG_ARMED = 128
-_MAV_STATE_STANDBY = 3
-_MAV_STATE_ACTIVE = 4
-# SYS_STATUS sensor bits: gyro, accel, mag, baro, GPS, rate/attitude/yaw/z/xy control, motors,
-# AHRS; PREARM_CHECK is healthy once the readiness delay has passed.
-_SENSORS = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x4000 | 0x8000
-_SENSORS |= 0x200000
-# GEOFENCE healthy (no breach) though not present, as ArduPilot reports it.
-_GEOFENCE = 0x100000
-_PREARM_CHECK = 0x10000000
-# AUTOPILOT_VERSION capabilities: COMMAND_INT, SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED,
-# MAVLINK2, PARAM_ENCODE_C_CAST (no missions, no FTP, no terrain: not claimed).
-_CAPABILITIES = 8 | 64 | 128 | 8192 | 131072
-_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # 0.1.0 official
-# MAVFTP: NAK opcode and error codes.
-_FTP_NAK = 129
-_FTP_ERR_FILE_NOT_FOUND = 10
-_FTP_ERR_UNKNOWN_COMMAND = 7
-_FTP_OPEN_OPS = (4, 5, 6, 11, 13)  # OpenFileRO, ReadFile... , CreateFile, OpenFileWO, ...
-
 _EPOCH_REPEAT_S = 10.0
-_LOCKSTEP_SETTLE_S = 0.5  # wall s between "every companion is live" and step 0
 # Free running: the fraction of a step that setpoints have before the step is integrated.
 _SETPOINT_WINDOW = 0.5
 _MIN_SETPOINT_WINDOW_S = 0.005  # a companion answers in ~3 ms: no window at speedups above 10
-# Sim seconds between reports of dropped input (STATUSTEXT + log) when there were new drops
-# (--targets-only: wall seconds; its steps follow the poses).
-_DROP_REPORT_S = 5.0
-# --targets-only: the seed's draws of the epochs before the first pose are replayed in chunks of
-# about this many numbers, and not at all beyond _MAX_SKIPPED_DRAWS (a pose from years after the
-# fleet epoch must not stall the start; the noise then differs from the batch runner's).
-_DRAW_CHUNK = 1_000_000
-_MAX_SKIPPED_DRAWS = 200_000_000
-_POSE_HISTORY = 64  # accepted poses kept per vehicle (trimmed to half when exceeded)
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class SimOptions:
-    """Everything the simulator needs (the CLI builds it).
-
-    Attributes
-    ----------
-    scenario : Scenario
-    vehicles : int
-    vehicle_model : "unicycle" or "multirotor"
-    speedup : float
-        Sim seconds per wall second (ignored with ``lockstep``).
-    lockstep : bool
-    duration_s : float or None
-        Stop after this much sim time (None: run until stopped).
-    start : "ground" or "airborne"
-    home_ned_m : array (N, 3)
-        Homes in the fleet frame.
-    seed : int
-    record_dir : Path or None
-    endpoint : EndpointConfig
-    zenoh : ZenohOptions or None
-        None: no Zenoh (MAVLink only; lockstep impossible).
-    lockstep_wait_s : float
-        Wall bound on waiting for the companions before step 0.
-    lockstep_step_timeout_s : float
-        Wall bound on waiting for one step's ACKs (then the step goes ahead, counted).
-    lockstep_setpoint_wait_s : float
-        Wall bound on waiting for the setpoint an ACK names once the ACK is in: a lost
-        setpoint datagram then leaves the previous setpoint held (counted in
-        ``lockstep_setpoints_lost``) instead of stalling the step until the timeout.
-    substeps : int
-    readiness_delay_s : float
-    max_pose_distance_m : float
-        ``--targets-only``: poses farther from the fleet origin (horizontally) are dropped, m.
-    """
-
-    scenario: Scenario
-    vehicles: int
-    vehicle_model: Literal["unicycle", "multirotor"] = "unicycle"
-    speedup: float = 1.0
-    lockstep: bool = False
-    duration_s: float | None = None
-    start: Literal["ground", "airborne"] = "ground"
-    home_ned_m: Any = None
-    seed: int = 0
-    record_dir: Path | None = None
-    endpoint: EndpointConfig | None = None
-    zenoh: ZenohOptions | None = None
-    lockstep_wait_s: float = 30.0
-    lockstep_step_timeout_s: float = 10.0
-    lockstep_setpoint_wait_s: float = 0.25
-    substeps: int = 1
-    readiness_delay_s: float = 0.0
-    max_pose_distance_m: float = DEFAULT_MAX_POSE_DISTANCE_M
-
-
-@dataclass
-class _Vehicle:
-    index: int
-    sysid: int
-    state: ap.AutopilotState
-    table: ap.ParameterTable
-    schedules: dict[LinkKind, StreamSchedule]
-    setpoint_seqs: set[int] = field(default_factory=set)
-
-
-def _warn_once(warned: set[tuple[int, str]], sysid: int, key: str, detail: str) -> None:
-    """One warning per (sysid, counter); the rest are only counted."""
-    if (sysid, key) in warned:
-        return
-    warned.add((sysid, key))
-    logger.warning("sysid %d: %s; counted as %s (not logged again)", sysid, detail, key)
-
-
-def _finite(*values: Any) -> bool:
-    try:
-        return all(math.isfinite(float(v)) for v in values)
-    except (TypeError, ValueError):
-        return False
 
 
 class Simulator:
@@ -240,9 +104,7 @@ class Simulator:
         if options.duration_s is not None:
             steps = max(steps, math.ceil(options.duration_s / self.dt_s))
         home = np.asarray(options.home_ned_m, dtype=np.float64)
-        self.config: WorldConfig
-        self.world: WorldState
-        self.config, self.world = build_world(
+        config, world = build_world(
             scenario,
             vehicles=n,
             vehicle_model=options.vehicle_model,
@@ -252,29 +114,17 @@ class Simulator:
             steps=steps,
             substeps=options.substeps,
         )
-        self._previous_rotation = self.world.rotation
         self._sensor_rngs = sensor_rngs(options.seed)
-        self._outlier_rng = outlier_rng(options.seed)
-        self._outliers = scenario.sensor
-        self.counters: dict[str, int] = {}
-        self.stop_event = threading.Event()
-        self._busy_fraction = 0.0
-        self._stepped_with_companions = False  # lockstep: some step was acknowledged
-        self._polls = 0  # _pump calls (each reads every socket once)
+        self._outlier_rng = outlier_rng(options.seed)  # own stream: noise draws unchanged
+        self._scenario_sensor = scenario.sensor
         self._truth_due = False
         self.epoch_unix_s = scenario.epoch_unix_s
-        self._home_geodetic = ned_to_geodetic(self.config.home_ned_m, self.config.origin)
-        self._cache: dict[tuple[int, str], dict[str, Any]] = {}
-        self._cache_k = -1
-        self._geodetic: tuple[Any, Any, Any] | None = None
-        self._attitude = self.world.attitude_rad
-        self._body_rates = np.zeros((n, 3))
         endpoint_config = options.endpoint or EndpointConfig(vehicles=n)
         kinds: tuple[LinkKind, ...] = (
             ("companion", "gcs") if endpoint_config.link == "udp" else ("tcp",)
         )
         sensor, uni, mr = scenario.sensor, scenario.unicycle, scenario.multirotor
-        self.vehicles: list[_Vehicle] = []
+        vehicles: list[SimVehicle] = []
         for i in range(n):
             table = ap.make_parameter_table(
                 sysid=i + 1,
@@ -297,8 +147,8 @@ class Simulator:
                 )
                 for kind in kinds
             }
-            self.vehicles.append(
-                _Vehicle(
+            vehicles.append(
+                SimVehicle(
                     index=i,
                     sysid=i + 1,
                     state=ap.initial_state(airborne=options.start == "airborne"),
@@ -306,12 +156,21 @@ class Simulator:
                     schedules=schedules,
                 )
             )
-        self.endpoint = Endpoint(endpoint_config)
-        self.zenoh: ZenohSide | None = None
+        self._sim = SimState(
+            options=options,
+            config=config,
+            world=world,
+            vehicles=vehicles,
+            endpoint=Endpoint(endpoint_config),
+            clock=clock,
+        )
+        self._telemetry = Telemetry(self._sim, epoch_unix_s=self.epoch_unix_s)
+        self._handler = MessageHandler(self._sim, self._telemetry)
+        self._lockstep = Lockstep(self._sim, self._pump)
         self.recorder: TruthRecorder | None = None
         try:
             if options.zenoh is not None:
-                self.zenoh = ZenohSide(
+                self._sim.zenoh = ZenohSide(
                     options.zenoh, fleet=scenario.fleet, sysids=self.config.sysids
                 )
             if options.record_dir is not None:
@@ -321,472 +180,45 @@ class Simulator:
             raise
         self._limiter: RateLimiter | None = None
         self._reported_drops = 0
-        self._warned: set[tuple[int, str]] = set()
 
-    # ------------------------------------------------------------------ helpers
+    # ------------------------------------------------------------------ shared state
 
-    def _count(self, key: str, n: int = 1) -> None:
-        self.counters[key] = self.counters.get(key, 0) + n
+    @property
+    def world(self) -> WorldState:
+        """The world at the current step k."""
+        return self._sim.world
 
-    def _drop(self, sysid: int, key: str, detail: str, n: int = 1) -> None:
-        self._count(key, n)
-        _warn_once(self._warned, sysid, key, detail)
+    @property
+    def config(self) -> WorldConfig:
+        return self._sim.config
 
-    def _local(self, i: int) -> Any:
-        return self.world.position_ned_m[i] - self.config.home_ned_m[i]
+    @property
+    def vehicles(self) -> list[SimVehicle]:
+        return self._sim.vehicles
 
-    def _yaw(self, i: int) -> float:
-        r = self.world.rotation[i]
-        return math.atan2(float(r[1, 0]), float(r[0, 0]))
+    @property
+    def endpoint(self) -> Endpoint:
+        return self._sim.endpoint
 
-    def _links(self, i: int) -> list[LinkId]:
-        return [LinkId(i, kind) for kind in self.vehicles[i].schedules]
+    @property
+    def zenoh(self) -> ZenohSide | None:
+        return self._sim.zenoh
 
-    def _send_texts(self, i: int, texts: tuple[ap.StatusText, ...]) -> None:
-        for text in texts:
-            logger.info("sysid %d: %s", i + 1, text.text)
-            for link in self._links(i):
-                self.endpoint.send(
-                    link, "STATUSTEXT", severity=int(text.severity), text=text.text.encode()
-                )
+    @property
+    def counters(self) -> dict[str, int]:
+        """Runtime counters (drops, setpoints, lockstep waits) by name."""
+        return self._sim.counters
 
-    def _ack(self, msg: Incoming, i: int, command: int, result: ap.Result) -> None:
-        self.endpoint.send(
-            LinkId(i, msg.link.kind),
-            "COMMAND_ACK",
-            command=command,
-            result=int(result),
-            target_system=msg.src_system,
-            target_component=msg.src_component,
-        )
-
-    # ------------------------------------------------------------------ telemetry
-
-    def _fields(self, i: int, name: str) -> dict[str, Any] | None:
-        """Field values of a telemetry message for vehicle i at the current step (cached)."""
-        if self._cache_k != self.world.k:
-            self._cache.clear()
-            self._cache_k = self.world.k
-            self._geodetic = ned_to_geodetic(self.world.position_ned_m, self.config.origin)
-            self._attitude = self.world.attitude_rad
-        key = (i, name)
-        cached = self._cache.get(key)
-        if cached is not None:
-            return cached
-        built = self._build(i, name)
-        if built is not None:
-            self._cache[key] = built
-        return built
-
-    def _build(self, i: int, name: str) -> dict[str, Any] | None:
-        world, vehicle = self.world, self.vehicles[i]
-        t = world.t_s
-        boot_ms = round(t * 1000.0)
-        unix_us = round((self.epoch_unix_s + t) * 1e6)
-        assert self._geodetic is not None
-        lat, lon, alt = (float(a[i]) for a in self._geodetic)
-        home_lat, home_lon, home_alt = (float(a[i]) for a in self._home_geodetic)
-        v = world.velocity_ned_mps[i]
-        state = vehicle.state
-        if name == "HEARTBEAT":
-            base = _FLAG_CUSTOM_MODE | _FLAG_STABILIZE
-            if state.mode in (ap.Mode.GUIDED, ap.Mode.RTL, ap.Mode.LOITER):
-                base |= _FLAG_GUIDED
-            if state.armed:
-                base |= _FLAG_ARMED
-            return {
-                "type": _MAV_TYPE_FIXED_WING
-                if self.options.vehicle_model == "unicycle"
-                else _MAV_TYPE_QUADROTOR,
-                "autopilot": _MAV_AUTOPILOT_ARDUPILOTMEGA,
-                "base_mode": base,
-                "custom_mode": int(state.mode),
-                "system_status": _MAV_STATE_ACTIVE if state.armed else _MAV_STATE_STANDBY,
-            }
-        if name == "SYS_STATUS":
-            ready = t >= vehicle.table["HW_READY_DELAY"] or vehicle.table["ARMING_CHECK"] == 0
-            health = _SENSORS | _GEOFENCE | (_PREARM_CHECK if ready else 0)
-            return {
-                "onboard_control_sensors_present": _SENSORS | _PREARM_CHECK,
-                "onboard_control_sensors_enabled": _SENSORS | _PREARM_CHECK,
-                "onboard_control_sensors_health": health,
-                "load": min(1000, int(self._busy_fraction * 1000)),
-                "voltage_battery": 12600,
-                "current_battery": -1,
-                "battery_remaining": 100,
-                "drop_rate_comm": 0,
-                "errors_comm": min(
-                    65535,
-                    sum(v for k, v in self.endpoint.counters.items() if k.startswith("dropped")),
-                ),
-                "errors_count1": 0,
-                "errors_count2": 0,
-                "errors_count3": 0,
-                "errors_count4": 0,
-            }
-        if name == "SYSTEM_TIME":
-            return {"time_unix_usec": unix_us, "time_boot_ms": boot_ms}
-        if name == "GPS_RAW_INT":
-            speed = math.hypot(v[0], v[1])
-            cog = math.degrees(math.atan2(v[1], v[0])) % 360.0 if speed > 0.1 else 0.0
-            return {
-                "time_usec": unix_us,
-                "fix_type": 3,
-                "lat": round(lat * 1e7),
-                "lon": round(lon * 1e7),
-                "alt": round(alt * 1000),
-                "eph": 80,
-                "epv": 120,
-                "vel": min(65534, round(speed * 100)),
-                "cog": round(cog * 100) % 36000,
-                "satellites_visible": 12,
-            }
-        if name == "GPS_GLOBAL_ORIGIN":
-            return {
-                "latitude": round(home_lat * 1e7),
-                "longitude": round(home_lon * 1e7),
-                "altitude": round(home_alt * 1000),
-                "time_usec": unix_us,
-            }
-        if name == "ATTITUDE":
-            roll, pitch, yaw = (float(x) for x in self._attitude[i])
-            p, q, r = (float(x) for x in self._body_rates[i])
-            return {
-                "time_boot_ms": boot_ms,
-                "roll": roll,
-                "pitch": pitch,
-                "yaw": yaw,
-                "rollspeed": p,
-                "pitchspeed": q,
-                "yawspeed": r,
-            }
-        if name == "LOCAL_POSITION_NED":
-            local = self._local(i)
-            return {
-                "time_boot_ms": boot_ms,
-                "x": float(local[0]),
-                "y": float(local[1]),
-                "z": float(local[2]),
-                "vx": float(v[0]),
-                "vy": float(v[1]),
-                "vz": float(v[2]),
-            }
-        if name == "GLOBAL_POSITION_INT":
-            heading = math.degrees(self._yaw(i)) % 360.0
-            return {
-                "time_boot_ms": boot_ms,
-                "lat": round(lat * 1e7),
-                "lon": round(lon * 1e7),
-                "alt": round(alt * 1000),
-                "relative_alt": round((alt - home_alt) * 1000),
-                "vx": round(v[0] * 100),
-                "vy": round(v[1] * 100),
-                "vz": round(v[2] * 100),
-                "hdg": round(heading * 100) % 36000,
-            }
-        if name == "HOME_POSITION":
-            return {
-                "latitude": round(home_lat * 1e7),
-                "longitude": round(home_lon * 1e7),
-                "altitude": round(home_alt * 1000),
-                "x": 0.0,
-                "y": 0.0,
-                "z": 0.0,
-                "q": [1.0, 0.0, 0.0, 0.0],
-                "approach_x": 0.0,
-                "approach_y": 0.0,
-                "approach_z": 0.0,
-                "time_usec": unix_us,
-            }
-        if name == "AUTOPILOT_VERSION":
-            return {
-                "capabilities": _CAPABILITIES,
-                "flight_sw_version": _SW_VERSION,
-                "middleware_sw_version": 0,
-                "os_sw_version": 0,
-                "board_version": 0,
-                "flight_custom_version": [0] * 8,
-                "middleware_custom_version": [0] * 8,
-                "os_custom_version": [0] * 8,
-                "vendor_id": HULLWATCH_VENDOR_ID,
-                "product_id": HULLWATCH_PRODUCT_ID,
-                "uid": vehicle.sysid,
-            }
-        return None
-
-    def _send_telemetry(self) -> None:
-        t = self.world.t_s
-        # Companion links first, every vehicle, then the GCS links: the companions' step waits
-        # for this telemetry (and for each other), a ground station does not.
-        for kinds in (("companion", "tcp"), ("gcs",)):
-            for vehicle in self.vehicles:
-                with self.endpoint.batch():  # one datagram per link and step, like ArduPilot
-                    for kind, schedule in vehicle.schedules.items():
-                        if kind not in kinds:
-                            continue
-                        for name in schedule.due(t):
-                            fields = self._fields(vehicle.index, name)
-                            if fields is not None:
-                                self.endpoint.send(LinkId(vehicle.index, kind), name, **fields)
-
-    # ------------------------------------------------------------------ incoming
+    @property
+    def stop_event(self) -> threading.Event:
+        """Set it (from any thread) to stop :meth:`run`."""
+        return self._sim.stop_event
 
     def handle(self, messages: list[Incoming]) -> None:
         """Act on routed messages (commands answered at once, setpoints stored)."""
-        for msg in messages:
-            for i in msg.vehicles:
-                try:
-                    self._dispatch(msg, i)
-                except (TypeError, ValueError, OverflowError) as exc:
-                    # Hostile field values must never stop the simulator.
-                    self._count("dropped_invalid_fields")
-                    logger.debug("sysid %d: %s dropped: %s", i + 1, msg.name, exc)
-
-    def _dispatch(self, msg: Incoming, i: int) -> None:
-        name, f = msg.name, msg.fields
-        component = f.get("target_component")
-        if component is not None and component not in (0, 1) and name != "FILE_TRANSFER_PROTOCOL":
-            self._count("dropped_other_component")
-            return
-        if name == "COMMAND_LONG":
-            params = [f[f"param{j}"] for j in range(1, 8)]
-            self._command(msg, i, int(f["command"]), params)
-        elif name == "COMMAND_INT":
-            params = [f["param1"], f["param2"], f["param3"], f["param4"], f["x"], f["y"], f["z"]]
-            self._command(msg, i, int(f["command"]), params)
-        elif name == "SET_MODE":
-            vehicle = self.vehicles[i]
-            if not int(f["base_mode"]) & _FLAG_CUSTOM_MODE:
-                self._ack(msg, i, MSG_ID_SET_MODE, ap.Result.UNSUPPORTED)
-                return
-            outcome = ap.set_mode(vehicle.state, int(f["custom_mode"]), t_s=self.world.t_s)
-            vehicle.state = outcome.state
-            self._send_texts(i, outcome.texts)
-            self._ack(msg, i, MSG_ID_SET_MODE, outcome.result)
-        elif name == "SET_ATTITUDE_TARGET":
-            self._setpoint_arrived(i, msg)
-            vehicle = self.vehicles[i]
-            so = ap.accept_attitude_target(
-                vehicle.state,
-                vehicle.table,
-                vehicle_model=self.options.vehicle_model,
-                type_mask=int(f["type_mask"]),
-                body_rates_rad_s=(f["body_roll_rate"], f["body_pitch_rate"], f["body_yaw_rate"]),
-                thrust=float(f["thrust"]),
-                t_s=self.world.t_s,
-            )
-            self._setpoint_outcome(i, so)
-        elif name == "SET_POSITION_TARGET_LOCAL_NED":
-            self._setpoint_arrived(i, msg)
-            vehicle = self.vehicles[i]
-            so = ap.accept_position_target(
-                vehicle.state,
-                vehicle_model=self.options.vehicle_model,
-                frame=int(f["coordinate_frame"]),
-                type_mask=int(f["type_mask"]),
-                velocity_mps=(f["vx"], f["vy"], f["vz"]),
-                yaw_rad=float(f["yaw"]),
-                yaw_rate_rad_s=float(f["yaw_rate"]),
-                current_yaw_rad=self._yaw(i),
-                t_s=self.world.t_s,
-            )
-            self._setpoint_outcome(i, so)
-        elif name == "PARAM_REQUEST_LIST":
-            for index in range(len(self.vehicles[i].table)):
-                self._param_value(msg, i, index)
-        elif name == "PARAM_REQUEST_READ":
-            index = int(f["param_index"])
-            if index < 0:
-                try:
-                    index = ap.ParameterTable.index(_param_name(f["param_id"]))
-                except KeyError:
-                    self._count("param_unknown")
-                    return
-            if 0 <= index < len(self.vehicles[i].table):
-                self._param_value(msg, i, index)
-        elif name == "PARAM_SET":
-            vehicle = self.vehicles[i]
-            pname = _param_name(f["param_id"])
-            table, text = ap.set_parameter(vehicle.table, pname, float(f["param_value"]))
-            vehicle.table = table
-            if text is not None:
-                self._send_texts(i, (text,))
-            with contextlib.suppress(KeyError):
-                self._param_value(msg, i, ap.ParameterTable.index(pname))
-        elif name == "REQUEST_DATA_STREAM":
-            schedule = self.vehicles[i].schedules[msg.link.kind]
-            rate = float(f["req_message_rate"]) if int(f["start_stop"]) else 0.0
-            for stream in data_stream_messages(int(f["req_stream_id"])):
-                schedule.set_rate(stream, rate, t_s=self.world.t_s)
-        elif name == "MISSION_REQUEST_LIST":
-            self.endpoint.send(
-                LinkId(i, msg.link.kind),
-                "MISSION_COUNT",
-                target_system=msg.src_system,
-                target_component=msg.src_component,
-                count=0,
-                mission_type=int(f.get("mission_type", 0)),
-            )
-        elif name == "FILE_TRANSFER_PROTOCOL":
-            self._ftp_nak(msg, i)
-
-    def _param_value(self, msg: Incoming, i: int, index: int) -> None:
-        table = self.vehicles[i].table
-        spec = ap.ParameterTable.spec(index)
-        self.endpoint.send(
-            LinkId(i, msg.link.kind),
-            "PARAM_VALUE",
-            param_id=spec.name.encode(),
-            param_value=ap.encode_param_value(table.values[index], spec.param_type),
-            param_type=int(spec.param_type),
-            param_count=len(table),
-            param_index=index,
-        )
-
-    def _ftp_nak(self, msg: Incoming, i: int) -> None:
-        payload = bytes(msg.fields["payload"])
-        if len(payload) < 12:
-            self._count("ftp_short")
-            return
-        seq = int.from_bytes(payload[0:2], "little")
-        opcode = payload[3]
-        error = _FTP_ERR_FILE_NOT_FOUND if opcode in _FTP_OPEN_OPS else _FTP_ERR_UNKNOWN_COMMAND
-        reply = bytearray(251)
-        reply[0:2] = ((seq + 1) % 65536).to_bytes(2, "little")
-        reply[2] = payload[2]
-        reply[3] = _FTP_NAK
-        reply[4] = 1
-        reply[5] = opcode
-        reply[12] = error
-        self.endpoint.send(
-            LinkId(i, msg.link.kind),
-            "FILE_TRANSFER_PROTOCOL",
-            target_network=0,
-            target_system=msg.src_system,
-            target_component=msg.src_component,
-            payload=list(reply),
-        )
-
-    def _setpoint_arrived(self, i: int, msg: Incoming) -> None:
-        self.vehicles[i].setpoint_seqs.add(msg.seq)
-        self._count("setpoints")
-
-    def _setpoint_outcome(self, i: int, so: ap.SetpointOutcome) -> None:
-        self.vehicles[i].state = so.state
-        if not so.accepted:
-            self._count("setpoints_ignored")
-        self._send_texts(i, so.texts)
-
-    def _command(self, msg: Incoming, i: int, command: int, params: list[Any]) -> None:
-        vehicle = self.vehicles[i]
-        t = self.world.t_s
-        link = LinkId(i, msg.link.kind)
-        outcome: ap.CommandOutcome | None = None
-        if command == CMD_COMPONENT_ARM_DISARM:
-            if not _finite(params[0], params[1]):
-                self._ack(msg, i, command, ap.Result.DENIED)
-                return
-            outcome = ap.arm_disarm(
-                vehicle.state,
-                vehicle.table,
-                arm=float(params[0]) >= 0.5,
-                force=abs(float(params[1]) - ap.FORCE_MAGIC) < 0.5,
-                t_s=t,
-            )
-        elif command == CMD_DO_SET_MODE:
-            if not _finite(params[0], params[1]) or not int(params[0]) & _FLAG_CUSTOM_MODE:
-                self._ack(msg, i, command, ap.Result.DENIED)
-                return
-            outcome = ap.set_mode(vehicle.state, int(params[1]), t_s=t)
-        elif command == CMD_NAV_TAKEOFF:
-            height = float(params[6])
-            outcome = ap.takeoff(vehicle.state, vehicle.table, height_m=height, t_s=t)
-        elif command == CMD_NAV_LAND:
-            outcome = ap.land(vehicle.state, t_s=t)
-        elif command == CMD_NAV_RETURN_TO_LAUNCH:
-            outcome = ap.return_to_launch(vehicle.state, t_s=t)
-        elif command == CMD_SET_MESSAGE_INTERVAL:
-            if not _finite(params[0], params[1]):
-                self._ack(msg, i, command, ap.Result.DENIED)
-                return
-            stream = message_name(int(params[0]))
-            schedule = vehicle.schedules[msg.link.kind]
-            if stream is None or stream not in schedule.defaults_hz:
-                self._ack(msg, i, command, ap.Result.UNSUPPORTED)
-                return
-            schedule.set_interval(stream, float(params[1]), t_s=t)
-            self._ack(msg, i, command, ap.Result.ACCEPTED)
-            return
-        elif command == CMD_GET_MESSAGE_INTERVAL:
-            stream = message_name(int(params[0])) if _finite(params[0]) else None
-            schedule = vehicle.schedules[msg.link.kind]
-            if stream is None or stream not in schedule.defaults_hz:
-                self._ack(msg, i, command, ap.Result.UNSUPPORTED)
-                return
-            self._ack(msg, i, command, ap.Result.ACCEPTED)
-            self.endpoint.send(
-                link,
-                "MESSAGE_INTERVAL",
-                message_id=int(params[0]),
-                interval_us=schedule.interval_us(stream),
-            )
-            return
-        elif command in (
-            CMD_REQUEST_MESSAGE,
-            CMD_GET_HOME_POSITION,
-            CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-        ):
-            if command == CMD_REQUEST_MESSAGE:
-                requested = message_name(int(params[0])) if _finite(params[0]) else None
-            else:
-                requested = {
-                    CMD_GET_HOME_POSITION: "HOME_POSITION",
-                    CMD_REQUEST_AUTOPILOT_CAPABILITIES: "AUTOPILOT_VERSION",
-                }[command]
-            fields = self._fields(i, requested) if requested else None
-            if requested is None or fields is None:
-                self._ack(msg, i, command, ap.Result.UNSUPPORTED)
-                return
-            self._ack(msg, i, command, ap.Result.ACCEPTED)
-            self.endpoint.send(link, requested, **fields)
-            return
-        else:
-            self._ack(msg, i, command, ap.Result.UNSUPPORTED)
-            return
-        vehicle.state = outcome.state
-        self._send_texts(i, outcome.texts)
-        self._ack(msg, i, command, outcome.result)
+        self._handler.handle(messages)
 
     # ------------------------------------------------------------------ stepping
-
-    def _limits(self, vehicle: _Vehicle) -> UnicycleLimits:
-        t = vehicle.table
-        return UnicycleLimits(
-            u_min=(t["HW_V_MIN"], t["HW_P_MIN"], t["HW_Q_MIN"], t["HW_R_MIN"]),
-            u_max=(t["HW_V_MAX"], t["HW_P_MAX"], t["HW_Q_MAX"], t["HW_R_MAX"]),
-        )
-
-    def _multirotor(self, vehicle: _Vehicle) -> MultirotorParams:
-        t = vehicle.table
-        return MultirotorParams(
-            time_constant_s=t["HW_MR_TAU"],
-            max_horizontal_speed_mps=t["HW_MR_SPD_XY"],
-            max_vertical_speed_mps=t["HW_MR_SPD_Z"],
-            max_acceleration_mps2=t["HW_MR_ACC"],
-            max_yaw_rate_rad_s=t["HW_MR_YAW_RATE"],
-        )
-
-    def _sensor(self, vehicle: _Vehicle) -> RangeSensorParams:
-        t = vehicle.table
-        return RangeSensorParams(
-            sigma_m=t["HW_RNG_SIGMA"],
-            interval_s=t["HW_RNG_INTVL"],
-            dropout_probability=t["HW_RNG_DROP"],
-            max_range_m=t["HW_RNG_MAX"] if t["HW_RNG_MAX"] > 0 else math.inf,
-            outlier_probability=self._outliers.outlier_probability,
-            outlier_min_m=self._outliers.outlier_min_m,
-            outlier_max_m=self._outliers.outlier_max_m,
-        )
 
     def begin_step(self) -> None:
         """Phase A of step k: autopilots to t, telemetry, ranges, truth."""
@@ -794,13 +226,16 @@ class Simulator:
         k, t = world.k, world.t_s
         for vehicle in self.vehicles:
             state, texts = ap.update(
-                vehicle.state, vehicle.table, t_s=t, position_local_ned_m=self._local(vehicle.index)
+                vehicle.state,
+                vehicle.table,
+                t_s=t,
+                position_local_ned_m=self._sim.local(vehicle.index),
             )
             vehicle.state = state
-            self._send_texts(vehicle.index, texts)
+            self._sim.send_texts(vehicle.index, texts)
             vehicle.setpoint_seqs.clear()
-        self._send_telemetry()
-        if k % max(1, round(_DROP_REPORT_S / self.dt_s)) == 0:
+        self._telemetry.send()
+        if k % max(1, round(DROP_REPORT_S / self.dt_s)) == 0:
             self._report_drops()
         self._sense(k, t)
         if self.zenoh is not None and (
@@ -827,10 +262,16 @@ class Simulator:
             ap.Severity.WARNING, f"Dropped {new} bad msgs (total {total}, {worst})"
         )
         for vehicle in self.vehicles:
-            self._send_texts(vehicle.index, (text,))
+            self._sim.send_texts(vehicle.index, (text,))
+
+    def _with_outliers(self, sensor: RangeSensorParams) -> RangeSensorParams:
+        """The parameter table's sensor with the scenario's multipath outliers ([sensor])."""
+        o = self._scenario_sensor
+        return replace(sensor, outlier_probability=o.outlier_probability,
+                       outlier_min_m=o.outlier_min_m, outlier_max_m=o.outlier_max_m)  # fmt: skip
 
     def _sense(self, k: int, t: float) -> None:
-        sensors = [self._sensor(v) for v in self.vehicles]
+        sensors = [self._with_outliers(v.sensor()) for v in self.vehicles]
         measuring = np.array([is_measurement_step(k, self.dt_s, s.interval_s) for s in sensors])
         if measuring.any():
             n, m = self.config.vehicles, len(self.config.vessel_ids)
@@ -842,19 +283,21 @@ class Simulator:
                     ranges = measure(self.world, noise, uniform, sensors, outlier)
             except ValueError as exc:
                 for i in np.flatnonzero(measuring):
-                    self._drop(self.config.sysids[i], "dropped_range_bound",
-                               f"ranges at k = {k} not measured: {exc}")  # fmt: skip
+                    self._sim.drop(self.config.sysids[i], "dropped_range_bound",
+                                   f"ranges at k = {k} not measured: {exc}")  # fmt: skip
                 ranges = None
             if self.zenoh is not None and ranges is not None:
                 for i in np.flatnonzero(measuring):
                     self._publish_ranges(self.config.sysids[i], k, t, ranges[i])
-            self._count("range_epochs")
+            self._sim.count("range_epochs")
         self._truth_due = True  # sent at the start of end_step: off the companions' busy moment
 
     def _publish_ranges(self, sysid: int, k: int, t: float, ranges: Any) -> None:
         """One vehicle's ranges; a range the wire cannot carry is dropped, never raised."""
         assert self.zenoh is not None
-        _publish_ranges_guarded(self.zenoh, self._drop, sysid, k, t, self.config.vessel_ids, ranges)
+        publish_ranges_guarded(
+            self.zenoh, self._sim.drop, sysid, k, t, self.config.vessel_ids, ranges
+        )
 
     def _emit_truth(self) -> None:
         """Truth of step k (world still at t_k): published and recorded once per step."""
@@ -883,105 +326,20 @@ class Simulator:
             ap.demand(
                 v.state,
                 v.table,
-                position_local_ned_m=self._local(v.index),
-                yaw_rad=self._yaw(v.index),
+                position_local_ned_m=self._sim.local(v.index),
+                yaw_rad=self._sim.yaw(v.index),
             )
             for v in self.vehicles
         ]
         previous = self.world.rotation
-        self.world = step_world(
+        self._sim.world = step_world(
             self.world,
             self.config,
             demands_to_arrays(demands),
-            limits=[self._limits(v) for v in self.vehicles],
-            multirotor=[self._multirotor(v) for v in self.vehicles],
+            limits=[v.limits() for v in self.vehicles],
+            multirotor=[v.multirotor() for v in self.vehicles],
         )
-        self._body_rates = body_rates_between(previous, self.world.rotation, self.dt_s)
-
-    # ------------------------------------------------------------------ lockstep
-
-    def _wait_companions(self) -> None:
-        assert self.zenoh is not None
-        deadline = self._clock() + self.options.lockstep_wait_s
-        expected = set(self.config.sysids)
-        while not self.stop_event.is_set() and self._clock() < deadline:
-            if expected <= self.zenoh.live_sysids():
-                self.zenoh.await_companions(expected)
-                self._settle()
-                return
-            self._pump(0.02)
-        live = self.zenoh.live_sysids() & expected
-        self.zenoh.await_companions(live)
-        logger.warning("lockstep: starting with companions %s of %s", sorted(live),
-                       sorted(expected))  # fmt: skip
-
-    def _settle(self) -> None:
-        """Let Zenoh declarations spread before step 0.
-
-        A companion's token can reach us before its peers have learnt of its subscribers; a
-        step-0 message published then is routed to nobody, and lockstep would wait for it until
-        a timeout (seen on a slow machine).
-        """
-        until = self._clock() + _LOCKSTEP_SETTLE_S
-        while not self.stop_event.is_set() and self._clock() < until:
-            self._pump(min(0.02, max(0.0, until - self._clock())))
-
-    def _hold_while_alone(self, k: int, t_s: float) -> None:
-        """Lockstep with every companion gone (all crashed, or their router restarting): hold
-        at step k until one is live again, then publish STEP k anew (the first went to nobody).
-        Stepping on alone would run the world unpaced with no one flying the vehicles."""
-        assert self.zenoh is not None
-        expected = set(self.config.sysids)
-        if self.zenoh.live_sysids() & expected:
-            return
-        self._count("lockstep_holds")
-        logger.warning("lockstep: no companion is live; holding at step %d until one is", k)
-        while not self.stop_event.is_set() and not self.zenoh.live_sysids() & expected:
-            self._pump(0.05)
-        if self.stop_event.is_set():
-            return
-        self._settle()
-        live = self.zenoh.live_sysids() & expected
-        self.zenoh.await_companions(live)
-        logger.warning("lockstep: companions %s are back; step %d again", sorted(live), k)
-        self.zenoh.publish_step(k=k, t_s=t_s)
-
-    def _wait_acks(self, k: int, t_s: float) -> None:
-        assert self.zenoh is not None
-        if self._stepped_with_companions:
-            self._hold_while_alone(k, t_s)
-        deadline = self._clock() + self.options.lockstep_step_timeout_s
-        # sysid → (wall s, polls) when its ACK was first seen without its setpoint: the setpoint
-        # is lost once the wait is over and the socket was read since (a descheduled loop
-        # must not take a datagram waiting in the socket for a lost one).
-        acked_at: dict[int, tuple[float, int]] = {}
-        lost: set[int] = set()
-        while not self.stop_event.is_set():
-            live = self.zenoh.awaited_sysids() & set(self.config.sysids)
-            acks = self.zenoh.acks(k)
-            now = self._clock()
-            missing = []
-            for s in live:
-                if s not in acks:
-                    missing.append(s)
-                elif acks[s] % 256 not in self.vehicles[s - 1].setpoint_seqs:
-                    since, polls = acked_at.setdefault(s, (now, self._polls))
-                    waited = now - since > self.options.lockstep_setpoint_wait_s
-                    if not waited or self._polls - polls < 2:
-                        missing.append(s)
-                    elif s not in lost:
-                        lost.add(s)
-                        self._count("lockstep_setpoints_lost")  # the held setpoint stays
-            if not missing:
-                self._stepped_with_companions = self._stepped_with_companions or bool(live)
-                self.zenoh.forget_acks_before(k + 1)
-                return
-            if self._clock() >= deadline:
-                self._count("lockstep_timeouts")
-                logger.warning("lockstep: step %d went ahead without %s", k, missing)
-                self.zenoh.forget_acks_before(k + 1)
-                return
-            self._pump(0.005)
+        self._sim.body_rates = body_rates_between(previous, self.world.rotation, self.dt_s)
 
     def _setpoint_window(self, started: float, period_s: float) -> float:
         """Free running: take setpoints for a part of the step before integrating it.
@@ -1005,7 +363,7 @@ class Simulator:
         return self._clock() - t0
 
     def _pump(self, timeout_s: float) -> None:
-        self._polls += 1
+        self._sim.polls += 1
         if self.zenoh is None:
             self.endpoint.wait(timeout_s)
         else:
@@ -1024,7 +382,7 @@ class Simulator:
         """Run until the duration is reached or :attr:`stop_event` is set; returns 0."""
         lockstep = self.options.lockstep and self.zenoh is not None
         if lockstep:
-            self._wait_companions()
+            self._lockstep.wait_companions()
         limiter = None if lockstep else RateLimiter(self.dt_s / self.options.speedup, self._clock)
         self._limiter = limiter
         while not self.stop_event.is_set():
@@ -1045,14 +403,16 @@ class Simulator:
             if lockstep:
                 assert self.zenoh is not None
                 self.zenoh.publish_step(k=self.world.k, t_s=self.world.t_s)
-                self._wait_acks(self.world.k, self.world.t_s)
+                self._lockstep.wait_acks(self.world.k, self.world.t_s)
             elif limiter is not None:
                 waited = self._setpoint_window(started, limiter.period_s)
             self.end_step()
             if limiter is not None:
                 limiter.end_step(waited_s=waited)
                 busy = self._clock() - started - waited
-                self._busy_fraction = 0.9 * self._busy_fraction + 0.1 * busy / limiter.period_s
+                self._sim.busy_fraction = (
+                    0.9 * self._sim.busy_fraction + 0.1 * busy / limiter.period_s
+                )
         return 0
 
     @property
@@ -1064,327 +424,10 @@ class Simulator:
         """Flush records, close sockets and the Zenoh session (idempotent)."""
         if self.recorder is not None:
             self.recorder.close()
-        if getattr(self, "endpoint", None) is not None:
-            self.endpoint.close()
-        if self.zenoh is not None:
+        self.endpoint.close()
+        if self._sim.zenoh is not None:
             try:
-                self.zenoh.close()
+                self._sim.zenoh.close()
             except Exception as exc:  # closing must not mask the reason we stop
                 logger.warning("zenoh close: %s", exc)
-            self.zenoh = None
-
-
-def _publish_ranges_guarded(
-    zenoh: ZenohSide,
-    drop: Callable[..., None],
-    sysid: int,
-    k: int,
-    t: float,
-    target_ids: Any,
-    ranges: Any,
-) -> None:
-    """One vehicle's ranges on Zenoh; what the wire cannot carry is dropped and counted
-    (``dropped_range_bound``), never raised."""
-    try:
-        left_out = zenoh.publish_ranges(sysid, k=k, t_s=t, target_ids=target_ids, range_m=ranges)
-    except ValueError as exc:  # WireError included
-        drop(sysid, "dropped_range_bound", f"ranges at k = {k} not published: {exc}")
-        return
-    if left_out:
-        drop(
-            sysid,
-            "dropped_range_bound",
-            f"{left_out} range(s) at k = {k} beyond {MAX_RANGE_M:g} m left out",
-            left_out,
-        )
-
-
-def _param_name(raw: Any) -> str:
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", errors="replace")
-    return str(raw).split("\x00", 1)[0]
-
-
-class TargetsOnly:
-    """``--targets-only``: vessels and range sensors alone, driven by the fleet's poses.
-
-    The vehicles are someone else's (ArduPilot or PX4 SITL behind companions that publish
-    ``…/uav/<sysid>/pose``). Step k (t = k·Δt) is processed once every vehicle seen so far has a
-    pose at or after t (or the newest pose is ``wait_s`` ahead of t); positions are interpolated
-    to t (extrapolated ≤ ``max_extrapolation_s``). Each measurement epoch draws the seed's (N, M)
-    numbers, as the batch runner does, and publishes ranges for the vehicles with a position.
-
-    Implausible poses (:func:`~vehicle_sim.core.pose_check.check_pose`: far from the fleet
-    origin, too fast, too far ahead of the fleet or behind the step) are dropped and counted
-    (``dropped_pose_<reason>``); a range the wire cannot carry is dropped too
-    (``dropped_range_bound``): the other vehicles still get theirs. One warning per sysid and
-    reason, a summary every ``_DROP_REPORT_S`` wall s when there were new drops.
-
-    Parameters
-    ----------
-    options : SimOptions
-        ``zenoh`` is required; ``endpoint``/``start``/``vehicle_model`` are not used.
-    """
-
-    def __init__(
-        self,
-        options: SimOptions,
-        *,
-        wait_s: float = 0.5,
-        max_extrapolation_s: float = 0.3,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        if options.zenoh is None:
-            raise ValueError("--targets-only needs Zenoh (drop --no-zenoh)")
-        scenario = options.scenario
-        self.options = options
-        self.dt_s = scenario.dt_s
-        self.wait_s = wait_s
-        self.max_extrapolation_s = max_extrapolation_s
-        self.pose_bounds = PoseBounds(max_horizontal_m=options.max_pose_distance_m)
-        self._clock = clock
-        self.sysids = tuple(range(1, options.vehicles + 1))
-        self.vessel_ids = tuple(v.id for v in scenario.vessels)
-        steps = scenario.steps
-        if options.duration_s is not None:
-            steps = max(steps, math.ceil(options.duration_s / self.dt_s))
-        self.track: VesselTrack = vessel_track(
-            [vessel_from_config(v) for v in scenario.vessels],
-            dt_s=self.dt_s,
-            steps=steps,
-            rng=np.random.default_rng([options.seed, 2]),
-        )
-        sensor = scenario.sensor
-        self.sensor = RangeSensorParams(
-            sigma_m=sensor.sigma_m,
-            interval_s=sensor.interval_s,
-            dropout_probability=sensor.dropout_probability,
-            max_range_m=sensor.max_range_m,
-            outlier_probability=sensor.outlier_probability,
-            outlier_min_m=sensor.outlier_min_m,
-            outlier_max_m=sensor.outlier_max_m,
-        )
-        self._rngs = sensor_rngs(options.seed)
-        self._outlier_rng = outlier_rng(options.seed)
-        self.stop_event = threading.Event()
-        self.counters: dict[str, int] = {}
-        self.next_k: int | None = None
-        self._history: dict[int, list[PoseMessage]] = {}
-        self._newest_t_s: float | None = None
-        self._warned: set[tuple[int, str]] = set()
-        self._reported_drops = 0
-        self.recorder = TruthRecorder(options.record_dir) if options.record_dir else None
-        try:
-            self.zenoh: ZenohSide = ZenohSide(
-                options.zenoh, fleet=scenario.fleet, sysids=self.sysids, subscribe_poses=True
-            )
-        except Exception:
-            if self.recorder is not None:
-                self.recorder.close()
-            raise
-
-    def _count(self, key: str, n: int = 1) -> None:
-        self.counters[key] = self.counters.get(key, 0) + n
-
-    def _drop(self, sysid: int, key: str, detail: str, n: int = 1) -> None:
-        self._count(key, n)
-        _warn_once(self._warned, sysid, key, detail)
-
-    def dropped(self) -> dict[str, int]:
-        """Counts of dropped input by reason."""
-        counts = {
-            k: v
-            for k, v in self.zenoh.counts().items()
-            if "invalid" in k or k.startswith("dropped")
-        }
-        counts.update({k: v for k, v in self.counters.items() if k.startswith("dropped")})
-        return counts
-
-    def _report_drops(self) -> None:
-        counts = self.dropped()
-        total = sum(counts.values())
-        new = total - self._reported_drops
-        if new > 0:
-            self._reported_drops = total
-            logger.warning("dropped %d bad messages (total %d): %s", new, total, counts)
-
-    def _accept_poses(self) -> None:
-        """Judge the poses received since the last call; keep the plausible ones."""
-        step_t_s = None if self.next_k is None else self.next_k * self.dt_s
-        for sysid, pose in self.zenoh.take_poses():
-            if sysid not in self.sysids:
-                continue
-            rejection = check_pose(
-                pose.t_s,
-                pose.position_ned_m,
-                pose.velocity_ned_mps,
-                self.pose_bounds,
-                fleet_newest_t_s=self._newest_t_s,
-                step_t_s=step_t_s,
-            )
-            if rejection is not None:
-                self._drop(
-                    sysid, f"dropped_pose_{rejection.reason}", f"pose dropped: {rejection.detail}"
-                )
-                continue
-            history = self._history.setdefault(sysid, [])
-            history.append(pose)
-            if len(history) > _POSE_HISTORY:
-                del history[: _POSE_HISTORY // 2]
-            if self._newest_t_s is None or pose.t_s > self._newest_t_s:
-                self._newest_t_s = pose.t_s
-
-    def _skip_epochs(self, k_start: int) -> None:
-        """Draw (and discard) the seed's numbers of the epochs at k < ``k_start``."""
-        n, m = len(self.sysids), len(self.vessel_ids)
-        period = measurement_period_steps(self.dt_s, self.sensor.interval_s)
-        epochs = -(-k_start // period)  # k = 0, period, 2·period, … < k_start
-        if epochs * n * m > _MAX_SKIPPED_DRAWS:
-            logger.warning(
-                "first pose at t = %.6g s: the %d sensor epochs before it are not replayed; "
-                "the range noise differs from the batch runner's for seed %d",
-                k_start * self.dt_s,
-                epochs,
-                self.options.seed,
-            )
-            return
-        chunk = max(1, _DRAW_CHUNK // max(1, n * m))
-        while epochs > 0:
-            count = min(epochs, chunk)
-            draw_sensor_epochs(self._rngs, count, n, m)
-            draw_outlier_epochs(self._outlier_rng, count, n, m)
-            epochs -= count
-
-    def poll(self) -> int:
-        """Process every step the received poses allow; returns how many."""
-        self._accept_poses()
-        poses = {s: h for s, h in self._history.items() if h}
-        if not poses:
-            return 0
-        newest = {s: max(p.t_s for p in h) for s, h in poses.items()}
-        latest = max(newest.values())
-        if self.next_k is None:
-            first = min(min(p.t_s for p in h) for h in poses.values())
-            self.next_k = max(0, math.ceil(first / self.dt_s - 1e-9))
-            # Epochs before the first pose are drawn and discarded so that epoch e always uses
-            # the seed's e-th draws (as in the batch runner and the full simulator).
-            self._skip_epochs(self.next_k)
-        done = 0
-        while not self.stop_event.is_set():
-            t = self.next_k * self.dt_s
-            if any(newest[s] < t - 1e-9 for s in poses) and latest < t + self.wait_s:
-                break
-            if latest < t - 1e-9:
-                break
-            self._step(self.next_k, t, poses)
-            self.next_k += 1
-            done += 1
-        return done
-
-    def _position(self, sysid: int, t: float, history: list[PoseMessage]) -> Any:
-        """Interpolated position at t, or None (counted)."""
-        try:
-            p = interpolate_position(
-                t,
-                [h.t_s for h in history],
-                [h.position_ned_m for h in history],
-                [h.velocity_ned_mps for h in history],
-                max_extrapolation_s=self.max_extrapolation_s,
-            )
-        except ValueError as exc:
-            self._drop(sysid, "dropped_no_pose", f"no position at t = {t:.6g} s: {exc}")
-            return None
-        if p is None:
-            self._count("dropped_no_pose")
-        return p
-
-    def _measure_and_publish(
-        self, i: int, k: int, t: float, position: Any, vessels: tuple[Any, Any], draws: Any
-    ) -> None:
-        """Vehicle i's ranges at step k; anything the wire refuses is dropped and counted."""
-        sysid = self.sysids[i]
-        noise, uniform, outlier = draws
-        try:
-            with np.errstate(all="ignore"):  # an overflow is an inf range, left out below
-                ranges = measure(
-                    WorldState(
-                        k=k,
-                        t_s=t,
-                        position_ned_m=position[None],
-                        velocity_ned_mps=np.zeros((1, 3)),
-                        rotation=np.eye(3)[None],
-                        vessel_position_ned_m=vessels[0],
-                        vessel_velocity_ned_mps=vessels[1],
-                    ),
-                    noise[i : i + 1],
-                    uniform[i : i + 1],
-                    [self.sensor],
-                    outlier[i : i + 1],
-                )[0]
-        except ValueError as exc:
-            self._drop(sysid, "dropped_range_bound", f"ranges at k = {k} not measured: {exc}")
-            return
-        _publish_ranges_guarded(self.zenoh, self._drop, sysid, k, t, self.vessel_ids, ranges)
-
-    def _step(self, k: int, t: float, poses: dict[int, list[PoseMessage]]) -> None:
-        n, m = len(self.sysids), len(self.vessel_ids)
-        vessel_p, vessel_v = self.track.state_at(k, t)
-        positions = np.full((n, 3), np.nan)
-        attitudes = np.zeros((n, 3))
-        for s, history in poses.items():
-            nearest = min(history, key=lambda h: abs(h.t_s - t))
-            attitudes[s - 1] = nearest.attitude_rad
-            p = self._position(s, t, history)
-            if p is not None:
-                positions[s - 1] = p
-        known = np.all(np.isfinite(positions), axis=1)
-        if is_measurement_step(k, self.dt_s, self.sensor.interval_s):
-            noise, uniform = draw_sensor_epoch(self._rngs, n, m)
-            draws = (noise, uniform, draw_outlier_epochs(self._outlier_rng, 1, n, m)[0])
-            for i in np.flatnonzero(known):
-                self._measure_and_publish(int(i), k, t, positions[i], (vessel_p, vessel_v), draws)
-        record = {
-            "t_s": round(t, 9),
-            "k": k,
-            "targets": [
-                {
-                    "id": vid,
-                    "position_ned_m": vessel_p[j].tolist(),
-                    "velocity_ned_mps": vessel_v[j].tolist(),
-                }
-                for j, vid in enumerate(self.vessel_ids)
-            ],
-            "vehicles": [
-                {
-                    "sysid": self.sysids[i],
-                    "position_ned_m": positions[i].tolist(),
-                    "attitude_rad": attitudes[i].tolist(),
-                }
-                for i in np.flatnonzero(known)
-            ],
-        }
-        if self.recorder is not None:
-            self.recorder.write(record)
-
-    def done(self) -> bool:
-        """The duration has been reached."""
-        d = self.options.duration_s
-        return d is not None and self.next_k is not None and self.next_k * self.dt_s > d + 1e-9
-
-    def run(self) -> int:
-        """Follow the fleet's poses until stopped (or the duration is reached)."""
-        next_report = self._clock() + _DROP_REPORT_S
-        while not self.stop_event.is_set() and not self.done():
-            if self.poll() == 0:
-                self.stop_event.wait(0.005)
-            if self._clock() >= next_report:
-                next_report = self._clock() + _DROP_REPORT_S
-                self._report_drops()
-        self._report_drops()
-        return 0
-
-    def close(self) -> None:
-        """Flush records and close the Zenoh session (idempotent)."""
-        if self.recorder is not None:
-            self.recorder.close()
-        self.zenoh.close()
+            self._sim.zenoh = None
