@@ -155,6 +155,10 @@ _MAV_TYPE_FIXED_WING = 1  # what the Hullwatch simulator's unicycle says it is
 _TAKEOFF_ABOVE_FLOOR_M = 5.0  # default takeoff height: at least this far above the fence floor
 _HOST_POSE_MAX_AGE_S = 0.5  # host clock: a step needs a pose at most this old (fleet s)
 _PEER_OFFSET_WARN_STEPS = 2.0  # a peer whose messages run this many steps off: clocks disagree
+# A peer whose DEKF or γ messages arrive is live for this many steps after its newest one, token
+# or not: on a lossy link a liveliness declaration can be lost for good while the data flows,
+# and two companions that disagree on who is live take the same slot (docs/design.md §5).
+_HEARD_LIVE_STEPS = 10
 
 
 Engagement = Phase  # engagement phases (the machine is estimator.core.engagement)
@@ -345,6 +349,7 @@ class Companion:
         self._live_lock = threading.Lock()
         self._live: set[int] = set()
         self._heard: set[int] = set()  # peers that sent a DEKF message since they joined
+        self._heard_k: dict[int, int] = {}  # each peer's newest DEKF/γ step (membership)
         self._founders: frozenset[int] | None = None  # live peers at our first step
         self._cmd_lock = threading.Lock()
         self._commands: list[str] = []
@@ -510,6 +515,7 @@ class Companion:
             self._peer_offset[msg.sender] = offset if old is None else 0.9 * old + 0.1 * offset
         if self._in_window("dekf", msg.k):
             self._heard.add(msg.sender)
+            self._note_heard(msg.sender, msg.k)
             self.dekf_box.put(msg.sender, msg.k, msg)
             self._wake_if_fusable(msg.k)
 
@@ -520,6 +526,7 @@ class Companion:
             self._invalid("gamma", exc.reason)
             return
         if msg.sender != self.sysid and self._in_window("gamma", msg.k):
+            self._note_heard(msg.sender, msg.k)
             self.gamma_box.put(msg.sender, msg.k, msg)
             self._wake_if_fusable(msg.k)
 
@@ -599,10 +606,19 @@ class Companion:
         """The last step completed."""
         return self._last_k
 
-    def live(self) -> tuple[int, ...]:
-        """Live companions' sysids (liveliness tokens), self included."""
+    def _note_heard(self, sysid: int, k: int) -> None:
         with self._live_lock:
-            return tuple(sorted(self._live | {self.sysid}))
+            self._heard_k[sysid] = max(k, self._heard_k.get(sysid, k))
+
+    def live(self) -> tuple[int, ...]:
+        """Live companions' sysids, self included: the liveliness tokens, and the peers whose
+        DEKF or γ messages of the last :data:`_HEARD_LIVE_STEPS` steps arrived."""
+        last = self._last_k
+        with self._live_lock:
+            live = self._live | {self.sysid}
+            if last is not None:
+                live |= {s for s, k in self._heard_k.items() if k >= last - _HEARD_LIVE_STEPS}
+            return tuple(sorted(live))
 
     def neighbours(self, live: tuple[int, ...]) -> tuple[int, ...]:
         """Live peers this tracker fuses with (the scenario's graph among known trackers)."""
@@ -1062,14 +1078,17 @@ class Companion:
     def _awaited(self, p: _Pending) -> tuple[int, ...]:
         """The neighbours whose step-k messages the fusion waits for.
 
-        Free running: all (the deadline bounds the wait). Lockstep: the live ones that were
-        there at our first step or have sent a DEKF message since they joined — a companion
-        whose token just appeared cannot send before the simulator's next step, which waits
-        for us (waiting for it would stall the fleet until a timeout).
+        Free running: all (the deadline bounds the wait). Lockstep: those with a liveliness
+        token that were there at our first step or have sent a DEKF message since they joined
+        — a companion whose token just appeared cannot send before the simulator's next step,
+        which waits for us (waiting for it would stall the fleet until a timeout).
         """
         if not self.options.lockstep:
             return p.neighbours
-        live = set(self.live())
+        # Tokens only: a peer kept live by its recent messages may be dead, and waiting for it
+        # would hold every step until the peer wait runs out.
+        with self._live_lock:
+            live = set(self._live)
         founders = self._founders or frozenset()
         heard = self._heard
         return tuple(s for s in p.neighbours if s in live and (s in founders or s in heard))

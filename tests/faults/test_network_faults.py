@@ -9,6 +9,7 @@ companion on its last pose or without a peer's message, after a short wait (coun
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -95,6 +96,15 @@ def test_mavlink_udp_loss(
     assert run.metrics["targets_inside_fraction"] >= 0.9
 
 
+#: Cases of about two minutes each that CI leaves to ``benchmarks/bench_faults.py`` (whose table
+#: docs/results/faults.md reports them); ``HULLWATCH_FAULTS_FULL=1`` runs them here too.
+full_only = pytest.mark.skipif(
+    not os.environ.get("HULLWATCH_FAULTS_FULL"),
+    reason="a long fault case: HULLWATCH_FAULTS_FULL=1 runs it (benchmarks/bench_faults.py does)",
+)
+
+
+@full_only
 def test_mavlink_tcp_delays(baseline: RunResult, mavlink_run: Callable[[str], RunResult]) -> None:
     run = mavlink_run("tcp-delay-10")
     _check_healthy(run)
