@@ -12,6 +12,11 @@ B. once every live neighbour's DEKF and γ messages of step k are in (free runni
 If fleet time jumps n > 1 steps, the missed steps get one (n−1)·Δt prediction on top of the
 one already made (an n·Δt prediction from the last fused estimate), no fusion, and an overrun
 is counted. Transport callbacks only fill the mailboxes; everything else happens in this loop.
+
+The roles are mixins in :mod:`estimator.companion` (one module each: Zenoh inbox, membership,
+engagement, autopilot telemetry, pacing, stepping, setpoints, records, status; their shared
+state is declared in :mod:`estimator.companion.state`); this module holds the loop and the
+wiring, and re-exports the names the CLI imports.
 """
 
 from __future__ import annotations
@@ -22,13 +27,28 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from estimator.clock import FleetClock, HostClock, RateLimiter, step_of
+from estimator.companion.options import (
+    ClockChoice,
+    CompanionOptions,
+    Engagement,
+    Profile,
+    ProfileChoice,
+    _with_target_model,
+    _with_trackers,
+)
+from estimator.companion.state import (
+    _HOST_POSE_MAX_AGE_S,
+    _LOG,
+    _STEP_WINDOW,
+    CompanionState,
+    _Pending,
+    _Pose,
+)
 from estimator.core.dekf import metropolis_row
 from estimator.core.engagement import (
     Action,
@@ -85,7 +105,7 @@ from estimator.core.types import FloatArray
 from estimator.jsonl import JsonlWriter
 from estimator.mailbox import DropCounters, LatestMailbox, StepMailbox
 from estimator.mavlink_link import LinkMessage, MavlinkLink, Stack
-from estimator.peer_bus import PeerBus, Publisher, Waker, ZenohOptions
+from estimator.peer_bus import PeerBus, Publisher, Waker
 from estimator.wire import (
     ClockKind,
     ClockMessage,
@@ -116,13 +136,6 @@ from estimator.wire import (
 
 __all__ = ["ClockChoice", "Companion", "CompanionOptions", "Engagement", "Profile", "ProfileChoice"]
 
-_LOG = logging.getLogger(__name__)
-
-Profile = Literal["rates", "velocity"]
-ProfileChoice = Literal["auto", "rates", "velocity"]
-ClockChoice = Literal["auto", "host", "autopilot"]
-TargetModelChoice = Literal["auto", "paper", "surface"]
-
 _FLAG_ARMED = 128
 _STACK_KIND = {
     Stack.HULLWATCH: StackKind.HULLWATCH,
@@ -143,7 +156,6 @@ _STREAM_RATES_HZ = {
 # Asked of real autopilots only (the simulator has none): landed_state decides "airborne".
 _AUTOPILOT_RATES_HZ = {"EXTENDED_SYS_STATE": 2.0}
 _POSE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")
-_STEP_WINDOW = 50
 _MAX_RANGE_M = 100_000.0  # messages further than this from the current step are invalid ("window")
 _KEEP_STEPS = 8
 _EPOCH_LISTEN_S = 1.5  # "auto": listen this long for a fleet epoch before announcing our own
@@ -151,158 +163,10 @@ _EPOCH_REPEAT_S = 1.0  # "auto": the epoch in use is announced on …/clock at t
 _IDLE_TICK_S = 0.05  # longest sleep of the loop with nothing to do (timers are coarser)
 _MAV_TYPE_FIXED_WING = 1  # what the Hullwatch simulator's unicycle says it is
 _TAKEOFF_ABOVE_FLOOR_M = 5.0  # default takeoff height: at least this far above the fence floor
-_HOST_POSE_MAX_AGE_S = 0.5  # host clock: a step needs a pose at most this old (fleet s)
 _PEER_OFFSET_WARN_STEPS = 2.0  # a peer whose messages run this many steps off: clocks disagree
 
 
-Engagement = Phase  # engagement phases (the machine is estimator.core.engagement)
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class CompanionOptions:
-    """Everything a companion needs (the CLI builds it).
-
-    Attributes
-    ----------
-    sysid : int
-        The vehicle's (and this companion's) MAVLink system id; tracker index sysid − 1.
-    mavlink_url, baud : str, int
-        pymavlink connection string and serial baud rate.
-    scenario : Scenario
-        Filter, control, targets' priors, fleet name, epoch, origin.
-    zenoh : ZenohOptions
-    profile : "auto", "rates" or "velocity"
-        "auto": ``rates`` on the Hullwatch simulator's unicycle, ``velocity`` on anything else.
-    clock : "auto", "host" or "autopilot"
-        Where fleet time comes from: the autopilot's SYSTEM_TIME, or this computer's clock
-        (t = speedup · (Unix − epoch)). "auto": the autopilot on the Hullwatch simulator (it is
-        the world's clock), the host on ArduPilot, PX4 and others (their clocks drift apart).
-    speedup : float
-        ``clock`` host: fleet seconds per wall second (a SITL fleet run faster than real time).
-    target_model : "auto", "paper" or "surface"
-        "auto": the scenario's on the Hullwatch simulator, ``surface`` (vessels on the sea) on
-        real autopilots.
-    autostart : bool
-        Engage without waiting for ``track start``.
-    lockstep : bool
-        Answer the simulator's STEP k with an ACK; fuse every live peer's message, no deadline.
-    epoch : "auto", "scenario" or a Unix time
-        "auto": the scenario's epoch with the Hullwatch simulator, else the fleet's (…/clock) or
-        the first Unix time seen.
-    signing_key : bytes or None
-    record_dir : Path or None
-    takeoff_height_m : float or None
-        NAV_TAKEOFF height above home (None: the tracker's ``paper_safe`` start height).
-    fence_radius_m, fence_min_height_m, fence_max_height_m : float
-        Geofence cylinder about the fleet origin (heights above the origin).
-    height_offset_m : float
-        Added to this tracker's flying height (the law sees the vehicle that much lower).
-    min_separation_m : float
-        Warn when a peer is closer.
-    fusion_deadline_fraction : float
-        Free running: fuse what arrived after this fraction of a step's wall duration.
-    lockstep_peer_wait_s : float
-        Lockstep: wall bound on waiting for one step's peer messages (a lost one is fused
-        without, counted in ``fused_partial``).
-    lockstep_pose_wait_s : float
-        Lockstep: wall bound on waiting for the telemetry of the simulator's STEP k; a lost
-        datagram then steps on the previous pose (counted in ``stale_pose_steps``).
-    """
-
-    sysid: int
-    mavlink_url: str
-    scenario: Scenario
-    zenoh: ZenohOptions
-    baud: int = 115200
-    profile: ProfileChoice = "auto"
-    clock: ClockChoice = "auto"
-    speedup: float = 1.0
-    target_model: TargetModelChoice = "auto"
-    autostart: bool = False
-    lockstep: bool = False
-    epoch: str | float = "auto"
-    signing_key: bytes | None = None
-    record_dir: Path | None = None
-    takeoff_height_m: float | None = None
-    fence_radius_m: float = 1000.0
-    fence_min_height_m: float = 10.0
-    fence_max_height_m: float = 120.0
-    height_offset_m: float = 0.0
-    min_separation_m: float = 5.0
-    fusion_deadline_fraction: float = 0.5
-    lockstep_peer_wait_s: float = 5.0
-    lockstep_pose_wait_s: float = 1.0
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.sysid <= 250:
-            raise ValueError(f"sysid {self.sysid} must be in [1, 250]")
-        if self.profile not in ("auto", "rates", "velocity"):
-            raise ValueError(f"profile {self.profile!r} must be auto, rates or velocity")
-        if self.clock not in ("auto", "host", "autopilot"):
-            raise ValueError(f"clock {self.clock!r} must be auto, host or autopilot")
-        if self.target_model not in ("auto", "paper", "surface"):
-            raise ValueError(f"target_model {self.target_model!r} must be auto, paper or surface")
-        if not (math.isfinite(self.speedup) and self.speedup > 0):
-            raise ValueError("speedup must be finite and > 0")
-        if self.lockstep and self.clock == "host":
-            raise ValueError("lockstep steps on the simulator's clock: drop --clock host")
-        if not (0.0 < self.fusion_deadline_fraction <= 1.0):
-            raise ValueError("fusion_deadline_fraction must be in (0, 1]")
-        if not self.fence_min_height_m < self.fence_max_height_m:
-            raise ValueError("fence_min_height_m must be < fence_max_height_m")
-        for name in (
-            "fence_radius_m",
-            "min_separation_m",
-            "lockstep_peer_wait_s",
-            "lockstep_pose_wait_s",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be finite and > 0")
-        if not math.isfinite(self.height_offset_m):
-            raise ValueError("height_offset_m must be finite")
-        if isinstance(self.epoch, str) and self.epoch not in ("auto", "scenario"):
-            raise ValueError("epoch must be 'auto', 'scenario' or a Unix time")
-
-
-@dataclass(slots=True)
-class _Pose:
-    """The autopilot's latest pose in the fleet frame, with the fleet times of its parts."""
-
-    position_ned_m: FloatArray | None = None
-    position_t_s: float | None = None
-    velocity_ned_mps: FloatArray = field(default_factory=lambda: np.zeros(3))
-    attitude_rad: FloatArray | None = None
-    attitude_t_s: float | None = None
-    relative_height_m: float = 0.0
-    local_origin_ned_m: FloatArray | None = None  # the autopilot's EKF origin, fleet frame
-    home_ned_m: FloatArray | None = None  # the ground below the vehicle's home, fleet frame
-
-    def stamp(self) -> float | None:
-        if self.position_t_s is None or self.attitude_t_s is None:
-            return None
-        return min(self.position_t_s, self.attitude_t_s)
-
-
-@dataclass(slots=True)
-class _Pending:
-    """A step between phase A and phase B."""
-
-    k: int
-    t_s: float
-    own: InformationMessage
-    started_s: float
-    deadline_s: float
-    position_ned_m: FloatArray
-    attitude_rad: FloatArray
-    ranges: list[dict[str, Any]]
-    neighbours: tuple[int, ...]
-    live: tuple[int, ...]
-    input_s: float
-    published_s: float  # own DEKF and γ messages out (phase A's processing ends)
-
-
-class Companion:
+class Companion(CompanionState):
     """One companion process: MAVLink link, Zenoh bus, DEKF + pursuit loop.
 
     Parameters
@@ -429,8 +293,6 @@ class Companion:
             self.params, prior_mean, prior_cov, np.asarray(gammas[index])
         )
 
-    # ------------------------------------------------------------------ zenoh
-
     def _declare(self) -> None:
         bus, fleet, me = self.bus, self.fleet, self.sysid
         # remote_only: our own subscribers to …/dekf/* etc. would only decode and drop them.
@@ -462,10 +324,6 @@ class Companion:
         pending = self._pending
         if pending is not None and pending.k == k and self._peers_in(pending):
             self._waker.wake()
-
-    def _invalid(self, kind: str, reason: str) -> None:
-        self.drops.add("invalid")
-        self.drops.add(f"{kind}_{reason}")
 
     def _clock_step(self) -> int | None:
         """The step our fleet clock is at now (None before it runs, and in lockstep)."""
@@ -614,8 +472,6 @@ class Companion:
             return peers
         return tuple(s for s in peers if adj[self.sysid - 1, s - 1])
 
-    # ------------------------------------------------------------------ engagement
-
     def refusal(self) -> str:
         """Why ``track start`` cannot be accepted now ("" if it can)."""
         if self.stack is None:
@@ -745,8 +601,6 @@ class Companion:
         self._silent = False
         self._boot_ms = None
         self._eng_events.append(Reconnected(reason=why))
-
-    # ------------------------------------------------------------------ telemetry
 
     def _on_telemetry(self, messages: list[LinkMessage]) -> None:
         pose = self._pose
@@ -898,8 +752,6 @@ class Companion:
                   f" x{opts.speedup:g}" if self.clock_source == "host" else "",
                   self.scenario.filter.target_model)  # fmt: skip
 
-    # ------------------------------------------------------------------ the step
-
     def _pose_ready(self, t_s: float) -> bool:
         stamp = self._pose.stamp()
         return stamp is not None and stamp >= t_s - 5e-4
@@ -1038,14 +890,6 @@ class Companion:
             input_s=self._tick_started_s,
             published_s=self._clock(),
         )
-
-    def _put(self, publisher: Publisher, payload: bytes) -> None:
-        self.zenoh_bytes += len(payload)
-        try:
-            publisher.put(payload)
-        except Exception as exc:  # a closing session must not kill the loop
-            self._count("publish_errors")
-            _LOG.debug("publish failed: %s", exc)
 
     def _slot(self, live: tuple[int, ...]) -> float:
         cached = self._slot_of
@@ -1278,8 +1122,6 @@ class Companion:
         self._count("fence_caps")
         return (float(capped[0]), float(capped[1]), float(capped[2]))
 
-    # ------------------------------------------------------------------ outputs
-
     def _publish_pose(self, p: _Pending) -> None:
         msg = PoseMessage(
             sender=self.sysid,
@@ -1303,15 +1145,6 @@ class Companion:
             _LOG.warning("sysid %d: separation to a peer %.1f m < %.1f m", self.sysid, d,
                          self.options.min_separation_m)  # fmt: skip
         self._separation_warned = d < self.options.min_separation_m
-
-    def _count(self, key: str, n: int = 1) -> None:
-        self.counters[key] = self.counters.get(key, 0) + n
-
-    def dropped(self) -> dict[str, int]:
-        """Drop counters for records and status (always with "stale" and "invalid")."""
-        out = {"stale": 0, "invalid": 0}
-        out.update(self.drops.snapshot())
-        return out
 
     def _write_record(
         self,
@@ -1542,8 +1375,6 @@ class Companion:
             self._count("status_errors")
             _LOG.debug("status not sent: %s", exc)
 
-    # ------------------------------------------------------------------ loop
-
     def _auto_epoch_tick(self) -> None:
         """``--epoch auto``: adopt the earliest fleet epoch heard, announce the one in use.
 
@@ -1753,17 +1584,3 @@ def _check_finite(*arrays: FloatArray) -> None:
     for a in arrays:
         if not np.all(np.isfinite(a)):
             raise ValueError("non-finite filter quantities")
-
-
-def _with_target_model(scenario: Scenario, model: Literal["paper", "surface"]) -> Scenario:
-    import dataclasses
-
-    return dataclasses.replace(
-        scenario, filter=dataclasses.replace(scenario.filter, target_model=model)
-    )
-
-
-def _with_trackers(scenario: Scenario, trackers: int) -> Scenario:
-    import dataclasses
-
-    return dataclasses.replace(scenario, trackers=trackers)
