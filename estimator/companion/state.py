@@ -30,24 +30,13 @@ from estimator.companion.options import CompanionOptions, Profile
 from estimator.core.engagement import Action, EngagementConfig, EngagementState, Event
 from estimator.core.fence import Geofence
 from estimator.core.scenario import Scenario
-from estimator.core.tracker import (
-    InformationMessage,
-    StepDiagnostics,
-    TrackerParams,
-    TrackerState,
-)
+from estimator.core.tracker import InformationMessage, StepDiagnostics, TrackerParams, TrackerState
 from estimator.core.types import FloatArray
 from estimator.jsonl import JsonlWriter
 from estimator.mailbox import DropCounters, LatestMailbox, StepMailbox
 from estimator.mavlink_link import LinkMessage, MavlinkLink, Stack
 from estimator.peer_bus import PeerBus, Publisher, Waker
-from estimator.wire import (
-    ClockMessage,
-    DekfMessage,
-    GammaMessage,
-    PoseMessage,
-    RangesMessage,
-)
+from estimator.wire import ClockMessage, DekfMessage, GammaMessage, PoseMessage, RangesMessage
 
 _LOG = logging.getLogger("estimator.runtime")
 

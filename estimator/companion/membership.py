@@ -1,0 +1,132 @@
+"""The peers: who is live, who we fuse with, our phase slot among them, joining late.
+
+The live set comes from liveliness tokens; the neighbours are the scenario's graph among the
+live trackers; a companion that starts after the fleet adopts a neighbour's estimate at its
+first step. Our pose goes out to the peers each step, and the nearest peer's distance is
+watched (one warning when closer than ``min_separation_m``).
+
+Mixin of :class:`estimator.runtime.Companion` (see :mod:`estimator.companion.state`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from estimator.companion.state import _LOG, CompanionState, _Pending
+from estimator.core.reference_path import phase_slots, rank_among_live
+from estimator.core.scenario import adjacency
+from estimator.core.tracker import InformationMessage, TrackerState
+from estimator.core.types import FloatArray
+from estimator.wire import DekfMessage, PoseMessage, encode
+
+
+class Membership(CompanionState):
+    """Live set, neighbours, slots, the messages awaited, joining, separation."""
+
+    def live(self) -> tuple[int, ...]:
+        """Live companions' sysids (liveliness tokens), self included."""
+        with self._live_lock:
+            return tuple(sorted(self._live | {self.sysid}))
+
+    def neighbours(self, live: tuple[int, ...]) -> tuple[int, ...]:
+        """Live peers this tracker fuses with (the scenario's graph among known trackers)."""
+        peers = tuple(s for s in live if s != self.sysid)
+        graph = self.scenario.graph
+        if graph.kind == "complete":
+            return peers
+        n = max((*live, self.scenario.trackers))
+        adj = adjacency(graph, n) if n <= self.scenario.trackers else None
+        if adj is None:
+            return peers
+        return tuple(s for s in peers if adj[self.sysid - 1, s - 1])
+
+    def _slot(self, live: tuple[int, ...]) -> float:
+        cached = self._slot_of
+        if cached is None or cached[0] != live:
+            cached = (live, float(phase_slots(rank_among_live(self.sysid, live), len(live))))
+            self._slot_of = cached
+        return cached[1]
+
+    def _awaited(self, p: _Pending) -> tuple[int, ...]:
+        """The neighbours whose step-k messages the fusion waits for.
+
+        Free running: all (the deadline bounds the wait). Lockstep: the live ones that were
+        there at our first step or have sent a DEKF message since they joined — a companion
+        whose token just appeared cannot send before the simulator's next step, which waits
+        for us (waiting for it would stall the fleet until a timeout).
+        """
+        if not self.options.lockstep:
+            return p.neighbours
+        live = set(self.live())
+        founders = self._founders or frozenset()
+        heard = self._heard
+        return tuple(s for s in p.neighbours if s in live and (s in founders or s in heard))
+
+    def _peers_in(self, p: _Pending) -> bool:
+        dekf, gamma = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
+        return all(s in dekf and s in gamma for s in self._awaited(p))
+
+    def _fusable(self, p: _Pending, msg: DekfMessage) -> bool:
+        """A peer's step-k message has our own message's shapes.
+
+        Checked on arrival too, but the own filter can change after that (the target model
+        chosen once the autopilot is identified): such a message is dropped, counted.
+        """
+        if np.shape(msg.information_vector) == np.shape(p.own.information_vector) and np.shape(
+            msg.information_matrix
+        ) == np.shape(p.own.information_matrix):
+            return True
+        self._invalid("dekf", "targets")
+        return False
+
+    def _join_from_peers(self, p: _Pending) -> None:
+        """A late starter adopts a neighbour's message of step k as its own (its estimate) and
+        the mean of the neighbours' (γ, γ̇) of step k."""
+        dekf, gammas = self.dekf_box.at(p.k), self.gamma_box.at(p.k)
+        sources = [s for s in p.neighbours if s in dekf and self._fusable(p, dekf[s])]
+        if not sources:
+            return  # try again next step (the first one may predate our subscriptions)
+        source = dekf[sources[0]]
+        p.own = InformationMessage(
+            information_vector=np.array(source.information_vector),
+            information_matrix=np.array(source.information_matrix),
+        )
+        peers = [gammas[s] for s in p.neighbours if s in gammas]
+        if peers:
+            self.state = TrackerState(
+                mean=self.state.mean,
+                covariance=self.state.covariance,
+                gamma_rad=np.asarray(np.mean([m.gamma_rad for m in peers]), dtype=np.float64),
+                gamma_rate_rad_s=np.asarray(
+                    np.mean([m.gamma_rate_rad_s for m in peers]), dtype=np.float64
+                ),
+                held_centre_ned_m=self.state.held_centre_ned_m,
+                held_radius_m=self.state.held_radius_m,
+            )
+        self._joining = False
+        self.counters["joined"] = 1
+        _LOG.info("sysid %d: joined at k=%d from sysid %d", self.sysid, p.k, source.sender)
+
+    def _publish_pose(self, p: _Pending) -> None:
+        msg = PoseMessage(
+            sender=self.sysid,
+            k=p.k,
+            t_s=p.t_s,
+            position_ned_m=p.position_ned_m,
+            velocity_ned_mps=self._pose.velocity_ned_mps,
+            attitude_rad=p.attitude_rad,
+        )
+        self._put(self._pub_pose, encode(msg, self.fleet))
+        self._update_separation(p.position_ned_m)
+
+    def _update_separation(self, position: FloatArray) -> None:
+        peers = self.poses.fresh(2.0)
+        if not peers:
+            self._min_separation_m = None
+            return
+        d = min(float(np.linalg.norm(m.position_ned_m - position)) for m in peers.values())
+        self._min_separation_m = d
+        if d < self.options.min_separation_m and not self._separation_warned:
+            _LOG.warning("sysid %d: separation to a peer %.1f m < %.1f m", self.sysid, d,
+                         self.options.min_separation_m)  # fmt: skip
+        self._separation_warned = d < self.options.min_separation_m
