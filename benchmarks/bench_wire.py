@@ -105,9 +105,7 @@ def measure(number: int, repeats: int) -> dict[str, dict[str, float]]:
         payload = wire.encode(message, FLEET)
         figures[name] = {
             "encode_us": _median_us(lambda m=message: wire.encode(m, FLEET), number, repeats),
-            "decode_us": _median_us(
-                lambda p=payload: wire.decode(p, fleet=FLEET), number, repeats
-            ),
+            "decode_us": _median_us(lambda p=payload: wire.decode(p, fleet=FLEET), number, repeats),
         }
     command = wire.encode_command("track start")
     reply = wire.encode_reply(True, "tracking")
