@@ -7,6 +7,10 @@ N = 4), and the command pair. Each figure is the median over ``--repeats`` batch
 
 ``--json PATH`` writes the figures; ``--baseline PATH`` (a file written by an earlier run, e.g.
 of another version of the code) prints them side by side with the ratio now / baseline.
+``--against FILE`` loads another version of ``estimator/wire.py`` (e.g. ``git show
+REV:estimator/wire.py > /tmp/old_wire.py``; it must import with this tree's ``estimator``
+package) and times it in the same process, batches alternating with this one's, so that a busy
+machine slows both alike; its figures are the baseline.
 
 This is a benchmark, not a test: it prints figures and exits 0 unless it crashes.
 
@@ -19,11 +23,14 @@ from __future__ import annotations
 
 import argparse
 import gc
+import importlib.util
 import json
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -98,26 +105,58 @@ def _median_us(call: Callable[[], object], number: int, repeats: int) -> float:
     return statistics.median(samples)
 
 
-def measure(number: int, repeats: int) -> dict[str, dict[str, float]]:
-    """{kind: {"encode_us": …, "decode_us": …}} medians."""
-    figures: dict[str, dict[str, float]] = {}
+def _calls(codec: ModuleType) -> dict[str, dict[str, Callable[[], object]]]:
+    """Per payload kind, the encode and decode calls of ``codec`` (a version of the module)."""
+    calls: dict[str, dict[str, Callable[[], object]]] = {}
     for name, message in messages().items():
-        payload = wire.encode(message, FLEET)
-        figures[name] = {
-            "encode_us": _median_us(lambda m=message: wire.encode(m, FLEET), number, repeats),
-            "decode_us": _median_us(lambda p=payload: wire.decode(p, fleet=FLEET), number, repeats),
+        message = codec.decode(wire.encode(message, FLEET), fleet=FLEET)  # codec's own classes
+        payload = codec.encode(message, FLEET)
+        calls[name] = {
+            "encode_us": lambda m=message: codec.encode(m, FLEET),
+            "decode_us": lambda p=payload: codec.decode(p, fleet=FLEET),
         }
-    command = wire.encode_command("track start")
-    reply = wire.encode_reply(True, "tracking")
-    figures["COMMAND"] = {
-        "encode_us": _median_us(lambda: wire.encode_command("track start"), number, repeats),
-        "decode_us": _median_us(lambda: wire.decode_command(command), number, repeats),
+    command = codec.encode_command("track start")
+    reply = codec.encode_reply(True, "tracking")
+    calls["COMMAND"] = {
+        "encode_us": lambda: codec.encode_command("track start"),
+        "decode_us": lambda: codec.decode_command(command),
     }
-    figures["REPLY"] = {
-        "encode_us": _median_us(lambda: wire.encode_reply(True, "tracking"), number, repeats),
-        "decode_us": _median_us(lambda: wire.decode_reply(reply), number, repeats),
+    calls["REPLY"] = {
+        "encode_us": lambda: codec.encode_reply(True, "tracking"),
+        "decode_us": lambda: codec.decode_reply(reply),
     }
-    return figures
+    return calls
+
+
+def measure(
+    number: int, repeats: int, against: ModuleType | None = None
+) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, float]]]:
+    """{kind: {"encode_us": …, "decode_us": …}} medians, for this module and ``against``."""
+    mine, theirs = _calls(wire), _calls(against) if against is not None else {}
+    figures: dict[str, dict[str, float]] = {name: {} for name in mine}
+    baseline: dict[str, dict[str, float]] = {name: {} for name in theirs}
+    for name, row in mine.items():
+        for what, call in row.items():
+            samples: list[float] = []
+            other: list[float] = []
+            for _ in range(repeats):
+                samples.append(_median_us(call, number, 1))
+                if theirs:
+                    other.append(_median_us(theirs[name][what], number, 1))
+            figures[name][what] = statistics.median(samples)
+            if theirs:
+                baseline[name][what] = statistics.median(other)
+    return figures, baseline
+
+
+def _load(path: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location("bench_wire_baseline", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"cannot load {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
 
 
 def main() -> None:
@@ -126,11 +165,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15, help="batches (the median is shown)")
     parser.add_argument("--json", type=Path, help="write the figures to this file")
     parser.add_argument("--baseline", type=Path, help="figures of an earlier run to compare")
+    parser.add_argument("--against", type=Path, help="another wire.py, timed alternately")
     args = parser.parse_args()
-    figures = measure(args.number, args.repeats)
-    baseline: dict[str, dict[str, float]] = (
-        json.loads(args.baseline.read_text()) if args.baseline else {}
-    )
+    against = _load(args.against) if args.against else None
+    figures, baseline = measure(args.number, args.repeats, against)
+    if args.baseline:
+        baseline = json.loads(args.baseline.read_text())
     print(f"{'payload':<16}{'encode µs':>11}{'decode µs':>11}", end="")
     print(f"{'base enc':>10}{'base dec':>10}{'enc ×':>7}{'dec ×':>7}" if baseline else "")
     for name, row in figures.items():

@@ -67,8 +67,7 @@ from estimator.wire_codec import (
     decode_body,
     decode_message,
     encode_body,
-    layout_of,
-    pack_header,
+    encode_message,
     pack_short_header,
     peek_header,
 )
@@ -205,10 +204,7 @@ def encode(message: Message, fleet: str) -> bytes:
         If ``fleet`` is not a valid fleet name; :class:`WireError` ("json") for a status body
         that is not JSON-serialisable or too large.
     """
-    layout = layout_of(message)
-    body = encode_body(layout, message)
-    header = pack_header(layout.type_code, fleet_id(fleet), message.sender, message.k, message.t_s)
-    return header + body
+    return encode_message(message, fleet)
 
 
 def encode_dekf(message: DekfMessage, fleet: str) -> bytes:

@@ -11,8 +11,11 @@ here too. Pure: struct and numpy.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import operator
+import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Final, TypeVar
@@ -28,6 +31,7 @@ from estimator.wire_checks import (
     triu,
     unique_ids,
 )
+from estimator.wire_keys import fleet_id
 from estimator.wire_layout import (
     HEADER_STRUCT,
     LAYOUTS,
@@ -57,13 +61,89 @@ _ENUM_OF: Final[Mapping[tuple[str, str], Callable[[Any], Any]]] = {
 
 
 @dataclass(frozen=True, slots=True)
+class _Run:
+    """Consecutive tail fields of one dtype (or one text field), read as one block."""
+
+    fields: tuple[int, ...]
+    dtype: np.dtype[Any]
+    text: bool
+    integer: bool
+    finite: bool
+
+
+def _runs(tail: tuple[Field, ...]) -> tuple[_Run, ...]:
+    groups: list[list[int]] = []
+    for index, field in enumerate(tail):
+        previous = tail[groups[-1][-1]] if groups else None
+        joins = (
+            previous is not None
+            and previous.encoding is None
+            and field.encoding is None
+            and previous.dtype == field.dtype
+        )
+        if joins:
+            groups[-1].append(index)
+        else:
+            groups.append([index])
+    return tuple(
+        _Run(
+            fields=tuple(group),
+            dtype=tail[group[0]].dtype,
+            text=tail[group[0]].encoding is not None,
+            integer=tail[group[0]].dtype.kind in "iu",
+            finite=all(tail[i].finite for i in group),
+        )
+        for group in groups
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _Geometry:
+    """Shapes of the tail fields for given counts: per field its shape and its slice of its
+    run's block, per run its item count, and the body's length in bytes after the head."""
+
+    shapes: tuple[tuple[int, ...], ...]
+    slices: tuple[tuple[int, int], ...]
+    run_items: tuple[int, ...]
+    length: int
+
+
+@functools.lru_cache(maxsize=4096)
+def _geometry(name: str, count_values: tuple[int, ...]) -> _Geometry:
+    return _geometry_of(_PLANS[name], count_values)
+
+
+def _geometry_of(plan: _Plan, count_values: tuple[int, ...]) -> _Geometry:
+    layout = plan.layout
+    counts = {layout.head[i].name: v for i, v in zip(plan.counts, count_values, strict=True)}
+    shapes = tuple(tuple(dim(counts) for dim in field.dims) for field in layout.tail)
+    slices: list[tuple[int, int]] = [(0, 0)] * len(layout.tail)
+    run_items: list[int] = []
+    for run in plan.runs:
+        start = 0
+        for index in run.fields:
+            stop = start + math.prod(shapes[index])
+            slices[index] = (start, stop)
+            start = stop
+        run_items.append(start)
+    length = sum(n * run.dtype.itemsize for n, run in zip(run_items, plan.runs, strict=True))
+    return _Geometry(shapes=shapes, slices=tuple(slices), run_items=tuple(run_items), length=length)
+
+
+@dataclass(frozen=True, slots=True)
 class _Plan:
     """What the codec precomputes from a layout so that a call does no schema lookups.
 
     Indices are into ``layout.head`` (``at_read``/``after_length``: non-count scalars with a
     check, before and after the length check; ``head_out``: non-count scalars with their
     attribute and enum converter) or ``layout.tail`` (``unique``, ``finite``, ``bounded``).
-    ``fixed_sizes`` and ``fixed_length`` are set when the layout has no counts.
+    ``runs`` group the tail fields the decoder reads with one ``numpy.frombuffer``;
+    ``triangle_count`` gives, per upper-triangle field, the position of its n among the counts.
+    ``head_sources`` says where the encoder finds each head value: (attribute, None, None), or
+    for a count (name, tail index, axis; axis None for a text's byte length).
+    ``tail_writers`` write each tail field.
+    ``geometry`` is set for a layout without counts; ``whole_struct`` (common header and head in
+    one struct) for a layout that is all fixed scalars.
     """
 
     layout: Layout
@@ -76,8 +156,12 @@ class _Plan:
     unique: tuple[int, ...]
     finite: tuple[int, ...]
     bounded: tuple[int, ...]
-    fixed_sizes: tuple[int, ...] | None
-    fixed_length: int
+    runs: tuple[_Run, ...]
+    triangle_count: Mapping[int, int]
+    geometry: _Geometry | None
+    head_sources: tuple[tuple[str, int | None, int | None], ...]
+    tail_writers: tuple[Callable[[Any], bytes], ...]
+    whole_struct: struct.Struct | None
 
 
 def _checked(field: Field) -> bool:
@@ -95,13 +179,28 @@ def _getter(keys: list[str]) -> Callable[[object], Any] | None:
     return operator.attrgetter(*keys)
 
 
+def _writer(field: Field) -> Callable[[Any], bytes]:
+    """The function writing one tail field's value as bytes."""
+    if field.encoding == "json":
+        return dump_json_object
+    if field.encoding == "text":
+        return lambda value: str(value).encode("utf-8")
+    dtype = field.dtype
+    if field.triangle is not None:
+
+        def upper_triangles(value: Any) -> bytes:
+            rows, cols = triu(value.shape[-1])
+            return np.ascontiguousarray(value[:, rows, cols], dtype=dtype).tobytes()
+
+        return upper_triangles
+    return lambda value: np.ascontiguousarray(value, dtype=dtype).tobytes()
+
+
 def _plan(layout: Layout) -> _Plan:
     head, tail = layout.head, layout.tail
     counts = tuple(i for i, f in enumerate(head) if f.count)
     checked = [i for i, f in enumerate(head) if not f.count and _checked(f)]
-    fixed = None if counts else tuple(f.size({}) for f in tail)
-    fixed_length = sum(n * f.dtype.itemsize for n, f in zip(fixed or (), tail, strict=False))
-    return _Plan(
+    plan = _Plan(
         layout=layout,
         counts=counts,
         at_read=tuple(i for i in checked if i < layout.checked_at_read),
@@ -118,9 +217,24 @@ def _plan(layout: Layout) -> _Plan:
         bounded=tuple(
             i for i, f in enumerate(tail) if f.minimum is not None or f.maximum is not None
         ),
-        fixed_sizes=fixed,
-        fixed_length=fixed_length,
+        runs=_runs(tail),
+        triangle_count={
+            i: [head[c].name for c in counts].index(f.triangle)
+            for i, f in enumerate(tail)
+            if f.triangle is not None
+        },
+        geometry=None,
+        head_sources=tuple(
+            (f.key, *layout.count_sources[f.name]) if f.count else (f.key, None, None) for f in head
+        ),
+        tail_writers=tuple(_writer(f) for f in tail),
+        whole_struct=(
+            struct.Struct(HEADER_STRUCT.format + layout.head_struct.format[1:])
+            if layout.header == "common" and not tail and not counts
+            else None
+        ),
     )
+    return dataclasses.replace(plan, geometry=_geometry_of(plan, ())) if not counts else plan
 
 
 _PLANS: Final[Mapping[str, _Plan]] = {name: _plan(layout) for name, layout in LAYOUTS.items()}
@@ -150,17 +264,38 @@ def _assembled(cls: type[_M], **fields: object) -> _M:
 # encoding
 
 
-def layout_of(message: object) -> Layout:
-    """The layout of a message object; TypeError for anything :data:`Message` does not name."""
+def _plan_of(message: object) -> _Plan:
     plan = _PLAN_OF_CLASS.get(type(message))
     if plan is None:
         raise TypeError(f"cannot encode {type(message).__name__}")
-    return plan.layout
+    return plan
 
 
-def pack_header(message_type: int, fleet_code: int, sender: int, k: int, t_s: float) -> bytes:
-    """The common 26-byte header."""
-    return HEADER_STRUCT.pack(MAGIC, WIRE_VERSION, message_type, fleet_code, sender, k, t_s)
+_HEADER_ATTRIBUTES: Final = operator.attrgetter("sender", "k", "t_s")
+
+
+def encode_message(message: Message, fleet: str) -> bytes:
+    """A whole common-header payload: the header, then :func:`encode_body`.
+
+    TypeError for an object that is no :data:`Message`; ValueError for an invalid fleet name
+    (checked after the body, whose errors come first).
+    """
+    plan = _plan_of(message)
+    code = plan.layout.type_code
+    if plan.whole_struct is not None and plan.head_getter is not None:
+        return plan.whole_struct.pack(
+            MAGIC,
+            WIRE_VERSION,
+            code,
+            fleet_id(fleet),
+            *_HEADER_ATTRIBUTES(message),
+            *plan.head_getter(message),
+        )
+    body = _encode(plan, message)
+    header = HEADER_STRUCT.pack(
+        MAGIC, WIRE_VERSION, code, fleet_id(fleet), *_HEADER_ATTRIBUTES(message)
+    )
+    return header + body
 
 
 def pack_short_header(message_type: MessageType) -> bytes:
@@ -168,34 +303,25 @@ def pack_short_header(message_type: MessageType) -> bytes:
     return SHORT_HEADER_STRUCT.pack(MAGIC, WIRE_VERSION, message_type)
 
 
-def _tail_bytes(field: Field, value: Any) -> bytes:
-    if field.encoding == "json":
-        return dump_json_object(value)
-    if field.encoding == "text":
-        return str(value).encode("utf-8")
-    if field.triangle is not None:
-        rows, cols = triu(value.shape[-1])
-        value = value[:, rows, cols]
-    return np.ascontiguousarray(value, dtype=field.dtype).tobytes()
-
-
 def encode_body(layout: Layout, source: object) -> bytes:
     """The body of ``layout`` with the values of ``source``'s attributes (field names for
     fields without one); each count is the size of the first array (or text) it shapes."""
-    plan = _PLANS[layout.name]
+    return _encode(_PLANS[layout.name], source)
+
+
+def _encode(plan: _Plan, source: object) -> bytes:
     values = () if plan.tail_getter is None else plan.tail_getter(source)
-    chunks = [_tail_bytes(field, value) for field, value in zip(layout.tail, values, strict=True)]
+    chunks = [write(value) for write, value in zip(plan.tail_writers, values, strict=True)]
     if plan.head_getter is not None:
         head = plan.head_getter(source)
     else:
-        head = []
-        for field in layout.head:
-            if field.count:
-                index, axis = layout.count_sources[field.name]
-                head.append(len(chunks[index]) if axis is None else values[index].shape[axis])
-            else:
-                head.append(getattr(source, field.key))
-    return layout.head_struct.pack(*head) + b"".join(chunks)
+        head = [
+            getattr(source, key)
+            if index is None
+            else (len(chunks[index]) if axis is None else values[index].shape[axis])
+            for key, index, axis in plan.head_sources
+        ]
+    return plan.layout.head_struct.pack(*head) + b"".join(chunks)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,14 +407,15 @@ def _read_text(field: Field, raw: bytes) -> Any:
     return text
 
 
-def _check_arrays(plan: _Plan, arrays: list[Any]) -> None:
+def _check_arrays(plan: _Plan, arrays: list[Any], blocks: list[Any]) -> None:
     """Uniqueness, then finiteness, then bounds, each over the array fields in order."""
     tail = plan.layout.tail
     for index in plan.unique:
         unique_ids(tail[index].name, arrays[index])
-    for index in plan.finite:
-        if not np.isfinite(arrays[index]).all():
-            raise WireError("nonfinite", f"{tail[index].name} contains NaN or Inf")
+    for run, block in zip(plan.runs, blocks, strict=True):
+        if run.finite and not np.isfinite(block).all():
+            name = next(tail[i].name for i in run.fields if not np.isfinite(arrays[i]).all())
+            raise WireError("nonfinite", f"{name} contains NaN or Inf")
     for index in plan.bounded:
         field, array = tail[index], arrays[index]
         below = field.minimum is not None and np.any(array < field.minimum)
@@ -296,49 +423,25 @@ def _check_arrays(plan: _Plan, arrays: list[Any]) -> None:
             raise WireError("value", f"{field.name} must be in [{field.minimum}, {field.maximum}]")
 
 
-def _value(field: Field, array: Any, counts: Mapping[str, int]) -> Any:
-    """The attribute value of a read array field: read-only, int64 for integers."""
-    if field.encoding is not None:
-        return array  # str or dict
-    if field.dtype.kind != "f":
-        return frozen(array)  # already an int64 copy
-    shape = tuple(dim(counts) for dim in field.dims)
-    if field.triangle is None:
-        return frozen(array.reshape(shape).copy())
-    n = counts[field.triangle]
-    matrix = np.empty((shape[0], n, n))
+def _information_matrix(packed: Any, n: int) -> Any:
+    """Ω̃ per target from its upper triangles (M, n(n+1)/2); checked positive definite."""
+    matrix = np.empty((packed.shape[0], n, n))
     rows, cols = triu(n)
-    packed = array.reshape(shape)
     matrix[:, rows, cols] = packed
     matrix[:, cols, rows] = packed
     return check_information_matrix(matrix, symmetric=True)
 
 
-def _sizes(
-    plan: _Plan, scalars: tuple[Any, ...], offset: int, data: bytes
-) -> tuple[tuple[int, ...], dict[str, int]]:
-    """Check counts (and scalars before them) as read, then the exact length; the item counts
-    of the tail fields and the counts by name."""
+def _count_values(plan: _Plan, scalars: tuple[Any, ...]) -> tuple[int, ...]:
+    """Check the counts, and the scalars before the last of them, in field order."""
     layout = plan.layout
-    if plan.fixed_sizes is not None:
-        for index in plan.at_read:
-            _check_scalar(layout.head[index], scalars[index])
-        expect_length(data, offset + plan.fixed_length)
-        return plan.fixed_sizes, {}
-    counts: dict[str, int] = {}
     for index in range(layout.checked_at_read):
         field = layout.head[index]
         if field.count:
             _check_count(layout, field, scalars[index])
-            counts[field.name] = scalars[index]
-        else:
+        elif index in plan.at_read:
             _check_scalar(field, scalars[index])
-    sizes = tuple(field.size(counts) for field in layout.tail)
-    expected = offset + sum(
-        size * field.dtype.itemsize for field, size in zip(layout.tail, sizes, strict=True)
-    )
-    expect_length(data, expected)
-    return sizes, counts
+    return tuple(scalars[i] for i in plan.counts)
 
 
 def decode_body(layout: Layout, data: bytes, offset: int) -> dict[str, Any]:
@@ -347,36 +450,70 @@ def decode_body(layout: Layout, data: bytes, offset: int) -> dict[str, Any]:
     Returns the values by attribute name (field name for a field without one): Python ints and
     floats for scalars, read-only arrays (int64 for integer arrays), str or dict for text.
     """
-    plan = _PLANS[layout.name]
+    return _decode(_PLANS[layout.name], data, offset)
+
+
+def _decode(plan: _Plan, data: bytes, offset: int) -> dict[str, Any]:
+    layout = plan.layout
     head = layout.head
     need(data, offset + layout.head_struct.size)
     scalars = layout.head_struct.unpack_from(data, offset)
     offset += layout.head_struct.size
-    sizes, counts = _sizes(plan, scalars, offset, data)
+    if plan.geometry is None:
+        count_values = _count_values(plan, scalars)
+        geometry = _geometry(layout.name, count_values)
+    else:  # no counts: nothing is checked before the length
+        count_values, geometry = (), plan.geometry
+    expect_length(data, offset + geometry.length)
     for index in plan.after_length:
         _check_scalar(head[index], scalars[index])
-    arrays: list[Any] = []
-    for field, size in zip(layout.tail, sizes, strict=True):
-        if field.encoding is not None:
-            arrays.append(_read_text(field, data[offset : offset + size]))
-        else:
-            array = np.frombuffer(data, dtype=field.dtype, count=size, offset=offset)
-            arrays.append(array.astype(np.int64) if field.dtype.kind == "u" else array)
-        offset += size * field.dtype.itemsize
-    _check_arrays(plan, arrays)
     values = {
         key: scalars[index] if convert is None else convert(scalars[index])
         for index, key, convert in plan.head_out
     }
-    for field, array in zip(layout.tail, arrays, strict=True):
-        values[field.key] = _value(field, array, counts)
+    if plan.runs:
+        _decode_tail(plan, data, offset, geometry, count_values, values)
     return values
+
+
+def _decode_tail(
+    plan: _Plan,
+    data: bytes,
+    offset: int,
+    geometry: _Geometry,
+    count_values: tuple[int, ...],
+    values: dict[str, Any],
+) -> None:
+    """Read the array and text fields into ``values``, checked."""
+    tail = plan.layout.tail
+    arrays: list[Any] = [None] * len(tail)
+    blocks: list[Any] = []
+    for run, items in zip(plan.runs, geometry.run_items, strict=True):
+        if run.text:
+            (index,) = run.fields
+            arrays[index] = block = _read_text(tail[index], data[offset : offset + items])
+            offset += items
+        else:
+            block = np.frombuffer(data, dtype=run.dtype, count=items, offset=offset)
+            offset += items * run.dtype.itemsize
+            block = block.astype(np.int64) if run.integer else block.copy()
+            for index in run.fields:
+                start, stop = geometry.slices[index]
+                arrays[index] = block[start:stop].reshape(geometry.shapes[index])
+        blocks.append(block)
+    _check_arrays(plan, arrays, blocks)
+    for index, (field, array) in enumerate(zip(tail, arrays, strict=True)):
+        if index in plan.triangle_count:
+            n = count_values[plan.triangle_count[index]]
+            values[field.key] = _information_matrix(array, n)
+        else:
+            values[field.key] = array if field.encoding is not None else frozen(array)
 
 
 def decode_message(data: bytes, header: Header) -> Message:
     """The message of a payload whose header :func:`peek_header` has read."""
-    layout = _PLAN_OF_TYPE[header.message_type].layout
-    values = decode_body(layout, data, HEADER_STRUCT.size)
+    plan = _PLAN_OF_TYPE[header.message_type]
+    values = _decode(plan, data, HEADER_STRUCT.size)
     cls: Any = _CLASS_OF_TYPE[header.message_type]
     message: Message = _assembled(cls, sender=header.sender, k=header.k, t_s=header.t_s, **values)
     return message

@@ -43,35 +43,44 @@ FLEET_NAME_PATTERN: Final = str(SCHEMA["fleet"]["name_pattern"])
 
 _STRUCT_CODES: Final = {"u8": "B", "u16": "H", "u32": "I", "i64": "q", "f64": "d"}
 _DTYPES: Final = {"u8": "<u1", "u16": "<u2", "u32": "<u4", "i64": "<i8", "f64": "<f8"}
-_OPERATORS: Final[Mapping[type, Callable[[int, int], int]]] = {
-    ast.Add: operator.add,
-    ast.Sub: operator.sub,
-    ast.Mult: operator.mul,
-    ast.Div: operator.floordiv,  # shapes are whole numbers: n*(n+1)/2
-    ast.FloorDiv: operator.floordiv,
-}
+_SHAPE_NODES: Final = (
+    ast.Name,
+    ast.BinOp,
+    ast.Load,
+    ast.Add,
+    ast.Sub,
+    ast.Mult,
+    ast.Div,
+    ast.FloorDiv,
+)
 
 Dimension = Callable[[Mapping[str, int]], int]
 
 
 def _dimension(spec: int | str) -> Dimension:
-    """A shape entry of the schema (``3``, ``"M"``, ``"n*(n+1)/2"``) as a function of counts."""
+    """A shape entry of the schema (``3``, ``"M"``, ``"n*(n+1)/2"``) as a function of counts.
+
+    An expression may use count names, integer constants and + - * / (a whole-number division);
+    anything else is refused here, at import. It is compiled once: shapes are computed for
+    every payload decoded.
+    """
     if isinstance(spec, int):
         return lambda counts: spec
-    tree = ast.parse(spec, mode="eval").body
-
-    def evaluate(node: ast.expr, counts: Mapping[str, int]) -> int:
-        if isinstance(node, ast.Name):
-            return counts[node.id]
-        if isinstance(node, ast.Constant) and isinstance(node.value, int):
-            return node.value
-        if isinstance(node, ast.BinOp) and type(node.op) in _OPERATORS:
-            left, right = evaluate(node.left, counts), evaluate(node.right, counts)
-            return _OPERATORS[type(node.op)](left, right)
-        raise ValueError(f"protocol schema: unsupported shape expression {spec!r}")
-
-    evaluate(tree, {name: 1 for name in _names(tree)})  # fails now for an unsupported form
-    return lambda counts: evaluate(tree, counts)
+    tree = ast.parse(spec, mode="eval")
+    for node in ast.walk(tree.body):
+        allowed = isinstance(node, _SHAPE_NODES) or (
+            isinstance(node, ast.Constant) and type(node.value) is int
+        )
+        if not allowed:
+            raise ValueError(f"protocol schema: unsupported shape expression {spec!r}")
+    if isinstance(tree.body, ast.Name):
+        return operator.itemgetter(tree.body.id)
+    for node in ast.walk(tree.body):
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div):
+            node.op = ast.FloorDiv()
+    code = compile(tree, f"<shape {spec}>", "eval")
+    no_builtins: dict[str, Any] = {"__builtins__": {}}
+    return lambda counts: int(eval(code, no_builtins, counts))
 
 
 def _names(tree: ast.expr) -> set[str]:
@@ -112,13 +121,6 @@ class Field:
     @property
     def scalar(self) -> bool:
         return self.shape == () and self.type != "bytes"
-
-    def size(self, counts: Mapping[str, int]) -> int:
-        """Number of items (not bytes) of this field, given the counts read before it."""
-        total = 1
-        for dim in self.dims:
-            total *= dim(counts)
-        return total
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -224,4 +226,3 @@ HEADER_FIELDS: Final[Mapping[str, tuple[Field, ...]]] = {
 HEADER_STRUCT: Final = _struct_of(HEADER_FIELDS["common"])
 SHORT_HEADER_STRUCT: Final = _struct_of(HEADER_FIELDS["short"])
 LAYOUTS: Final[Mapping[str, Layout]] = {m["name"]: _layout(m) for m in SCHEMA["messages"]}
-DROP_REASONS: Final[tuple[str, ...]] = tuple(SCHEMA["drop_reasons"])
