@@ -11,13 +11,8 @@ here too. Pure: struct and numpy.
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import math
 import operator
-import struct
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import Any, Final, TypeVar
 
 import numpy as np
@@ -25,7 +20,6 @@ import numpy as np
 from estimator.wire_checks import (
     WireError,
     check_information_matrix,
-    dump_json_object,
     frozen,
     parse_json_object,
     triu,
@@ -34,216 +28,24 @@ from estimator.wire_checks import (
 from estimator.wire_keys import fleet_id
 from estimator.wire_layout import (
     HEADER_STRUCT,
-    LAYOUTS,
     MAGIC,
     SHORT_HEADER_STRUCT,
     WIRE_VERSION,
     Field,
     Layout,
 )
-from estimator.wire_messages import (
-    TYPE_OF,
-    WIRE_ENUMS,
-    Header,
-    Message,
-    MessageType,
+from estimator.wire_messages import Header, Message, MessageType
+from estimator.wire_plan import (
+    CLASS_OF_TYPE,
+    PLAN_OF_CLASS,
+    PLAN_OF_TYPE,
+    PLANS,
+    Geometry,
+    Plan,
+    cached_geometry,
 )
 
 _M = TypeVar("_M")
-_CLASS_OF_TYPE: Final[Mapping[MessageType, type]] = {code: cls for cls, code in TYPE_OF.items()}
-#: The converters of enum-coded fields, by (layout, field): ClockMessage.kind → ClockKind.
-_ENUM_OF: Final[Mapping[tuple[str, str], Callable[[Any], Any]]] = {
-    (layout.name, field.name): WIRE_ENUMS[f"{layout.class_name}.{field.attribute}"]
-    for layout in LAYOUTS.values()
-    for field in (*layout.head, *layout.tail)
-    if field.enum_names
-}
-
-
-@dataclass(frozen=True, slots=True)
-class _Run:
-    """Consecutive tail fields of one dtype (or one text field), read as one block."""
-
-    fields: tuple[int, ...]
-    dtype: np.dtype[Any]
-    text: bool
-    integer: bool
-    finite: bool
-
-
-def _runs(tail: tuple[Field, ...]) -> tuple[_Run, ...]:
-    groups: list[list[int]] = []
-    for index, field in enumerate(tail):
-        previous = tail[groups[-1][-1]] if groups else None
-        joins = (
-            previous is not None
-            and previous.encoding is None
-            and field.encoding is None
-            and previous.dtype == field.dtype
-        )
-        if joins:
-            groups[-1].append(index)
-        else:
-            groups.append([index])
-    return tuple(
-        _Run(
-            fields=tuple(group),
-            dtype=tail[group[0]].dtype,
-            text=tail[group[0]].encoding is not None,
-            integer=tail[group[0]].dtype.kind in "iu",
-            finite=all(tail[i].finite for i in group),
-        )
-        for group in groups
-    )
-
-
-@dataclass(frozen=True, slots=True)
-class _Geometry:
-    """Shapes of the tail fields for given counts: per field its shape and its slice of its
-    run's block, per run its item count, and the body's length in bytes after the head."""
-
-    shapes: tuple[tuple[int, ...], ...]
-    slices: tuple[tuple[int, int], ...]
-    run_items: tuple[int, ...]
-    length: int
-
-
-@functools.lru_cache(maxsize=4096)
-def _geometry(name: str, count_values: tuple[int, ...]) -> _Geometry:
-    return _geometry_of(_PLANS[name], count_values)
-
-
-def _geometry_of(plan: _Plan, count_values: tuple[int, ...]) -> _Geometry:
-    layout = plan.layout
-    counts = {layout.head[i].name: v for i, v in zip(plan.counts, count_values, strict=True)}
-    shapes = tuple(tuple(dim(counts) for dim in field.dims) for field in layout.tail)
-    slices: list[tuple[int, int]] = [(0, 0)] * len(layout.tail)
-    run_items: list[int] = []
-    for run in plan.runs:
-        start = 0
-        for index in run.fields:
-            stop = start + math.prod(shapes[index])
-            slices[index] = (start, stop)
-            start = stop
-        run_items.append(start)
-    length = sum(n * run.dtype.itemsize for n, run in zip(run_items, plan.runs, strict=True))
-    return _Geometry(shapes=shapes, slices=tuple(slices), run_items=tuple(run_items), length=length)
-
-
-@dataclass(frozen=True, slots=True)
-class _Plan:
-    """What the codec precomputes from a layout so that a call does no schema lookups.
-
-    Indices are into ``layout.head`` (``at_read``/``after_length``: non-count scalars with a
-    check, before and after the length check; ``head_out``: non-count scalars with their
-    attribute and enum converter) or ``layout.tail`` (``unique``, ``finite``, ``bounded``).
-    ``runs`` group the tail fields the decoder reads with one ``numpy.frombuffer``;
-    ``triangle_count`` gives, per upper-triangle field, the position of its n among the counts.
-    ``head_sources`` says where the encoder finds each head value: (attribute, None, None), or
-    for a count (name, tail index, axis; axis None for a text's byte length).
-    ``tail_writers`` write each tail field.
-    ``geometry`` is set for a layout without counts; ``whole_struct`` (common header and head in
-    one struct) for a layout that is all fixed scalars.
-    """
-
-    layout: Layout
-    counts: tuple[int, ...]
-    at_read: tuple[int, ...]
-    after_length: tuple[int, ...]
-    head_out: tuple[tuple[int, str, Callable[[Any], Any] | None], ...]
-    head_getter: Callable[[object], Any] | None
-    tail_getter: Callable[[object], Any] | None
-    unique: tuple[int, ...]
-    finite: tuple[int, ...]
-    bounded: tuple[int, ...]
-    runs: tuple[_Run, ...]
-    triangle_count: Mapping[int, int]
-    geometry: _Geometry | None
-    head_sources: tuple[tuple[str, int | None, int | None], ...]
-    tail_writers: tuple[Callable[[Any], bytes], ...]
-    whole_struct: struct.Struct | None
-
-
-def _checked(field: Field) -> bool:
-    bounded = field.minimum is not None or field.maximum is not None
-    return field.enum is not None or field.finite or bounded
-
-
-def _getter(keys: list[str]) -> Callable[[object], Any] | None:
-    """A getter of these attributes as a tuple (None for no attributes)."""
-    if not keys:
-        return None
-    if len(keys) == 1:
-        one = operator.attrgetter(keys[0])
-        return lambda source: (one(source),)
-    return operator.attrgetter(*keys)
-
-
-def _writer(field: Field) -> Callable[[Any], bytes]:
-    """The function writing one tail field's value as bytes."""
-    if field.encoding == "json":
-        return dump_json_object
-    if field.encoding == "text":
-        return lambda value: str(value).encode("utf-8")
-    dtype = field.dtype
-    if field.triangle is not None:
-
-        def upper_triangles(value: Any) -> bytes:
-            rows, cols = triu(value.shape[-1])
-            return np.ascontiguousarray(value[:, rows, cols], dtype=dtype).tobytes()
-
-        return upper_triangles
-    return lambda value: np.ascontiguousarray(value, dtype=dtype).tobytes()
-
-
-def _plan(layout: Layout) -> _Plan:
-    head, tail = layout.head, layout.tail
-    counts = tuple(i for i, f in enumerate(head) if f.count)
-    checked = [i for i, f in enumerate(head) if not f.count and _checked(f)]
-    plan = _Plan(
-        layout=layout,
-        counts=counts,
-        at_read=tuple(i for i in checked if i < layout.checked_at_read),
-        after_length=tuple(i for i in checked if i >= layout.checked_at_read),
-        head_out=tuple(
-            (i, f.key, _ENUM_OF.get((layout.name, f.name)))
-            for i, f in enumerate(head)
-            if not f.count
-        ),
-        head_getter=None if counts else _getter([f.key for f in head]),
-        tail_getter=_getter([f.key for f in tail]),
-        unique=tuple(i for i, f in enumerate(tail) if f.unique),
-        finite=tuple(i for i, f in enumerate(tail) if f.finite),
-        bounded=tuple(
-            i for i, f in enumerate(tail) if f.minimum is not None or f.maximum is not None
-        ),
-        runs=_runs(tail),
-        triangle_count={
-            i: [head[c].name for c in counts].index(f.triangle)
-            for i, f in enumerate(tail)
-            if f.triangle is not None
-        },
-        geometry=None,
-        head_sources=tuple(
-            (f.key, *layout.count_sources[f.name]) if f.count else (f.key, None, None) for f in head
-        ),
-        tail_writers=tuple(_writer(f) for f in tail),
-        whole_struct=(
-            struct.Struct(HEADER_STRUCT.format + layout.head_struct.format[1:])
-            if layout.header == "common" and not tail and not counts
-            else None
-        ),
-    )
-    return dataclasses.replace(plan, geometry=_geometry_of(plan, ())) if not counts else plan
-
-
-_PLANS: Final[Mapping[str, _Plan]] = {name: _plan(layout) for name, layout in LAYOUTS.items()}
-_PLAN_OF_CLASS: Final[Mapping[type, _Plan]] = {
-    cls: _PLANS[code.name] for cls, code in TYPE_OF.items()
-}
-_PLAN_OF_TYPE: Final[Mapping[MessageType, _Plan]] = {
-    code: _PLANS[code.name] for code in TYPE_OF.values()
-}
 
 
 def _assembled(cls: type[_M], **fields: object) -> _M:
@@ -264,8 +66,8 @@ def _assembled(cls: type[_M], **fields: object) -> _M:
 # encoding
 
 
-def _plan_of(message: object) -> _Plan:
-    plan = _PLAN_OF_CLASS.get(type(message))
+def _plan_of(message: object) -> Plan:
+    plan = PLAN_OF_CLASS.get(type(message))
     if plan is None:
         raise TypeError(f"cannot encode {type(message).__name__}")
     return plan
@@ -306,10 +108,10 @@ def pack_short_header(message_type: MessageType) -> bytes:
 def encode_body(layout: Layout, source: object) -> bytes:
     """The body of ``layout`` with the values of ``source``'s attributes (field names for
     fields without one); each count is the size of the first array (or text) it shapes."""
-    return _encode(_PLANS[layout.name], source)
+    return _encode(PLANS[layout.name], source)
 
 
-def _encode(plan: _Plan, source: object) -> bytes:
+def _encode(plan: Plan, source: object) -> bytes:
     values = () if plan.tail_getter is None else plan.tail_getter(source)
     chunks = [write(value) for write, value in zip(plan.tail_writers, values, strict=True)]
     if plan.head_getter is not None:
@@ -407,15 +209,17 @@ def _read_text(field: Field, raw: bytes) -> Any:
     return text
 
 
-def _check_arrays(plan: _Plan, arrays: list[Any], blocks: list[Any]) -> None:
+def _check_arrays(plan: Plan, arrays: list[Any], blocks: list[Any]) -> None:
     """Uniqueness, then finiteness, then bounds, each over the array fields in order."""
     tail = plan.layout.tail
     for index in plan.unique:
         unique_ids(tail[index].name, arrays[index])
     for run, block in zip(plan.runs, blocks, strict=True):
-        if run.finite and not np.isfinite(block).all():
-            name = next(tail[i].name for i in run.fields if not np.isfinite(arrays[i]).all())
-            raise WireError("nonfinite", f"{name} contains NaN or Inf")
+        if run.finite and np.isfinite(block).all():
+            continue  # one check for the whole block: the usual case
+        for index in run.fields:
+            if tail[index].finite and not np.isfinite(arrays[index]).all():
+                raise WireError("nonfinite", f"{tail[index].name} contains NaN or Inf")
     for index in plan.bounded:
         field, array = tail[index], arrays[index]
         below = field.minimum is not None and np.any(array < field.minimum)
@@ -432,7 +236,7 @@ def _information_matrix(packed: Any, n: int) -> Any:
     return check_information_matrix(matrix, symmetric=True)
 
 
-def _count_values(plan: _Plan, scalars: tuple[Any, ...]) -> tuple[int, ...]:
+def _count_values(plan: Plan, scalars: tuple[Any, ...]) -> tuple[int, ...]:
     """Check the counts, and the scalars before the last of them, in field order."""
     layout = plan.layout
     for index in range(layout.checked_at_read):
@@ -450,10 +254,10 @@ def decode_body(layout: Layout, data: bytes, offset: int) -> dict[str, Any]:
     Returns the values by attribute name (field name for a field without one): Python ints and
     floats for scalars, read-only arrays (int64 for integer arrays), str or dict for text.
     """
-    return _decode(_PLANS[layout.name], data, offset)
+    return _decode(PLANS[layout.name], data, offset)
 
 
-def _decode(plan: _Plan, data: bytes, offset: int) -> dict[str, Any]:
+def _decode(plan: Plan, data: bytes, offset: int) -> dict[str, Any]:
     layout = plan.layout
     head = layout.head
     need(data, offset + layout.head_struct.size)
@@ -461,7 +265,7 @@ def _decode(plan: _Plan, data: bytes, offset: int) -> dict[str, Any]:
     offset += layout.head_struct.size
     if plan.geometry is None:
         count_values = _count_values(plan, scalars)
-        geometry = _geometry(layout.name, count_values)
+        geometry = cached_geometry(layout.name, count_values)
     else:  # no counts: nothing is checked before the length
         count_values, geometry = (), plan.geometry
     expect_length(data, offset + geometry.length)
@@ -477,10 +281,10 @@ def _decode(plan: _Plan, data: bytes, offset: int) -> dict[str, Any]:
 
 
 def _decode_tail(
-    plan: _Plan,
+    plan: Plan,
     data: bytes,
     offset: int,
-    geometry: _Geometry,
+    geometry: Geometry,
     count_values: tuple[int, ...],
     values: dict[str, Any],
 ) -> None:
@@ -512,8 +316,8 @@ def _decode_tail(
 
 def decode_message(data: bytes, header: Header) -> Message:
     """The message of a payload whose header :func:`peek_header` has read."""
-    plan = _PLAN_OF_TYPE[header.message_type]
+    plan = PLAN_OF_TYPE[header.message_type]
     values = _decode(plan, data, HEADER_STRUCT.size)
-    cls: Any = _CLASS_OF_TYPE[header.message_type]
+    cls: Any = CLASS_OF_TYPE[header.message_type]
     message: Message = _assembled(cls, sender=header.sender, k=header.k, t_s=header.t_s, **values)
     return message
