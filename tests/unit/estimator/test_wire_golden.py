@@ -2,7 +2,11 @@
 
 ``tests/data/wire_golden.json`` holds the bytes the encoder wrote for :func:`corpus` when it was
 recorded. The encoder must still write exactly those bytes, and the decoder must read them back to
-messages equal field by field (arrays bit for bit). Re-record only for a new wire version::
+messages equal field by field (arrays bit for bit). ``tests/data/wire_golden_reasons.json`` holds,
+for seeded corruptions of those payloads (:func:`mutations`: flipped bytes, truncations, extra
+bytes, NaN/Inf written over floats, counts set to their maximum), what the decoder answered when
+it was recorded: the :class:`~estimator.wire.WireError` reason, or "ok". Re-record only for a new
+wire version::
 
     PYTHONPATH=. python tests/unit/estimator/test_wire_golden.py
 """
@@ -19,6 +23,8 @@ import pytest
 from estimator import wire
 
 GOLDEN = Path(__file__).resolve().parents[2] / "data" / "wire_golden.json"
+REASONS = GOLDEN.with_name("wire_golden_reasons.json")
+MUTATIONS_PER_PAYLOAD = 60
 FLEETS = ("default", "demo", "f-2_x")
 SEED = 20261216
 
@@ -195,6 +201,66 @@ def test_encoder_writes_the_golden_bytes_and_decodes_them_back(fleet: str) -> No
         assert_same(decode_item(label, golden[label], fleet), message)
 
 
+def mutations(payload: bytes, rng: np.random.Generator) -> list[bytes]:
+    """Seeded corruptions of one payload, each a near miss of a valid one."""
+    out: list[bytes] = []
+    special = (float("nan"), float("inf"), -float("inf"), -1.0, 1e300, 0.0)
+    for _ in range(MUTATIONS_PER_PAYLOAD):
+        data = bytearray(payload)
+        kind = int(rng.integers(0, 6))
+        if kind == 0 and data:  # one byte set to a random value
+            data[int(rng.integers(0, len(data)))] = int(rng.integers(0, 256))
+        elif kind == 1:  # truncated
+            del data[int(rng.integers(0, max(len(data), 1))) :]
+        elif kind == 2:  # extra bytes
+            data += bytes(rng.integers(0, 256, size=int(rng.integers(1, 9)), dtype=np.uint8))
+        elif kind == 3 and len(data) >= 8:  # a float64 written over any 8 bytes
+            at = int(rng.integers(0, len(data) - 7))
+            value = special[int(rng.integers(0, len(special)))]
+            data[at : at + 8] = np.float64(value).tobytes()
+        elif kind == 4 and len(data) >= 2:  # a u16 (a count?) set to its maximum or zero
+            at = int(rng.integers(0, len(data) - 1))
+            data[at : at + 2] = (b"\xff\xff", b"\x00\x00", b"\x41\x00")[int(rng.integers(0, 3))]
+        elif len(data) >= 2:  # two bytes swapped
+            i, j = (int(x) for x in rng.integers(0, len(data), size=2))
+            data[i], data[j] = data[j], data[i]
+        out.append(bytes(data))
+    return out
+
+
+def _answer(label: str, payload: bytes) -> str:
+    try:
+        decode_item(label, payload, "demo")
+    except wire.WireError as exc:
+        return exc.reason
+    return "ok"
+
+
+def record_reasons() -> list[dict[str, Any]]:
+    rng = np.random.default_rng(SEED + 1)
+    rows = []
+    for entry in json.loads(GOLDEN.read_text()):
+        if entry["fleet"] != "demo":
+            continue
+        payloads = mutations(bytes.fromhex(entry["hex"]), rng)
+        rows.append(
+            {"label": entry["label"], "reasons": [_answer(entry["label"], p) for p in payloads]}
+        )
+    return rows
+
+
+def test_corrupted_payloads_get_the_recorded_answers() -> None:
+    recorded = json.loads(REASONS.read_text())
+    now = record_reasons()
+    assert [r["label"] for r in now] == [r["label"] for r in recorded]
+    answers = [a for r in recorded for a in r["reasons"]]
+    assert len(set(answers)) >= 8, "the corpus should reach many reasons"
+    assert "ok" in answers  # a mutation can be harmless: the check could pass
+    for row, expected in zip(now, recorded, strict=True):
+        assert row["reasons"] == expected["reasons"], row["label"]
+
+
 if __name__ == "__main__":
     GOLDEN.write_text(json.dumps(record(), indent=0) + "\n")
-    print(f"wrote {GOLDEN}")
+    REASONS.write_text(json.dumps(record_reasons(), indent=0) + "\n")
+    print(f"wrote {GOLDEN} and {REASONS}")
