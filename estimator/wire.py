@@ -44,7 +44,8 @@ Modules
 -------
 The layouts are described once, in the protocol schema (``estimator/protocol.json``, the same
 file as ``docs/protocol.json``), read by :mod:`estimator.wire_layout`; one encoder and one
-decoder (:mod:`estimator.wire_codec`) walk them. The messages are in
+decoder (:mod:`estimator.wire_codec`) walk them, with what :mod:`estimator.wire_plan`
+precomputes per layout. The messages are in
 :mod:`estimator.wire_messages`, the field checks and :class:`WireError` in
 :mod:`estimator.wire_checks`, the key expressions in :mod:`estimator.wire_keys`; this module is
 the public face of all of them.
