@@ -113,7 +113,10 @@ def encode_body(layout: Layout, source: object) -> bytes:
 
 def _encode(plan: Plan, source: object) -> bytes:
     values = () if plan.tail_getter is None else plan.tail_getter(source)
-    chunks = [write(value) for write, value in zip(plan.tail_writers, values, strict=True)]
+    chunks = [
+        write(value) if dtype is None else np.ascontiguousarray(value, dtype=dtype).tobytes()
+        for write, dtype, value in zip(plan.tail_writers, plan.tail_dtypes, values, strict=True)
+    ]
     if plan.head_getter is not None:
         head = plan.head_getter(source)
     else:

@@ -7,6 +7,7 @@ wildcards subscribers use. :func:`parse_key` reads a concrete key back. Pure str
 
 from __future__ import annotations
 
+import functools
 import re
 import zlib
 from dataclasses import dataclass
@@ -29,6 +30,13 @@ def validate_fleet(fleet: str) -> str:
 
 def fleet_id(fleet: str) -> int:
     """The u32 fleet id carried in every header: ``zlib.crc32`` of the ASCII fleet name."""
+    if type(fleet) is str:  # the usual case, once per payload: remembered
+        return _fleet_id_of(fleet)
+    return zlib.crc32(validate_fleet(fleet).encode("ascii"))
+
+
+@functools.lru_cache(maxsize=64)
+def _fleet_id_of(fleet: str) -> int:
     return zlib.crc32(validate_fleet(fleet).encode("ascii"))
 
 

@@ -116,7 +116,8 @@ class Plan:
     ``triangle_count`` gives, per upper-triangle field, the position of its n among the counts.
     ``head_sources`` says where the encoder finds each head value: (attribute, None, None), or
     for a count (name, tail index, axis; axis None for a text's byte length).
-    ``tail_writers`` write each tail field.
+    ``tail_writers`` write each tail field; ``tail_dtypes`` is the dtype of a plain array field
+    (which the encoder writes inline), None for the others.
     ``geometry`` is set for a layout without counts; ``whole_struct`` (common header and head in
     one struct) for a layout that is all fixed scalars.
     """
@@ -135,6 +136,7 @@ class Plan:
     geometry: Geometry | None
     head_sources: tuple[tuple[str, int | None, int | None], ...]
     tail_writers: tuple[Callable[[Any], bytes], ...]
+    tail_dtypes: tuple[np.dtype[Any] | None, ...]
     whole_struct: struct.Struct | None
 
 
@@ -201,6 +203,9 @@ def plan_of_layout(layout: Layout) -> Plan:
             (f.key, *layout.count_sources[f.name]) if f.count else (f.key, None, None) for f in head
         ),
         tail_writers=tuple(_writer(f) for f in tail),
+        tail_dtypes=tuple(
+            f.dtype if f.encoding is None and f.triangle is None else None for f in tail
+        ),
         whole_struct=(
             struct.Struct(HEADER_STRUCT.format + layout.head_struct.format[1:])
             if layout.header == "common" and not tail and not counts
