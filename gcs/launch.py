@@ -418,6 +418,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         steps = progress.companion_steps(feed.status()) if feed is not None else []
         codes = launcher.stop_all()
+        steps = progress.final_steps(steps, progress.companion_logs(directory, scenario.trackers))
         if bus is not None:
             bus.close()
         for s, handler in previous.items():

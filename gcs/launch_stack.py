@@ -279,6 +279,7 @@ def run_stack(args: argparse.Namespace) -> int:
                 print(f"{_PROG}: warning: zenoh close: {exc}", file=sys.stderr)
         codes = launcher.stop_all()
         fleet.stop_all()
+        steps = progress.final_steps(steps, progress.companion_logs(directory, n))
         for s, handler in previous.items():
             signal.signal(s, handler)
         manifest["wall_s"] = (time.monotonic() - engaged_wall_s) if engaged_wall_s else None

@@ -9,11 +9,14 @@ its snapshots, so they are tested without processes.
 
 from __future__ import annotations
 
+import ast
 import math
+import re
 import threading
 from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from estimator.wire import StatusMessage, TruthMessage, WireError, decode_sample
@@ -24,7 +27,9 @@ __all__ = [
     "CompanionSteps",
     "FleetFeed",
     "RmseAccumulator",
+    "companion_logs",
     "companion_steps",
+    "final_steps",
     "progress_line",
     "speed_warning",
 ]
@@ -191,6 +196,51 @@ def companion_steps(status: Mapping[int, Mapping[str, Any]]) -> list[CompanionSt
             )
         )
     return out
+
+
+_STOP_LINE = re.compile(
+    r"stopped at k = (?P<k>\d+|None); dropped \{[^}]*\}; counters (?P<counters>\{[^}]*\})\s*$"
+)
+
+
+def companion_logs(directory: Path, vehicles: int) -> dict[int, str]:
+    """Each companion's log in a run folder (``companion-<sysid>.log``; missing ones left out)."""
+    logs = {}
+    for sysid in range(1, vehicles + 1):
+        try:
+            logs[sysid] = (directory / f"companion-{sysid}.log").read_text(errors="replace")
+        except OSError:
+            continue
+    return logs
+
+
+def final_steps(figures: list[CompanionSteps], logs: Mapping[int, str]) -> list[CompanionSteps]:
+    """The step figures from each companion's own last line (``stopped at k = …; counters
+    {…}``, printed as it exits), where its log has one: the last status heard lags the end of
+    the run by up to a status period, tens of steps in lockstep. Others keep their status."""
+    by_sysid = {f.sysid: f for f in figures}
+    for sysid, text in logs.items():
+        found = [m for line in text.splitlines() if (m := _STOP_LINE.search(line))]
+        if not found or found[-1].group("k") == "None":
+            continue
+        try:
+            counters = ast.literal_eval(found[-1].group("counters"))
+        except (ValueError, SyntaxError):
+            continue
+        if not isinstance(counters, dict):
+            continue
+
+        def count(name: str, c: dict[Any, Any] = counters) -> int:
+            value = c.get(name, 0)
+            return value if isinstance(value, int) and value >= 0 else 0
+
+        by_sysid[sysid] = CompanionSteps(
+            sysid=sysid,
+            steps=int(found[-1].group("k")) + 1,
+            missed_steps=count("missed_steps"),
+            fused_partial=count("fused_partial"),
+        )
+    return [by_sysid[s] for s in sorted(by_sysid)]
 
 
 def steps_summary(figures: list[CompanionSteps]) -> str:
