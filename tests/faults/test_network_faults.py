@@ -130,8 +130,8 @@ def test_zenoh_peer_message_loss(
     partial = [companion_counters(o).get("fused_partial", 0)
                for o in run.companion_outputs.values()]  # fmt: skip
     assert min(partial) > 0.1 * 2000, partial
-    if run.rmse_m > 1.3 * baseline.rmse_m:
-        # Measured (seed 0, same setup): 1.28x in one run, 15x in the next (estimates
-        # diverge, two UAVs within 0.1 m). A product problem found here, not fixed yet.
-        pytest.xfail(f"RMSE {run.rmse_m:.2f} m > 1.3 x {baseline.rmse_m:.2f} m, 30 % DEKF loss")
+    # A lost liveliness declaration once left two companions on the same slot (15x, 0.0 m):
+    # membership now also counts the peers whose messages arrive (docs/design.md §5).
+    assert run.rmse_m <= 1.3 * baseline.rmse_m, (run.rmse_m, baseline.rmse_m)
+    assert run.metrics["min_separation_m"] >= 5.0, run.metrics["min_separation_m"]
     assert run.metrics["targets_inside_fraction"] >= 0.9
