@@ -576,8 +576,12 @@ def _engage_copter(state: EngagementState, now_s: float, config: EngagementConfi
     height = config.takeoff_height_m
     guided = state.mode == COPTER_GUIDED
     if guided and _airborne(state, config):
-        if state.takeoff_sent_s is None or state.relative_height_m >= height - (
-            config.height_margin_m
+        # A takeoff refused while airborne is an autopilot saying "already flying" (a companion
+        # that restarted under a flying vehicle decided before its first position): stream.
+        if (
+            state.takeoff_sent_s is None
+            or _refused(state, NAV_TAKEOFF)
+            or state.relative_height_m >= height - config.height_margin_m
         ):
             return _set(state, Phase.STREAMING, "airborne in GUIDED", out)
         return _progress(state, f"climbing to {height:.1f} m", out)

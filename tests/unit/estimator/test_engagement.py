@@ -162,6 +162,24 @@ def test_ardupilot_relative_height_without_extended_sys_state() -> None:
     assert commanding(m.state) and m.state.reason == "airborne in GUIDED"
 
 
+def test_a_takeoff_refused_while_airborne_below_its_height_streams() -> None:
+    """A companion restarted under a vehicle flying in GUIDED below the takeoff height, whose
+    first decision came before its first position: the autopilot refuses the takeoff ("already
+    flying"); the companion streams instead of waiting for a climb that never comes."""
+    m = Machine(StackKind.HULLWATCH, autostart=True)
+    out = m.step(hb(GUIDED, armed=True, status=ACTIVE), dt=0.1)  # no position yet
+    assert cmds(out) == [(NAV_TAKEOFF, (0,) * 6 + (10.0,))]
+    m.step(CommandAck(command=NAV_TAKEOFF, result=4), Position(relative_height_m=7.0), dt=0.2)
+    m.step(Position(relative_height_m=7.0), dt=1.0)
+    assert commanding(m.state) and m.state.reason == "airborne in GUIDED"
+    # Control: the same takeoff accepted at 7 m is a climb still under way.
+    c = Machine(StackKind.HULLWATCH, autostart=True)
+    c.step(hb(GUIDED, armed=True, status=ACTIVE), dt=0.1)
+    c.step(CommandAck(command=NAV_TAKEOFF, result=0), Position(relative_height_m=7.0), dt=0.2)
+    c.step(Position(relative_height_m=7.0), dt=1.0)
+    assert not commanding(c.state) and c.state.reason == "climbing to 10.0 m"
+
+
 def test_airborne_in_guided_streams_at_once() -> None:
     m = Machine(StackKind.HULLWATCH, autostart=True)
     out = m.step(hb(GUIDED, armed=True, status=ACTIVE), Position(relative_height_m=30.0))
