@@ -50,7 +50,9 @@ def test_up_flies_a_real_fleet_and_leaves_a_complete_run_folder(
               "--record", str(directory), env=env)  # fmt: skip
     assert up.returncode == 0, up.stdout + up.stderr[-4000:]
     assert "every companion tracks at t =" in up.stderr
-    assert re.search(r"t \d+ s, tracking \d+ s; 1:streaming 2:streaming 3:streaming", up.stderr)
+    assert re.search(
+        r"t \d+ s, tracking \d+ s; engaged 3/3 \(1:streaming 2:streaming 3:streaming\)", up.stderr
+    ), up.stderr[-2000:]
     for name in ("run.json", "truth.jsonl", "status.jsonl", "mavlink.tlog", "metrics.json",
                  "sim.log", "record.log", "fig6_rmse_spread.png"):  # fmt: skip
         assert (directory / name).is_file(), name
