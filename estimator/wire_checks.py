@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Final, Literal
+from typing import Any, Final, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -42,22 +42,7 @@ WireReason = Literal[
     "json",
     "window",
 ]
-WIRE_REASONS: Final[tuple[WireReason, ...]] = (
-    "magic",
-    "version",
-    "type",
-    "fleet",
-    "sender",
-    "length",
-    "shape",
-    "value",
-    "nonfinite",
-    "not_symmetric",
-    "not_pd",
-    "duplicate",
-    "json",
-    "window",
-)
+WIRE_REASONS: Final[tuple[WireReason, ...]] = get_args(WireReason)  # in the order above
 
 
 class WireError(ValueError):
