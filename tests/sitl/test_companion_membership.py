@@ -46,7 +46,7 @@ def membership_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[F
         for sysid in (1, 2, 3):
             fleet.start_companion(sysid, ["--lockstep", "--autostart"])
         fleet.start_sim(
-            ["--lockstep", "--start", "airborne", "--case", "spread", "--duration", "190",
+            ["--lockstep", "--start", "airborne", "--case", "spread", "--duration", "300",
              "--lockstep-timeout", "3"]
         )  # fmt: skip
         d = fleet.directory
@@ -57,6 +57,13 @@ def membership_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[F
         wait_for(lambda: _last_k(d / "companion-1.jsonl") >= 1450, 90, "t = 145 s")
         fleet.start_companion(3, ["--lockstep", "--autostart", "--record", str(rejoin_dir)],
                               tag="-rejoin")  # fmt: skip
+        # A busy machine can take tens of seconds to start a Python process: the run must not
+        # end before the rejoining companion has stepped.
+        wait_for(lambda: _last_k(rejoin_dir / "companion-3.jsonl") >= 0 or fleet.sim_done(), 120,
+                 "the restarted companion's first record")  # fmt: skip
+        assert not fleet.sim_done() or _last_k(rejoin_dir / "companion-3.jsonl") >= 0, (
+            "the run ended before the restarted companion started: " + fleet.logs()[-3000:]
+        )
         wait_for(fleet.sim_done, 120, "the run to finish")
         for proc in fleet.companions.values():
             assert proc.stop(10) == 0, fleet.logs()
