@@ -29,6 +29,7 @@ from estimator.core.scenario import (
     VesselConfig,
     adjacency,
     initial_tracker_states,
+    measurement_scale,
     target_priors,
     tracker_params,
 )
@@ -240,6 +241,9 @@ def _fly(
     w_a = np.asarray(nbr_w)
     mask_a = np.asarray(nbr_mask)
     slot_a = np.asarray(slots)
+    # ω per agent (hybrid fusion: its configuration's N), broadcast over the targets
+    scale_a = np.asarray([measurement_scale(configs[rows[r][0]].scenario) for r in agent_row])
+    scale_a = scale_a[:, None]
     position = np.stack(pos0)  # (A, 3)
     att = np.stack(att0)
     yaw = att[:, 2].copy()
@@ -269,7 +273,7 @@ def _fly(
             )[:, 0]
         else:
             ranges = nan_ranges
-        state, msg, check = correct_with_check(params, state, ranges, position)
+        state, msg, check = correct_with_check(params, state, ranges, position, scale_a)
         h["nis"][k] = check.nis
         h["rw"][k] = np.where(check.present, check.weight, np.nan)
         # The network hop: every agent receives its own and its neighbours' step-k messages.
@@ -391,6 +395,12 @@ def _config_label(sc: Scenario) -> str:
         parts.append(f"outliers{sc.sensor.outlier_probability:g}")
     if sc.filter.robust != "none":
         parts.append(sc.filter.robust)
+    if sc.filter.fusion != "paper":
+        parts.append(sc.filter.fusion)
+    if sc.filter.iterations > 1:
+        parts.append(f"iekf{sc.filter.iterations}")
+    if sc.filter.q_tilde != 0.05**2:
+        parts.append(f"q{sc.filter.q_tilde:g}")
     return "-".join(parts)
 
 
@@ -405,6 +415,7 @@ def _merge_key(config: BatchConfig) -> tuple[object, ...]:
         sc.steps,
         len(sc.vessels),
         (f.target_model, f.q_tilde, f.convergence_sigma_m, f.robust, f.gate_nis, f.huber_k),
+        (f.fusion, f.iterations),
         sc.sensor,
         sc.control,
         sc.unicycle,

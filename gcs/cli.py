@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 from estimator.core import cli_values
+from estimator.core.presets import preset_names
 from gcs.cli_base import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, OneLineParser
 
 if TYPE_CHECKING:  # the scenario pulls in numpy and the tracker: imported where it is used
@@ -146,6 +147,21 @@ def build_parser(command: str | None = None) -> OneLineParser:
         help="Monte-Carlo seeds 0…S−1 (default: 10; --paper: 50)",
     )
     b.add_argument(
+        "--filter",
+        choices=preset_names(),
+        metavar="PRESET",
+        help="estimation option set: paper | surface | best (the scenario's preset key; the "
+        "flags below override it; default: the scenario's values)",
+    )
+    b.add_argument(
+        "--compare",
+        nargs="+",
+        choices=preset_names(),
+        metavar="PRESET",
+        help="fly these option sets on the same seeds and compare them (table; compare.json, "
+        ".csv, .png in --out), e.g. --compare paper best surface",
+    )
+    b.add_argument(
         "--target-model",
         choices=["paper", "surface"],
         help="the filter's vessel model (default: the scenario's)",
@@ -228,9 +244,11 @@ def build_parser(command: str | None = None) -> OneLineParser:
     return parser
 
 
-def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
-    from estimator.core.scenario import load_scenario, paper_scenario
+def _configs(args: argparse.Namespace, preset: str | None = None) -> tuple[list[Any], Scenario]:
+    from estimator.core.scenario import apply_preset, load_scenario, paper_scenario
     from gcs.batch import BatchConfig
+
+    preset = preset or args.filter
 
     paper = bool(args.paper)
     trackers = args.trackers or ([1, 2, 3] if paper else [3])
@@ -245,6 +263,8 @@ def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
     for base in base_list:
         for n in trackers:
             sc = replace(base, trackers=n)
+            if preset:
+                sc = apply_preset(sc, preset)
             if args.target_model:
                 sc = replace(sc, filter=replace(sc.filter, target_model=args.target_model))
             if args.initial_state:
@@ -288,6 +308,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from gcs.outputs import scenario_parameters, write_outputs
 
     console = Console(stderr=True)
+    if args.compare:
+        from gcs.compare import cmd_compare
+
+        return cmd_compare(args, _configs)
     try:
         configs, first = _configs(args)
     except (ScenarioError, ValueError) as exc:

@@ -20,6 +20,7 @@ import numpy as np
 
 from estimator.core.frames import DEFAULT_ORIGIN, GeodeticOrigin
 from estimator.core.models import target_model
+from estimator.core.presets import PRESETS
 from estimator.core.tracker import TrackerParams, make_tracker_params
 from estimator.core.types import BoolArray, FloatArray
 
@@ -94,12 +95,21 @@ class FilterConfig:
     gate_nis: float = 9.0
     #: Huber threshold k (innovation σ) beyond which robust = "huber" weights a range k/|ν/√S|.
     huber_k: float = 1.5
+    #: Fusion: "paper" (Algorithm 1) or "hybrid" (own ranges' information × N before fusion:
+    #: hybrid consensus with one round, the centralised correction on a complete graph).
+    fusion: Literal["paper", "hybrid"] = "paper"
+    #: Linearisations of the range correction: 1 = EKF (paper), > 1 = iterated EKF.
+    iterations: int = 1
 
     def __post_init__(self) -> None:
         if self.target_model not in ("paper", "surface"):
             raise ScenarioError("filter.target_model must be 'paper' or 'surface'")
         if self.robust not in ("none", "gate", "huber"):
             raise ScenarioError("filter.robust must be 'none', 'gate' or 'huber'")
+        if self.fusion not in ("paper", "hybrid"):
+            raise ScenarioError("filter.fusion must be 'paper' or 'hybrid'")
+        if not (isinstance(self.iterations, int) and 1 <= self.iterations <= 20):
+            raise ScenarioError("filter.iterations must be an integer from 1 to 20")
         _positive("filter.gate_nis", self.gate_nis)
         _positive("filter.huber_k", self.huber_k)
         _positive("filter.q_tilde", self.q_tilde)
@@ -398,7 +408,23 @@ def tracker_params(scenario: Scenario) -> TrackerParams:
         robust=f.robust,
         gate_nis=f.gate_nis,
         huber_k=f.huber_k,
+        measurement_scale=measurement_scale(scenario),
+        iterations=f.iterations,
     )
+
+
+def measurement_scale(scenario: Scenario) -> float:
+    """ω, the gain on a tracker's own ranges' information: N with hybrid fusion, else 1."""
+    return float(scenario.trackers) if scenario.filter.fusion == "hybrid" else 1.0
+
+
+def apply_preset(scenario: Scenario, name: str) -> Scenario:
+    """``scenario`` with the values of the named estimation preset (:mod:`presets`)."""
+    if not isinstance(name, str):
+        raise ScenarioError(f"preset must be a string, got {type(name).__name__}")
+    if name not in PRESETS:
+        raise ScenarioError(f"preset must be one of {', '.join(PRESETS)}, got {name!r}")
+    return scenario_from_mapping(PRESETS[name], base=scenario)
 
 
 def target_priors(scenario: Scenario) -> tuple[FloatArray, FloatArray]:
@@ -442,7 +468,9 @@ _SECTIONS: dict[str, type] = {
 def scenario_from_mapping(data: Mapping[str, Any], base: Scenario | None = None) -> Scenario:
     """Build a Scenario from a TOML-like mapping; keys absent keep the base's (paper) values.
 
-    A top-level ``case = "sync" | "spread"`` selects the paper's vessels (and name) as a base.
+    A top-level ``case = "sync" | "spread"`` selects the paper's vessels (and name) as a base;
+    a top-level ``preset = NAME`` (:mod:`presets`) then sets its option set on that base, which
+    the mapping's other keys override.
     """
     data = dict(data)
     case = data.pop("case", None)
@@ -451,6 +479,9 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario | None = None)
             raise ScenarioError("case must be 'sync' or 'spread'")
         base = paper_scenario(case)
     base = base or Scenario()
+    preset = data.pop("preset", None)
+    if preset is not None:
+        base = apply_preset(base, preset)
     kwargs: dict[str, Any] = {}
     top = {f.name: f for f in fields(Scenario)}
     for key, value in data.items():

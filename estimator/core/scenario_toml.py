@@ -150,7 +150,7 @@ def check_scenario_text(text: str) -> tuple[Scenario | None, list[str]]:
     except ScenarioError as exc:
         whole = str(exc)
     errors: list[str] = []
-    base = {"case": data["case"]} if "case" in data else {}
+    base: dict[str, Any] = {k: data[k] for k in ("case", "preset") if k in data}
 
     def attempt(part: Mapping[str, Any]) -> None:
         try:
@@ -160,7 +160,7 @@ def check_scenario_text(text: str) -> tuple[Scenario | None, list[str]]:
                 errors.append(str(exc))
 
     for key, value in data.items():
-        if key == "case":
+        if key in base:
             continue
         if isinstance(value, Mapping) and value:
             for sub, item in value.items():

@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from estimator.core import dekf, guidance
+from estimator.core import dekf, guidance, iekf
 from estimator.core.consistency import RobustMethod, range_innovation, robust_weights
 from estimator.core.geometry import centre_and_radius
 from estimator.core.models import TargetModel
@@ -64,6 +64,11 @@ class TrackerParams:
     gate_nis: float = 9.0
     #: Huber threshold k in innovation standard deviations.
     huber_k: float = 1.5
+    #: ω: gain on the own ranges' information before fusion (1 = Algorithm 1; N = hybrid
+    #: consensus, the centralised correction on a complete graph).
+    measurement_scale: float = 1.0
+    #: Linearisations of the range correction (1 = EKF; > 1 = iterated EKF, :mod:`iekf`).
+    iterations: int = 1
 
 
 #: Share of the surge limit the path speed ω̄·r may use with ``feasible_omega``.
@@ -94,6 +99,8 @@ def make_tracker_params(
     robust: RobustMethod = "none",
     gate_nis: float = 9.0,
     huber_k: float = 1.5,
+    measurement_scale: float = 1.0,
+    iterations: int = 1,
 ) -> TrackerParams:
     """Validated tracker parameters with the precomputed F, Q and Δ̄ (Section IV defaults)."""
     for name, value in (
@@ -113,7 +120,13 @@ def make_tracker_params(
         raise ValueError("margin_sigma_gain must be finite and >= 0")
     if robust not in ("none", "gate", "huber"):
         raise ValueError("robust must be 'none', 'gate' or 'huber'")
-    for name, value in (("gate_nis", gate_nis), ("huber_k", huber_k)):
+    if not (isinstance(iterations, int) and iterations >= 1):
+        raise ValueError("iterations must be an integer >= 1")
+    for name, value in (
+        ("gate_nis", gate_nis),
+        ("huber_k", huber_k),
+        ("measurement_scale", measurement_scale),
+    ):
         if not (np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be finite and > 0")
     kp = as_finite("k_p", k_p)
@@ -155,6 +168,8 @@ def make_tracker_params(
         robust=robust,
         gate_nis=float(gate_nis),
         huber_k=float(huber_k),
+        measurement_scale=float(measurement_scale),
+        iterations=int(iterations),
     )
 
 
@@ -283,8 +298,15 @@ def correct_with_check(
     state: TrackerState,
     ranges_m: FloatArray,
     position_ned_m: FloatArray,
+    measurement_scale: FloatArray | None = None,
 ) -> tuple[TrackerState, InformationMessage, RangeCheck]:
-    """:func:`correct`, plus each range's innovation, NIS and robust weight (``params.robust``)."""
+    """:func:`correct`, plus each range's innovation, NIS and robust weight (``params.robust``).
+
+    ``measurement_scale`` (broadcast against ``ranges_m``'s leading axes, e.g. (A, 1) in the
+    batch runner) overrides ``params.measurement_scale``: the hybrid-consensus gain ω that
+    multiplies the own ranges' information (Battistelli et al., 2015, HCMCI with L = 1), so
+    that the fused weighted average counts every tracker's ranges once.
+    """
     ranges = np.asarray(ranges_m, dtype=np.float64)
     position = as_finite("position_ned_m", position_ned_m)
     if np.isfinite(ranges).any():
@@ -295,15 +317,30 @@ def correct_with_check(
         innovation = np.full(ranges.shape, np.nan)
         variance = np.full(ranges.shape, np.nan)
     weight = robust_weights(params.robust, innovation, variance, params.gate_nis, params.huber_k)
-    z, omega = dekf.correct(
-        params.model,
-        state.mean,
-        state.covariance,
-        ranges,
-        position,
-        params.range_sigma_m,
-        None if params.robust == "none" else weight,
-    )
+    scale = params.measurement_scale if measurement_scale is None else measurement_scale
+    plain = params.robust == "none" and measurement_scale is None and scale == 1.0
+    info_weight = None if plain else weight * np.asarray(scale, dtype=np.float64)
+    if params.iterations > 1:
+        z, omega = iekf.iterated_correct(
+            params.model,
+            state.mean,
+            state.covariance,
+            ranges,
+            position,
+            params.range_sigma_m,
+            info_weight,
+            params.iterations,
+        )
+    else:
+        z, omega = dekf.correct(
+            params.model,
+            state.mean,
+            state.covariance,
+            ranges,
+            position,
+            params.range_sigma_m,
+            info_weight,
+        )
     check = RangeCheck(
         innovation_m=innovation,
         innovation_variance_m2=variance,
