@@ -120,6 +120,7 @@ def build_parser(command: str | None = None) -> OneLineParser:
         epilog=cli_values.examples(
             "hullwatch-gcs batch --paper --out runs/paper",
             "hullwatch-gcs batch --case spread --trackers 2 3 --seeds 20 --no-figures",
+            "hullwatch-gcs batch --paper --compare paper best surface --out runs/compare",
         ),
     )
     b.add_argument("--paper", action="store_true", help="both cases × N = 1, 2, 3, 50 seeds")
@@ -150,16 +151,16 @@ def build_parser(command: str | None = None) -> OneLineParser:
         "--filter",
         choices=preset_names(),
         metavar="PRESET",
-        help="estimation option set: paper | surface | best (the scenario's preset key; the "
-        "flags below override it; default: the scenario's values)",
+        help="estimation option set (the scenario's preset key); the flags below override it "
+        "(default: the scenario's values)",
     )
     b.add_argument(
         "--compare",
         nargs="+",
         choices=preset_names(),
         metavar="PRESET",
-        help="fly these option sets on the same seeds and compare them (table; compare.json, "
-        ".csv, .png in --out), e.g. --compare paper best surface",
+        help="fly these option sets side by side on the same seeds: a table, and "
+        "compare.json, compare.csv, compare.png in --out",
     )
     b.add_argument(
         "--target-model",
