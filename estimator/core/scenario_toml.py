@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from dataclasses import fields, is_dataclass
 from typing import Any
 
+from estimator.core.presets import preset_names
 from estimator.core.scenario import Scenario, ScenarioError, scenario_from_mapping
 
 __all__ = ["check_scenario_text", "scenario_toml"]
@@ -99,6 +100,8 @@ def scenario_toml(scenario: Scenario | None = None) -> str:
         "# Hullwatch scenario: every key with its default value (the paper's Section IV).",
         "# Keys left out keep these values; unknown keys are errors.",
         "# Check a file with: hullwatch-gcs scenario --check FILE",
+        f"# A top-level preset = {' | '.join(json.dumps(n) for n in preset_names())} sets a named",
+        "# estimation option set first (keys written in the file override it).",
         "",
     ]
     tables: list[tuple[str, Any]] = []
