@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 from estimator.core import cli_values
+from estimator.core.presets import preset_names
 from gcs.cli_base import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, OneLineParser
 
 if TYPE_CHECKING:  # the scenario pulls in numpy and the tracker: imported where it is used
@@ -119,6 +120,7 @@ def build_parser(command: str | None = None) -> OneLineParser:
         epilog=cli_values.examples(
             "hullwatch-gcs batch --paper --out runs/paper",
             "hullwatch-gcs batch --case spread --trackers 2 3 --seeds 20 --no-figures",
+            "hullwatch-gcs batch --paper --compare paper best surface --out runs/compare",
         ),
     )
     b.add_argument("--paper", action="store_true", help="both cases × N = 1, 2, 3, 50 seeds")
@@ -144,6 +146,21 @@ def build_parser(command: str | None = None) -> OneLineParser:
         type=_positive_int,
         metavar="S",
         help="Monte-Carlo seeds 0…S−1 (default: 10; --paper: 50)",
+    )
+    b.add_argument(
+        "--filter",
+        choices=preset_names(),
+        metavar="PRESET",
+        help="estimation option set (the scenario's preset key); the flags below override it "
+        "(default: the scenario's values)",
+    )
+    b.add_argument(
+        "--compare",
+        nargs="+",
+        choices=preset_names(),
+        metavar="PRESET",
+        help="fly these option sets side by side on the same seeds: a table, and "
+        "compare.json, compare.csv, compare.png in --out",
     )
     b.add_argument(
         "--target-model",
@@ -228,9 +245,11 @@ def build_parser(command: str | None = None) -> OneLineParser:
     return parser
 
 
-def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
-    from estimator.core.scenario import load_scenario, paper_scenario
+def _configs(args: argparse.Namespace, preset: str | None = None) -> tuple[list[Any], Scenario]:
+    from estimator.core.scenario import apply_preset, load_scenario, paper_scenario
     from gcs.batch import BatchConfig
+
+    preset = preset or args.filter
 
     paper = bool(args.paper)
     trackers = args.trackers or ([1, 2, 3] if paper else [3])
@@ -245,6 +264,8 @@ def _configs(args: argparse.Namespace) -> tuple[list[Any], Scenario]:
     for base in base_list:
         for n in trackers:
             sc = replace(base, trackers=n)
+            if preset:
+                sc = apply_preset(sc, preset)
             if args.target_model:
                 sc = replace(sc, filter=replace(sc.filter, target_model=args.target_model))
             if args.initial_state:
@@ -288,6 +309,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from gcs.outputs import scenario_parameters, write_outputs
 
     console = Console(stderr=True)
+    if args.compare:
+        from gcs.compare import cmd_compare
+
+        return cmd_compare(args, _configs)
     try:
         configs, first = _configs(args)
     except (ScenarioError, ValueError) as exc:

@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from dataclasses import fields, is_dataclass
 from typing import Any
 
+from estimator.core.presets import preset_names
 from estimator.core.scenario import Scenario, ScenarioError, scenario_from_mapping
 
 __all__ = ["check_scenario_text", "scenario_toml"]
@@ -99,6 +100,8 @@ def scenario_toml(scenario: Scenario | None = None) -> str:
         "# Hullwatch scenario: every key with its default value (the paper's Section IV).",
         "# Keys left out keep these values; unknown keys are errors.",
         "# Check a file with: hullwatch-gcs scenario --check FILE",
+        f"# A top-level preset = {' | '.join(json.dumps(n) for n in preset_names())} sets a named",
+        "# estimation option set first (keys written in the file override it).",
         "",
     ]
     tables: list[tuple[str, Any]] = []
@@ -150,7 +153,7 @@ def check_scenario_text(text: str) -> tuple[Scenario | None, list[str]]:
     except ScenarioError as exc:
         whole = str(exc)
     errors: list[str] = []
-    base = {"case": data["case"]} if "case" in data else {}
+    base: dict[str, Any] = {k: data[k] for k in ("case", "preset") if k in data}
 
     def attempt(part: Mapping[str, Any]) -> None:
         try:
@@ -160,7 +163,7 @@ def check_scenario_text(text: str) -> tuple[Scenario | None, list[str]]:
                 errors.append(str(exc))
 
     for key, value in data.items():
-        if key == "case":
+        if key in base:
             continue
         if isinstance(value, Mapping) and value:
             for sub, item in value.items():
