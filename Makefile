@@ -62,16 +62,21 @@ NETNS := unshare --net --mount
 NETNS_SETUP := ip link set lo up && mount -t tmpfs hullwatch-tmp /tmp
 NETNS_PYTEST := TMPDIR=/var/tmp exec $(PY) -m pytest -q -p no:cacheprovider
 
+# Two pytest workers (pytest-xdist) where the tests are mostly waiting on processes and
+# sockets; each test file stays on one worker so its module-scoped fleet runs once. The faults
+# stage stays serial: its lossy links' short lockstep waits are what it measures.
+XDIST := -n 2 --dist loadfile
+
 # The test command of the README: five timed stages (pytest's exit 5, "no tests collected",
 # fails a stage like any error). The autopilot stage runs in the private namespace when it can
 # be made (root); otherwise its tests run outside it and skip, with the reason.
 test: install
 	@for stage in fast integration slow faults autopilot; do \
-	  case $$stage in fast) m="$(FAST)";; integration) m="$(INTEGRATION)";; \
-	    slow) m="$(SLOW)";; faults) m="$(FAULTS)";; autopilot) m="$(AUTOPILOT)";; esac; \
+	  case $$stage in fast) m="$(FAST)"; x="$(XDIST)";; integration) m="$(INTEGRATION)"; x="$(XDIST)";; \
+	    slow) m="$(SLOW)"; x="$(XDIST)";; faults) m="$(FAULTS)"; x="";; autopilot) m="$(AUTOPILOT)"; x="";; esac; \
 	  start=$$(date +%s); \
 	  if [ $$stage != autopilot ]; then \
-	    $(PY) -m pytest -q -p no:cacheprovider -m "$$m"; rc=$$?; \
+	    $(PY) -m pytest -q -p no:cacheprovider $$x -m "$$m"; rc=$$?; \
 	  elif $(NETNS) sh -c '$(NETNS_SETUP)' 2>/dev/null; then \
 	    $(NETNS) sh -c '$(NETNS_SETUP) && $(NETNS_PYTEST) -m "$(AUTOPILOT)"'; rc=$$?; \
 	  else \
@@ -83,13 +88,13 @@ test: install
 	done
 
 test-fast: install
-	$(PY) -m pytest -q -m "$(FAST)"
+	$(PY) -m pytest -q $(XDIST) -m "$(FAST)"
 
 test-integration: install
-	$(PY) -m pytest -q -m "$(INTEGRATION)"
+	$(PY) -m pytest -q $(XDIST) -m "$(INTEGRATION)"
 
 test-slow: install
-	$(PY) -m pytest -q -m "$(SLOW)"
+	$(PY) -m pytest -q $(XDIST) -m "$(SLOW)"
 
 test-faults: install
 	$(PY) -m pytest -q -m "$(FAULTS)"
