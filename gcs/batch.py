@@ -39,6 +39,7 @@ from estimator.core.tracker import (
     initial_tracker_state,
 )
 from estimator.core.types import FloatArray
+from gcs.bounds_report import with_bounds
 from gcs.metrics import RunData
 from vehicle_sim.core.kinematics import UnicycleLimits, unicycle_step
 from vehicle_sim.core.multirotor import MultirotorParams, multirotor_step
@@ -145,6 +146,7 @@ def _history_shapes(n_agents: int, n_rows: int, T: int, m: int) -> dict[str, tup
         "nees_x": (T, n_agents, m),
         "nis": (T, n_agents, m),
         "rw": (T, n_agents, m),
+        "rng": (T, n_agents, m),
         "truth_p": (n_rows, T, m, 3),
         "truth_v": (n_rows, T, m, 3),
     }
@@ -269,6 +271,7 @@ def _fly(
             )[:, 0]
         else:
             ranges = nan_ranges
+        h["rng"][k] = ranges  # for the bounds replay (gcs.bounds_report)
         state, msg, check = correct_with_check(params, state, ranges, position)
         h["nis"][k] = check.nis
         h["rw"][k] = np.where(check.present, check.weight, np.nan)
@@ -374,6 +377,7 @@ def _split_runs(plan: _Plan, h: dict[str, FloatArray]) -> list[RunData]:
                 nees_state=cut("nees_x"),
                 nis=cut("nis"),
                 range_weight=cut("rw"),
+                range_m=cut("rng"),
                 label=_config_label(sc),
             )
         )
@@ -437,6 +441,7 @@ def run_batch(
         else:
             joined = _fly_in_processes(group, chunks, progress)
         runs = _split_runs(_Plan(configs=group, rows=rows), joined)
+        runs = with_bounds([c.scenario for c in group], runs)  # centralised EKF and PCRB
         for i, run in zip(indices, runs, strict=True):
             results[i] = run
     wall = time.perf_counter() - t0

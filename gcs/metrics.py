@@ -38,10 +38,12 @@ __all__ = [
     "HORIZON_S",
     "WINDOW_START_S",
     "RunData",
+    "centralised_rmse_series",
     "compute_run_metrics",
     "horizontal_rmse_series",
     "metrics_document",
     "path_error_m",
+    "pcrb_series",
     "phase_deviation_rad",
     "rmse_series",
     "time_series_header",
@@ -72,7 +74,12 @@ _ARRAY_SHAPES: tuple[tuple[str, tuple[str | int, ...]], ...] = (
 
 
 #: Optional (S, T, N, M) arrays; NaN allowed (no range at that sample).
-_OPTIONAL_SNM = ("nees_position", "nees_state", "nis", "range_weight")
+_OPTIONAL_SNM = ("nees_position", "nees_state", "nis", "range_weight", "range_m")
+#: Optional arrays of the bounds replay (:mod:`gcs.bounds_report`), finite.
+_OPTIONAL_BOUNDS: tuple[tuple[str, tuple[str | int, ...]], ...] = (
+    ("centralised_position_ned_m", ("S", "T", "M", 3)),
+    ("pcrb_position_variance_m2", ("S", "T", "M")),
+)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -116,6 +123,12 @@ class RunData:
         NIS ν²/S of each range before its correction; NaN where no range was measured.
     range_weight : (S, T, N, M), optional
         Robust weight w of each range (1 = used, 0 = gated); NaN where none was measured.
+    range_m : (S, T, N, M), optional
+        The range tracker i measured to target j at sample k (m); NaN where none.
+    centralised_position_ned_m : (S, T, M, 3), optional
+        A centralised EKF's estimate x̂_{k|k} given every tracker's ranges (NED, m).
+    pcrb_position_variance_m2 : (S, T, M), optional
+        Posterior Cramér–Rao bound on E‖q̂₁ − q₁‖² along the flown run (m²).
     label : str
         Non-default estimation options ("" for none), appended to file names.
     """
@@ -146,6 +159,9 @@ class RunData:
     nees_state: FloatArray | None = None
     nis: FloatArray | None = None
     range_weight: FloatArray | None = None
+    range_m: FloatArray | None = None
+    centralised_position_ned_m: FloatArray | None = None
+    pcrb_position_variance_m2: FloatArray | None = None
     label: str = ""
 
     def __post_init__(self) -> None:
@@ -203,6 +219,15 @@ class RunData:
             array = np.asarray(value, dtype=np.float64)
             if array.shape != expected_snm:
                 raise ValueError(f"{name} must have shape (S, T, N, M), got {array.shape}")
+            object.__setattr__(self, name, array)
+        for name, symbols in _OPTIONAL_BOUNDS:
+            if getattr(self, name) is None:
+                continue
+            array = as_finite(name, getattr(self, name))
+            expected = tuple(sizes[s] if isinstance(s, str) else s for s in symbols)
+            if array.shape != expected:
+                labels = ", ".join(str(s) for s in symbols)
+                raise ValueError(f"{name} must have shape ({labels}), got {array.shape}")
             object.__setattr__(self, name, array)
 
     @property
@@ -419,6 +444,50 @@ def compute_run_metrics(run: RunData) -> dict[str, Any]:
         "radius_m": {"t50_200": _mean_or_none(run.radius_m[:, window])},
         "options": run.label,
         **_consistency_metrics(run, window),
+        **_bounds_metrics(run, rmse, window),
+    }
+
+
+def centralised_rmse_series(run: RunData) -> FloatArray:
+    """RMSE(t) of the centralised EKF (pooled over seeds and targets), shape (T,) [m]."""
+    if run.centralised_position_ned_m is None:
+        raise ValueError("the run has no centralised EKF replay")
+    error = run.centralised_position_ned_m - run.target_position_ned_m
+    return np.asarray(np.sqrt(np.mean(np.sum(error * error, axis=-1), axis=(0, 2))))
+
+
+def pcrb_series(run: RunData) -> FloatArray:
+    """PCRB(t) on the position RMSE: sqrt(mean over seeds and targets of tr J⁻¹_pos), (T,) [m]."""
+    if run.pcrb_position_variance_m2 is None:
+        raise ValueError("the run has no PCRB")
+    return np.asarray(np.sqrt(np.mean(run.pcrb_position_variance_m2, axis=(0, 2))))
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or b <= 0 else a / b
+
+
+def _bounds_metrics(run: RunData, rmse: FloatArray, window: BoolArray) -> dict[str, Any]:
+    """``bounds``: the distributed filter beside a centralised EKF and the PCRB (t ∈ [50, 200] s).
+
+    Each is the mean over the window of its RMS over seeds (trackers) and targets at each sample,
+    as ``position_rmse_m.t50_200``; absent when the run carries no bounds replay.
+    """
+    if run.centralised_position_ned_m is None or run.pcrb_position_variance_m2 is None:
+        return {}
+    distributed = _mean_or_none(rmse[window])
+    centralised = _mean_or_none(centralised_rmse_series(run)[window])
+    bound = _mean_or_none(pcrb_series(run)[window])
+    return {
+        "bounds": {
+            "window_s": [WINDOW_START_S, HORIZON_S],
+            "distributed_rmse_m": distributed,
+            "centralised_rmse_m": centralised,
+            "pcrb_m": bound,
+            "distributed_over_centralised": _ratio(distributed, centralised),
+            "centralised_over_pcrb": _ratio(centralised, bound),
+            "distributed_over_pcrb": _ratio(distributed, bound),
+        }
     }
 
 
