@@ -18,7 +18,7 @@ import numpy as np
 from estimator.core.bounds import centralised_ekf, pcrb_position_variance
 from estimator.core.consistency import true_state
 from estimator.core.scenario import Scenario, target_priors, tracker_params
-from estimator.core.types import FloatArray, IntArray
+from estimator.core.types import FloatArray
 from gcs.metrics import RunData
 
 __all__ = ["with_bounds"]
@@ -31,13 +31,6 @@ def _padded(array: FloatArray, n: int, fill: float) -> FloatArray:
     return np.pad(array, pad, constant_values=fill)
 
 
-def _at(array: FloatArray | None, steps: IntArray) -> FloatArray:
-    """(S, T, …) at the given steps (S, E, …)."""
-    if array is None:
-        raise ValueError("the run has no recorded ranges")
-    return np.asarray(array[:, steps])
-
-
 def with_bounds(scenarios: Sequence[Scenario], runs: Sequence[RunData]) -> list[RunData]:
     """``runs`` (one per scenario, all sharing F, Q, σ, M and T) with the bounds replay set.
 
@@ -45,7 +38,8 @@ def with_bounds(scenarios: Sequence[Scenario], runs: Sequence[RunData]) -> list[
     """
     if len(scenarios) != len(runs):
         raise ValueError("with_bounds needs one scenario per run")
-    todo = [i for i, r in enumerate(runs) if r.range_m is not None]
+    recorded = {i: r.range_m for i, r in enumerate(runs) if r.range_m is not None}
+    todo = list(recorded)
     if not todo:
         return list(runs)
     params = tracker_params(scenarios[todo[0]])
@@ -54,9 +48,9 @@ def with_bounds(scenarios: Sequence[Scenario], runs: Sequence[RunData]) -> list[
     n_max = max(runs[i].trackers for i in todo)
     # The epochs: the steps at which any tracker of any run measured (every sensing interval).
     epochs = np.flatnonzero(
-        np.any([np.isfinite(runs[i].range_m).any(axis=(0, 2, 3)) for i in todo], axis=0)
+        np.any([np.isfinite(recorded[i]).any(axis=(0, 2, 3)) for i in todo], axis=0)
     )
-    ranges = np.concatenate([_padded(_at(runs[i].range_m, epochs), n_max, np.nan) for i in todo])
+    ranges = np.concatenate([_padded(recorded[i][:, epochs], n_max, np.nan) for i in todo])
     positions = np.concatenate(
         [_padded(runs[i].tracker_position_ned_m[:, epochs], n_max, 0.0) for i in todo]
     )

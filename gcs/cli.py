@@ -346,6 +346,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
             _fmt(r["phase_error_deg"]["t50_200"], ".2f"),
             _fmt(r["max_surge_mps"], ".1f"),
             _fmt(r["min_separation_m"], ".1f"),
+            _fmt(r.get("bounds", {}).get("centralised_rmse_m"), ".2f"),
+            _fmt(r.get("bounds", {}).get("pcrb_m"), ".2f"),
         )
     Console(width=max(140, Console().width)).print(table)
     console.print(f"wrote {len(written)} files to {out_dir} (metrics.json, figures, CSV)")
@@ -355,6 +357,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
 _TABLE_COLUMNS = (
     *("case", "N", "target model", "RMSE t50–200 m", "p05–p95", "final m"),
     *("diverged", "path err m", "inside", "phase err °", "max v", "min sep m"),
+    *("central m", "PCRB m"),
 )
 
 

@@ -147,12 +147,14 @@ def results_markdown(documents: Sequence[dict[str, Any]]) -> str:
     lines = [
         "| case | N | target model | RMSE t50–200 (m) | p05–p95 (m) | final RMSE (m) | "
         "horizontal t50–200 (m) | diverged | path error (m) | targets inside | "
-        "phase error (°) | max v (m/s) | min separation (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "phase error (°) | max v (m/s) | min separation (m) | centralised t50–200 (m) | "
+        "PCRB t50–200 (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for doc in documents:
         for r in doc["runs"]:
             rm = r["position_rmse_m"]
+            b = r.get("bounds", {})
             lines.append(
                 f"| {r['case']} | {r['trackers']} | {r['target_model']} | "
                 f"{f(rm['t50_200'], '.2f')} | {f(rm['t50_200_p05'], '.1f')}–"
@@ -161,6 +163,7 @@ def results_markdown(documents: Sequence[dict[str, Any]]) -> str:
                 f"{r['diverged_runs']}/{r['seeds']} | {f(r['path_error_m']['t50_200'], '.2f')} | "
                 f"{f(r['targets_inside_fraction'], '.3f')} | "
                 f"{f(r['phase_error_deg']['t50_200'], '.2f')} | {f(r['max_surge_mps'], '.1f')} | "
-                f"{f(r['min_separation_m'], '.1f')} |"
+                f"{f(r['min_separation_m'], '.1f')} | {f(b.get('centralised_rmse_m'), '.2f')} | "
+                f"{f(b.get('pcrb_m'), '.2f')} |"
             )
     return "\n".join(lines) + "\n"

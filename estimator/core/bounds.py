@@ -204,7 +204,7 @@ def centralised_ekf(
                 params, mean, cov, ranges[..., e, :, :], positions[..., e, :, :]
             )
         k_prev = k0
-        tau = np.arange(k1 - k0) * params.dt_s
+        tau = np.arange(k1 - k0, dtype=np.float64) * params.dt_s
         out_pos[k0:k1], out_var[k0:k1] = _propagated(params, mean, cov, tau)
     return np.moveaxis(out_pos, 0, -3), np.moveaxis(out_var, 0, -2)
 
@@ -311,5 +311,6 @@ def pcrb_position_variance(
             )
             bound = pcrb_covariance_step(bound, info)
         k_prev = k0
-        _, out[k0:k1] = _propagated(params, zero_mean, bound, np.arange(k1 - k0) * params.dt_s)
+        tau = np.arange(k1 - k0, dtype=np.float64) * params.dt_s
+        _, out[k0:k1] = _propagated(params, zero_mean, bound, tau)
     return np.moveaxis(out, 0, -2)
