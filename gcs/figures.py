@@ -18,9 +18,13 @@ from estimator.core.consistency import chi2_band
 from estimator.core.geometry import convex_hull_2d
 from estimator.core.types import FloatArray
 from gcs.metrics import (
+    HORIZON_S,
+    WINDOW_START_S,
     RunData,
+    centralised_rmse_series,
     nees_series,
     path_error_m,
+    pcrb_series,
     phase_deviation_rad,
     position_dof,
     rmse_series,
@@ -33,6 +37,7 @@ if TYPE_CHECKING:
 __all__ = [
     "FIGURE_DPI",
     "FIGURE_SIZE_IN",
+    "plot_bounds",
     "plot_inputs",
     "plot_nees",
     "plot_path_phase",
@@ -188,6 +193,34 @@ def plot_rmse(runs: Sequence[RunData], path: str | Path, title: str) -> Path:
     ax.set_ylim(0.0, _rmse_ylim_top(series))
     ax.set_xlabel("t [s]")
     ax.set_ylabel("average estimation error RMSE [m]")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.4)
+    ax.legend(loc="upper right")
+    figure.tight_layout()
+    return _save(figure, path)
+
+
+def plot_bounds(run: RunData, path: str | Path, title: str) -> Path:
+    """RMSE(t) of the distributed filter, of a centralised EKF given every range, and the PCRB.
+
+    One configuration; the window t ∈ [50, 200] s of the ``bounds`` metrics is shaded. Same
+    y-axis cap as :func:`plot_rmse`.
+    """
+    if run.centralised_position_ned_m is None or run.pcrb_position_variance_m2 is None:
+        raise ValueError("the run has no bounds replay")
+    figure, axes = _new_figure()
+    ax = axes[0]
+    series = [
+        (rmse_series(run), "distributed EKF (each tracker, Algorithm 1)", "-"),
+        (centralised_rmse_series(run), "centralised EKF (every tracker's ranges)", "--"),
+        (pcrb_series(run), "PCRB along the flown paths", ":"),
+    ]
+    for values, label, style in series:
+        ax.plot(run.t_s, values, lw=1.4, ls=style, label=label)
+    ax.axvspan(WINDOW_START_S, min(HORIZON_S, float(run.t_s[-1])), color="0.9", zorder=0)
+    ax.set_ylim(0.0, _rmse_ylim_top([(run.t_s, v) for v, _, _ in series]))
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("position RMSE [m]")
     ax.set_title(title)
     ax.grid(True, alpha=0.4)
     ax.legend(loc="upper right")

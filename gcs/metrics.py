@@ -379,6 +379,10 @@ def compute_run_metrics(run: RunData) -> dict[str, Any]:
       pairs and samples with 50 ≤ t ≤ 200 s, in degrees; ``None`` for N = 1.
     - ``max_surge_mps``: largest applied v; ``min_separation_m``: smallest 3-D distance between
       two trackers (``None`` for N = 1) — both over every sample of the run.
+    - ``bounds`` (runs with the bounds replay, :mod:`gcs.bounds_report`): the distributed
+      filter's t50_200 beside a centralised EKF's (every tracker's ranges) and the PCRB's
+      (:func:`centralised_rmse_series`, :func:`pcrb_series`, same window and averaging), and
+      their ratios.
 
     Windowed values with no sample in their window are ``None``.
 

@@ -87,7 +87,7 @@ def write_outputs(
 
 def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
     """Fig. 4 (inputs of the dual trackers, spreading case), Fig. 5/6 (RMSE vs time per case),
-    and a top view per case."""
+    a top view per case and, for its largest N, the distributed / centralised / PCRB figure."""
     written: list[Path] = []
     by_case: dict[str, list[RunData]] = {}
     for run in runs:
@@ -107,6 +107,11 @@ def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
         written.append(figures.plot_rmse(case_runs, out_dir / f"{number}_rmse_{case}.png", title))
         top = max(case_runs, key=lambda r: r.trackers)
         written.append(figures.plot_top_view(top, out_dir / f"top_view_{run_label(top)}.png"))
+        if top.centralised_position_ned_m is not None:
+            bounds_title = f"Distributed, centralised and PCRB, {case_names.get(case, case)}, "
+            bounds_title += f"N = {top.trackers}"
+            path = out_dir / f"bounds_{run_label(top)}.png"
+            written.append(figures.plot_bounds(top, path, bounds_title))
         if all(r.nees_position is not None for r in case_runs):
             nees_title = f"Position NEES, {case_names.get(case, case)}"
             written.append(figures.plot_nees(case_runs, out_dir / f"nees_{case}.png", nees_title))

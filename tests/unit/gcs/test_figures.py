@@ -104,3 +104,20 @@ def test_bad_arguments_rejected(tmp_path: Path) -> None:
         plot_inputs(circling_run(trackers=1), tmp_path / "x.png", seed_index=2)
     with pytest.raises(ValueError, match="runs"):
         plot_rmse([], tmp_path / "x.png", title="none")
+
+
+def test_plot_bounds_writes_png_and_needs_the_replay(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from gcs.figures import plot_bounds
+
+    run = circling_run(trackers=3)
+    with pytest.raises(ValueError, match="no bounds replay"):
+        plot_bounds(run, tmp_path / "none.png", title="bounds")
+    S, T, M = run.seeds, run.t_s.size, run.targets
+    run = replace(
+        run,
+        centralised_position_ned_m=run.target_position_ned_m + 1.0,
+        pcrb_position_variance_m2=np.full((S, T, M), 0.5),
+    )
+    assert_png(plot_bounds(run, tmp_path / "bounds.png", title="bounds"))
