@@ -8,11 +8,13 @@ ranges each of them measured (NaN = none) — batched over leading axes (seeds, 
   from the same prediction, the N messages then summed in information form
   (:func:`estimator.core.dekf.fuse` with weights 1 and −(N − 1) on the prior's own information,
   so the prior counts once): ``Ω = Ω_{k|k-1} + Σᵢ Cᵢᵀ Cᵢ / σ²``. Its prediction is line 19–21
-  (:func:`estimator.core.dekf.predict`). With one tracker it *is* the DEKF.
+  (:func:`estimator.core.dekf.predict`). A robust run's weights (χ² gate, Huber) apply to each
+  range against the centralised prediction. With one tracker it *is* the DEKF.
 * :func:`pcrb_position_variance` — the posterior Cramér–Rao bound (Tichavský, Muravchik and
-  Nehorai 1998, eq. 21): ``J_{k+1} = D²² − D²¹ (J_k + D¹¹)⁻¹ D¹²``. With the linear model of
+  Nehorai 1998): ``J_{k+1} = D²² − D²¹ (J_k + D¹¹)⁻¹ D¹²``. With the linear model of
   eq. (2) and additive Gaussian noise, ``D¹¹ = Fᵀ Q⁻¹ F``, ``D¹² = (D²¹)ᵀ = −Fᵀ Q⁻¹`` and
-  ``D²² = Q⁻¹ + E[Σᵢ Hᵢᵀ R⁻¹ Hᵢ]``, so (matrix inversion lemma)
+  ``D²² = Q⁻¹ + E[Σᵢ Hᵢᵀ R⁻¹ Hᵢ]`` — here along the one flown run, no expectation — so
+  (matrix inversion lemma)
   ``J_{k+1} = (F J_k⁻¹ Fᵀ + Q)⁻¹ + Σᵢ Hᵢᵀ R⁻¹ Hᵢ``: a Kalman information recursion with the
   range Jacobians ``Hᵢ`` at the TRUE target state and tracker i's flown position. The literal
   form (:func:`pcrb_information_literal`) subtracts two matrices of size Q⁻¹ ≈ 5·10⁶ at
@@ -20,7 +22,8 @@ ranges each of them measured (NaN = none) — batched over leading axes (seeds, 
   kept for tests. ``J_0 = P_0⁻¹``, the prior the run starts from.
 
 Along the flown path the bound is conditional on that path: a bound for any estimator *given*
-those tracker positions and that measurement pattern (docs/results/estimation.md).
+those tracker positions and that measurement pattern (docs/results/estimation.md). Every measured
+range counts as Gaussian with σ, multipath outliers included.
 """
 
 from __future__ import annotations
@@ -41,12 +44,6 @@ __all__ = [
     "pcrb_position_variance",
     "range_information",
 ]
-
-
-def _position_variance(model: TargetModel, covariance: FloatArray) -> FloatArray:
-    """tr of the position block of covariances (..., n, n), m²."""
-    idx = np.arange(model.axes)
-    return np.asarray(covariance[..., idx, idx].sum(axis=-1), dtype=np.float64)
 
 
 def centralised_correct(

@@ -48,6 +48,25 @@ def test_centralised_ekf_with_one_tracker_is_the_dekf(mixed_runs: list[RunData])
     assert not np.allclose(three.centralised_position_ned_m, three.estimate_position_ned_m[:, :, 0])
 
 
+def test_on_the_complete_graph_the_dekf_is_the_centralised_ekf_with_n_sigma2(
+    mixed_runs: list[RunData],
+) -> None:
+    """N = 3, complete graph: Metropolis weights 1/3 average the N corrections of one shared
+    prediction, i.e. a centralised EKF that counts each range with variance Nσ²."""
+    three = mixed_runs[1]
+    sc = _config(3, 60.0).scenario
+    inflated = replace(sc, sensor=replace(sc.sensor, sigma_m=sc.sensor.sigma_m * np.sqrt(3.0)))
+    (replayed,) = with_bounds([inflated], [three])
+    assert replayed.centralised_position_ned_m is not None
+    for i in range(3):
+        np.testing.assert_allclose(
+            replayed.centralised_position_ned_m,
+            three.estimate_position_ned_m[:, :, i],
+            rtol=0,
+            atol=1e-9,
+        )
+
+
 def test_metrics_carry_the_bounds_in_order(mixed_runs: list[RunData]) -> None:
     for run in mixed_runs:
         m = compute_run_metrics(run)
