@@ -188,3 +188,21 @@ def test_epochs_must_match_the_ranges_and_increase() -> None:
         bounds.centralised_ekf(params, mean, cov, np.array([5, 5]), ranges, pos, 10)
     with pytest.raises(ValueError, match="Inf"):
         bounds.centralised_ekf(params, mean, cov, np.array([0, 5]), ranges * np.inf, pos, 10)
+
+
+def test_a_gated_run_gates_the_centralised_ranges_too() -> None:
+    """robust = gate: an outlier (+150 m) is dropped, the other trackers' ranges are kept."""
+    model = SURFACE_MODEL
+    mean = np.array([[[0.0, 0.0, 0.0, 0.0]]])
+    cov = np.diag([4.0, 4.0, 1.0, 1.0])[None, None]
+    pos = np.array([[[30.0, 0.0, -20.0], [0.0, 30.0, -20.0], [-30.0, 0.0, -20.0]]])
+    true_range = float(np.hypot(30.0, 20.0))
+    ranges = np.array([[[true_range + 3.0], [true_range - 2.0], [true_range + 150.0]]])
+    gated = bounds.centralised_correct(_params(model, robust="gate"), mean, cov, ranges, pos)
+    kept = bounds.centralised_correct(
+        _params(model), mean, cov, np.where([[[True], [True], [False]]], ranges, np.nan), pos
+    )
+    plain = bounds.centralised_correct(_params(model), mean, cov, ranges, pos)
+    for a, b in zip(gated, kept, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert abs(plain[0][0, 0, 0] - gated[0][0, 0, 0]) > 1.0  # the outlier pulls the plain one
