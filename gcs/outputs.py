@@ -87,7 +87,7 @@ def write_outputs(
 
 def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
     """Fig. 4 (inputs of the dual trackers, spreading case), Fig. 5/6 (RMSE vs time per case),
-    and a top view per case."""
+    a top view per case and, for its largest N, the distributed / centralised / PCRB figure."""
     written: list[Path] = []
     by_case: dict[str, list[RunData]] = {}
     for run in runs:
@@ -107,6 +107,11 @@ def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
         written.append(figures.plot_rmse(case_runs, out_dir / f"{number}_rmse_{case}.png", title))
         top = max(case_runs, key=lambda r: r.trackers)
         written.append(figures.plot_top_view(top, out_dir / f"top_view_{run_label(top)}.png"))
+        if top.centralised_position_ned_m is not None:
+            bounds_title = f"Distributed, centralised and PCRB, {case_names.get(case, case)}, "
+            bounds_title += f"N = {top.trackers}"
+            path = out_dir / f"bounds_{run_label(top)}.png"
+            written.append(figures.plot_bounds(top, path, bounds_title))
         if all(r.nees_position is not None for r in case_runs):
             nees_title = f"Position NEES, {case_names.get(case, case)}"
             written.append(figures.plot_nees(case_runs, out_dir / f"nees_{case}.png", nees_title))
@@ -147,12 +152,14 @@ def results_markdown(documents: Sequence[dict[str, Any]]) -> str:
     lines = [
         "| case | N | target model | RMSE t50–200 (m) | p05–p95 (m) | final RMSE (m) | "
         "horizontal t50–200 (m) | diverged | path error (m) | targets inside | "
-        "phase error (°) | max v (m/s) | min separation (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "phase error (°) | max v (m/s) | min separation (m) | centralised t50–200 (m) | "
+        "PCRB t50–200 (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for doc in documents:
         for r in doc["runs"]:
             rm = r["position_rmse_m"]
+            b = r.get("bounds", {})
             lines.append(
                 f"| {r['case']} | {r['trackers']} | {r['target_model']} | "
                 f"{f(rm['t50_200'], '.2f')} | {f(rm['t50_200_p05'], '.1f')}–"
@@ -161,6 +168,7 @@ def results_markdown(documents: Sequence[dict[str, Any]]) -> str:
                 f"{r['diverged_runs']}/{r['seeds']} | {f(r['path_error_m']['t50_200'], '.2f')} | "
                 f"{f(r['targets_inside_fraction'], '.3f')} | "
                 f"{f(r['phase_error_deg']['t50_200'], '.2f')} | {f(r['max_surge_mps'], '.1f')} | "
-                f"{f(r['min_separation_m'], '.1f')} |"
+                f"{f(r['min_separation_m'], '.1f')} | {f(b.get('centralised_rmse_m'), '.2f')} | "
+                f"{f(b.get('pcrb_m'), '.2f')} |"
             )
     return "\n".join(lines) + "\n"

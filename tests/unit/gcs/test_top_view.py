@@ -48,7 +48,9 @@ def test_property_the_half_axes_are_twice_the_principal_sigmas(
     assert e is not None
     big, small = max(a, b), min(a, b)
     assert e.major_m == pytest.approx(2 * math.sqrt(big), rel=1e-6, abs=1e-6)
-    assert e.minor_m == pytest.approx(2 * math.sqrt(small), rel=1e-6, abs=1e-6)
+    # An eigenvalue carries a rounding error of ~eps·big, its square root ~sqrt(eps·big).
+    rounding_m = 4.0 * math.sqrt(1e-15 * big)
+    assert e.minor_m == pytest.approx(2 * math.sqrt(small), rel=1e-6, abs=1e-6 + rounding_m)
 
 
 def _status(**over: object) -> dict[str, object]:
