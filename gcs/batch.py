@@ -22,6 +22,13 @@ import numpy as np
 
 from estimator.core import dekf
 from estimator.core.consistency import nees
+from estimator.core.initialiser import (
+    InitialiserParams,
+    RangeWindow,
+    empty_window,
+    initialise_tracker,
+    search_circle_state,
+)
 from estimator.core.reference_path import phase_slots
 from estimator.core.rotation import euler_rates, euler_to_rotation, rotation_to_euler
 from estimator.core.scenario import (
@@ -29,12 +36,15 @@ from estimator.core.scenario import (
     VesselConfig,
     adjacency,
     initial_tracker_states,
+    initialiser_params,
     measurement_scale,
+    search_radius_flown_m,
     target_priors,
     tracker_params,
 )
 from estimator.core.tracker import (
     InformationMessage,
+    TrackerState,
     correct_with_check,
     fuse_predict_control,
     initial_tracker_state,
@@ -252,6 +262,7 @@ def _fly(
     virtual_rotation = level
     velocity = np.zeros_like(position)
     state = initial_tracker_state(params, np.stack(pmean), np.stack(pcov), np.asarray(gam0))
+    init, window, state = _search_start(first, state, len(agent_row), m)
     limits = UnicycleLimits(u_min=first.unicycle.u_min, u_max=first.unicycle.u_max)
     mparams = multirotor_params(first)
 
@@ -273,6 +284,10 @@ def _fly(
             )[:, 0]
         else:
             ranges = nan_ranges
+        if init is not None and window is not None and k % every == 0:
+            window, state, ranges, _ = initialise_tracker(
+                params.model, init, window, state, ranges, position, float(t_grid[k])
+            )
         state, msg, check = correct_with_check(params, state, ranges, position, scale_a)
         h["nis"][k] = check.nis
         h["rw"][k] = np.where(check.present, check.weight, np.nan)
@@ -327,6 +342,18 @@ def _fly(
     out["truth_p"][row_offset : row_offset + len(rows)] = TP
     out["truth_v"][row_offset : row_offset + len(rows)] = TV
     return out
+
+
+def _search_start(
+    scenario: Scenario, state: TrackerState, n_agents: int, m: int
+) -> tuple[InitialiserParams | None, RangeWindow | None, TrackerState]:
+    """With ``filter.prior = "none"``: the initialiser, empty range windows and the search circle
+    held (the companion does the same per tracker); otherwise (None, None, state)."""
+    init = initialiser_params(scenario)
+    if init is None:
+        return None, None, state
+    held = search_circle_state(state, init.search_centre_ne_m, search_radius_flown_m(scenario))
+    return init, empty_window((n_agents,), init.window_epochs, m), held
 
 
 def _split_runs(plan: _Plan, h: dict[str, FloatArray]) -> list[RunData]:
@@ -416,6 +443,7 @@ def _merge_key(config: BatchConfig) -> tuple[object, ...]:
         len(sc.vessels),
         (f.target_model, f.q_tilde, f.convergence_sigma_m, f.robust, f.gate_nis, f.huber_k),
         (f.fusion, f.iterations),
+        initialiser_params(sc),
         sc.sensor,
         sc.control,
         sc.unicycle,

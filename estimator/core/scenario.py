@@ -19,6 +19,7 @@ from typing import Any, Literal
 import numpy as np
 
 from estimator.core.frames import DEFAULT_ORIGIN, GeodeticOrigin
+from estimator.core.initialiser import InitialiserParams, placeholder_prior
 from estimator.core.models import target_model
 from estimator.core.presets import PRESETS
 from estimator.core.tracker import TrackerParams, make_tracker_params
@@ -28,6 +29,10 @@ Vec3 = tuple[float, float, float]
 Vec4 = tuple[float, float, float, float]
 CaseName = Literal["sync", "spread"]
 InitialState = Literal["paper", "paper_safe"]
+
+
+#: Largest search disc radius (m) for prior = "none".
+MAX_SEARCH_RADIUS_M = 500.0
 
 
 class ScenarioError(ValueError):
@@ -100,8 +105,36 @@ class FilterConfig:
     fusion: Literal["paper", "hybrid"] = "paper"
     #: Linearisations of the range correction: 1 = EKF (paper), > 1 = iterated EKF.
     iterations: int = 1
+    #: Target prior: "given" (``prior_mean_ned``/``prior_variance_ned``) or "none" (search the
+    #: disc below and initialise each track from the tracker's own ranges, :mod:`initialiser`).
+    prior: Literal["given", "none"] = "given"
+    #: Centre [north, east] (m) of the disc the vessels are in, with prior = "none".
+    search_centre_ne_m: tuple[float, ...] = (0.0, 0.0)
+    #: Radius (m) of that disc (at most 500 m); the search circle adds control.alpha_m.
+    search_radius_m: float = 300.0
+    #: Horizontal σ (m) of a track's fit at which it is handed over to the EKF.
+    handover_sigma_m: float = 40.0
+    #: Length (s) of the window of own ranges the fit uses.
+    init_window_s: float = 60.0
 
     def __post_init__(self) -> None:
+        if self.prior not in ("given", "none"):
+            raise ScenarioError("filter.prior must be 'given' or 'none'")
+        if len(self.search_centre_ne_m) != 2 or not all(
+            math.isfinite(x) for x in self.search_centre_ne_m
+        ):
+            raise ScenarioError("filter.search_centre_ne_m must be [north, east] in metres")
+        if not (
+            isinstance(self.search_radius_m, int | float)
+            and math.isfinite(self.search_radius_m)
+            and 0 < self.search_radius_m <= MAX_SEARCH_RADIUS_M
+        ):
+            raise ScenarioError(
+                f"filter.search_radius_m must be in (0, {MAX_SEARCH_RADIUS_M:g}] m, "
+                f"got {self.search_radius_m}"
+            )
+        _positive("filter.handover_sigma_m", self.handover_sigma_m)
+        _positive("filter.init_window_s", self.init_window_s)
         if self.target_model not in ("paper", "surface"):
             raise ScenarioError("filter.target_model must be 'paper' or 'surface'")
         if self.robust not in ("none", "gate", "huber"):
@@ -312,6 +345,8 @@ class Scenario:
                 f"filter.prior_mean_ned has {len(self.filter.prior_mean_ned)} entries for "
                 f"{len(self.vessels)} vessels"
             )
+        if self.filter.prior == "none" and self.filter.init_window_s < 8 * self.sensor.interval_s:
+            raise ScenarioError("filter.init_window_s must hold at least 8 sensor intervals")
         if self.tracker_states and len(self.tracker_states) < self.trackers:
             raise ScenarioError("tracker_states must list at least `trackers` entries")
         for a, b in self.graph.edges:
@@ -428,11 +463,38 @@ def apply_preset(scenario: Scenario, name: str) -> Scenario:
 
 
 def target_priors(scenario: Scenario) -> tuple[FloatArray, FloatArray]:
-    """Prior mean (M, n) and covariance (M, n, n) for the scenario's target model."""
+    """Prior mean (M, n) and covariance (M, n, n) for the scenario's target model.
+
+    With ``filter.prior = "none"`` the vague placeholder tracks of :mod:`initialiser`.
+    """
     model = target_model(scenario.filter.target_model)
+    init = initialiser_params(scenario)
+    if init is not None:
+        return placeholder_prior(
+            model, init, np.asarray(scenario.filter.prior_variance_ned), len(scenario.vessels)
+        )
     return model.from_paper_prior(
         np.asarray(scenario.filter.prior_mean_ned), np.asarray(scenario.filter.prior_variance_ned)
     )
+
+
+def initialiser_params(scenario: Scenario) -> InitialiserParams | None:
+    """The track initialiser's settings with ``filter.prior = "none"``, else None."""
+    f = scenario.filter
+    if f.prior != "none":
+        return None
+    return InitialiserParams(
+        search_centre_ne_m=(float(f.search_centre_ne_m[0]), float(f.search_centre_ne_m[1])),
+        search_radius_m=f.search_radius_m,
+        range_sigma_m=scenario.sensor.sigma_m,
+        window_epochs=max(8, round(f.init_window_s / scenario.sensor.interval_s)),
+        handover_sigma_m=f.handover_sigma_m,
+    )
+
+
+def search_radius_flown_m(scenario: Scenario) -> float:
+    """Radius (m) of the search circle: the search disc's radius plus the margin α."""
+    return scenario.filter.search_radius_m + scenario.control.alpha_m
 
 
 def adjacency(graph: GraphConfig, n: int) -> BoolArray:
