@@ -51,7 +51,15 @@ from estimator.companion.status import StatusReport
 from estimator.companion.stepping import Stepping
 from estimator.core.engagement import EngagementConfig, EngagementState, Event, initial_state
 from estimator.core.fence import Geofence
-from estimator.core.scenario import Scenario, initial_tracker_states, target_priors, tracker_params
+from estimator.core.initialiser import empty_window, search_circle_state
+from estimator.core.scenario import (
+    Scenario,
+    initial_tracker_states,
+    initialiser_params,
+    search_radius_flown_m,
+    target_priors,
+    tracker_params,
+)
 from estimator.core.tracker import StepDiagnostics, initial_tracker_state
 from estimator.core.types import FloatArray
 from estimator.jsonl import JsonlWriter
@@ -204,6 +212,15 @@ class Companion(
         self.state = initial_tracker_state(
             self.params, prior_mean, prior_cov, np.asarray(gammas[index])
         )
+        # prior = "none": fly the search circle; each track starts from the own ranges' fit.
+        self._initialiser = initialiser_params(sc)
+        self._init_window = None
+        if self._initialiser is not None:
+            init = self._initialiser
+            self._init_window = empty_window((), init.window_epochs, len(sc.vessels))
+            self.state = search_circle_state(
+                self.state, init.search_centre_ne_m, search_radius_flown_m(sc)
+            )
 
     @property
     def last_k(self) -> int | None:

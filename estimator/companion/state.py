@@ -29,6 +29,7 @@ from estimator.clock import FleetClock, HostClock, RateLimiter
 from estimator.companion.options import CompanionOptions, Profile
 from estimator.core.engagement import Action, EngagementConfig, EngagementState, Event
 from estimator.core.fence import Geofence
+from estimator.core.initialiser import InitialiserParams, RangeWindow
 from estimator.core.scenario import Scenario
 from estimator.core.tracker import InformationMessage, StepDiagnostics, TrackerParams, TrackerState
 from estimator.core.types import FloatArray
@@ -97,6 +98,8 @@ class CompanionState:
     _triu: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]
     _start_height_m: float
     state: TrackerState
+    _initialiser: InitialiserParams | None  # prior = "none": the track initialiser
+    _init_window: RangeWindow | None  # its window of own ranges
     profile: Profile
     _fence: Geofence
     # transport and mailboxes

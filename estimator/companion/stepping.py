@@ -27,6 +27,7 @@ from estimator.companion.state import (
 from estimator.core.dekf import metropolis_row
 from estimator.core.engagement import commanding as is_commanding
 from estimator.core.fleet_time import extrapolate_position
+from estimator.core.initialiser import initialise_tracker
 from estimator.core.rotation import euler_to_rotation
 from estimator.core.tracker import (
     InformationMessage,
@@ -115,6 +116,15 @@ class Stepping(CompanionState):
             )
         attitude = pose.attitude_rad.copy()
         ranges, used = self._take_ranges(k)
+        if self._initialiser is not None and self._init_window is not None:
+            self._init_window, self.state, ranges, handed = initialise_tracker(
+                self.params.model, self._initialiser, self._init_window, self.state,
+                ranges, position, t_s,
+            )  # fmt: skip
+            if handed.any():
+                self._count("tracks_initialised", int(np.count_nonzero(handed)))
+                _LOG.info("sysid %d: tracks initialised at k=%d: %s", self.sysid, k,
+                          self.target_ids[handed].tolist())  # fmt: skip
         try:
             with np.errstate(all="ignore"):
                 corrected, own, check = correct_with_check(

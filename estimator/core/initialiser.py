@@ -133,7 +133,7 @@ def start_grid(params: InitialiserParams) -> FloatArray:
         ang = 2 * np.pi * (np.arange(count) + 0.5 * (ring % 2)) / count
         rad = params.search_radius_m * ring / 3
         points.extend(rad * np.stack([np.cos(ang), np.sin(ang)], -1))
-    return np.asarray(params.search_centre_ne_m) + np.stack(points)
+    return np.asarray(np.asarray(params.search_centre_ne_m) + np.stack(points), dtype=np.float64)
 
 
 def fit_window(params: InitialiserParams, window: RangeWindow) -> InitialFit:
@@ -183,9 +183,10 @@ def fit_window(params: InitialiserParams, window: RangeWindow) -> InitialFit:
     cov = params.inflation * np.linalg.inv(best_normal + 1e-9 * eye)
     sigma = _horizontal_sigma(cov)
     epochs = valid.sum(-1).astype(np.float64)
-    inside = np.linalg.norm(
-        best_theta[..., :2] - np.asarray(params.search_centre_ne_m), axis=-1
-    ) <= 1.5 * params.search_radius_m
+    inside = (
+        np.linalg.norm(best_theta[..., :2] - np.asarray(params.search_centre_ne_m), axis=-1)
+        <= 1.5 * params.search_radius_m
+    )
     ready = (
         (epochs >= params.min_epochs)
         & ~ambiguous
