@@ -19,6 +19,8 @@ from estimator.core.scenario import (
     load_scenario,
     paper_scenario,
     scenario_from_mapping,
+    initialiser_params,
+    search_radius_flown_m,
     target_priors,
     tracker_params,
 )
@@ -241,3 +243,22 @@ def test_adjacency_graphs() -> None:
         assert not np.any(np.diag(adj))
     with pytest.raises(ScenarioError, match=r"graph\.edges"):
         GraphConfig(kind="edges")
+
+
+def test_no_prior_fields_give_the_initialiser_and_placeholder_priors() -> None:
+    given = scenario_from_mapping({"case": "spread"})
+    assert given.filter.prior == "given" and initialiser_params(given) is None
+    sc = scenario_from_mapping(
+        {
+            "case": "spread",
+            "filter": {"prior": "none", "search_centre_ne_m": [50, -20], "search_radius_m": 250},
+        }
+    )
+    init = initialiser_params(sc)
+    assert init is not None
+    assert init.search_centre_ne_m == (50.0, -20.0) and init.search_radius_m == 250.0
+    assert init.window_epochs == round(sc.filter.init_window_s / sc.sensor.interval_s)
+    assert search_radius_flown_m(sc) == 250.0 + sc.control.alpha_m
+    mean, cov = target_priors(sc)
+    np.testing.assert_array_equal(mean[:, :2], np.tile([50.0, -20.0], (3, 1)))
+    assert np.all(np.sqrt(cov[:, 0, 0]) > sc.filter.search_radius_m)  # no information

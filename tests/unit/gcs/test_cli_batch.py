@@ -30,6 +30,20 @@ BAD_SCENARIOS = {
     "gate <= 0": ("[filter]\ngate_nis = 0.0\n", "filter.gate_nis"),
     "negative margin gain": ("[control]\nmargin_sigma_gain = -1.0\n", "control.margin_sigma_gain"),
     "feasible_omega not bool": ("[control]\nfeasible_omega = 1\n", "control.feasible_omega"),
+    "unknown prior": ('[filter]\nprior = "guess"\n', "filter.prior"),
+    "search radius above 500 m": (
+        '[filter]\nprior = "none"\nsearch_radius_m = 800\n',
+        "filter.search_radius_m",
+    ),
+    "search radius 0": ("[filter]\nsearch_radius_m = 0\n", "filter.search_radius_m"),
+    "search centre of 3 numbers": (
+        "[filter]\nsearch_centre_ne_m = [0, 0, 0]\n",
+        "filter.search_centre_ne_m",
+    ),
+    "init window too short": (
+        '[filter]\nprior = "none"\ninit_window_s = 4\n',
+        "filter.init_window_s",
+    ),
 }
 
 
