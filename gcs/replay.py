@@ -30,10 +30,18 @@ import numpy as np
 
 from estimator.core.cli_values import examples
 from estimator.core.dekf import metropolis_row
+from estimator.core.initialiser import (
+    InitialiserParams,
+    empty_window,
+    initialise_tracker,
+    search_circle_state,
+)
 from estimator.core.rotation import euler_to_rotation
 from estimator.core.scenario import (
     ScenarioError,
     initial_tracker_states,
+    initialiser_params,
+    search_radius_flown_m,
     target_priors,
     tracker_params,
 )
@@ -123,13 +131,22 @@ def replay_companion(
     *,
     profile: str = "rates",
     height_offset_m: float = 0.0,
+    initialiser: InitialiserParams | None = None,
+    search_circle_radius_m: float = 0.0,
 ) -> ReplayResult:
-    """Step one companion's core through its records; see the module docstring."""
+    """Step one companion's core through its records; see the module docstring.
+
+    ``initialiser`` (prior = "none"): the companion's track initialiser and its search circle.
+    """
     n = int(prior_mean.shape[-1])
     index = {tid: j for j, tid in enumerate(target_ids)}
     state: TrackerState = initial_tracker_state(
         params, prior_mean, prior_covariance, np.asarray(gamma0_rad)
     )
+    window = None
+    if initialiser is not None:
+        window = empty_window((), initialiser.window_epochs, len(target_ids))
+        state = search_circle_state(state, initialiser.search_centre_ne_m, search_circle_radius_m)
     last: int | None = None
     joining = False
     joined_at: int | None = None
@@ -156,6 +173,10 @@ def replay_companion(
             j = index.get(r.get("id"))
             if j is not None:
                 ranges[j] = float(r["range_m"])  # the last of a target's ranges wins
+        if initialiser is not None and window is not None:
+            window, state, ranges, _ = initialise_tracker(
+                params.model, initialiser, window, state, ranges, position, float(line["t_s"])
+            )
         with np.errstate(all="ignore"):
             state, own = correct(params, state, ranges, position)
         fused = line.get("fused")
@@ -280,6 +301,8 @@ def replay_run(directory: Path, settings: RunSettings) -> list[ReplayResult]:
                     target_ids,
                     profile=settings.profile,
                     height_offset_m=settings.height_offset_m,
+                    initialiser=initialiser_params(sc),
+                    search_circle_radius_m=search_radius_flown_m(sc),
                 )
             )
         except (KeyError, TypeError) as exc:
