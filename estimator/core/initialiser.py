@@ -34,6 +34,11 @@ from estimator.core.models import TargetModel
 from estimator.core.tracker import TrackerState
 from estimator.core.types import BoolArray, FloatArray, as_finite
 
+#: Gauss–Newton iterations from every start point before the candidates are chosen.
+COARSE_ITERATIONS = 3
+#: Distinct minima followed to the end (the best and the nearest rivals, e.g. the mirror).
+CANDIDATES = 3
+
 #: The placeholder track's σ as a multiple of the search radius (a vague, uninformative prior).
 PLACEHOLDER_SIGMA_FACTOR = 4.0
 
@@ -66,6 +71,8 @@ class InitialiserParams:
     def __post_init__(self) -> None:
         if not (np.isfinite(self.search_radius_m) and self.search_radius_m > 0):
             raise ValueError("search_radius_m must be finite and > 0")
+        if self.gauss_newton_iterations <= COARSE_ITERATIONS:
+            raise ValueError(f"gauss_newton_iterations must be > {COARSE_ITERATIONS}")
         if not (2 <= self.min_epochs <= self.window_epochs):
             raise ValueError("need 2 <= min_epochs <= window_epochs")
         for name in ("range_sigma_m", "handover_sigma_m", "inflation", "velocity_sigma_mps"):
@@ -129,9 +136,9 @@ def append_epoch(
 def start_grid(params: InitialiserParams) -> FloatArray:
     """Starting points (G, 2) of the fit: the centre and rings over the search disc."""
     points = [np.zeros(2)]
-    for ring, count in ((1, 6), (2, 12), (3, 18)):
+    for ring, count in ((1, 6), (2, 12)):
         ang = 2 * np.pi * (np.arange(count) + 0.5 * (ring % 2)) / count
-        rad = params.search_radius_m * ring / 3
+        rad = params.search_radius_m * ring / 2
         points.extend(rad * np.stack([np.cos(ang), np.sin(ang)], -1))
     return np.asarray(np.asarray(params.search_centre_ne_m) + np.stack(points), dtype=np.float64)
 
@@ -160,14 +167,27 @@ def fit_window(params: InitialiserParams, window: RangeWindow) -> InitialFit:
     prior_v = 1.0 / params.velocity_sigma_mps**2
     eye = np.eye(4)
     prior = np.diag([0.0, 0.0, prior_v, prior_v])
-    for _ in range(params.gauss_newton_iterations):
-        jac, res = _residuals(theta, tau_b, xn, xe, dz, yb)
-        jw = jac * wb[..., None]
-        normal = np.einsum("...wi,...wj->...ij", jw, jac) + prior
-        grad = np.einsum("...wi,...w->...i", jw, res) + (prior @ theta[..., None])[..., 0]
-        # Levenberg damping keeps a step from a far start point bounded.
-        step = np.linalg.solve(normal + 1e-6 * eye, -grad[..., None])[..., 0]
-        theta = theta + _clip_step(step, params.search_radius_m)
+
+    def iterate(theta: FloatArray, times: int) -> FloatArray:
+        for _ in range(times):
+            jac, res = _residuals(theta, tau_b, xn, xe, dz, yb)
+            jw_t = np.swapaxes(jac * wb[..., None], -1, -2)  # (..., 4, W): batched matmuls
+            normal = jw_t @ jac + prior
+            grad = (jw_t @ res[..., None])[..., 0] + (prior @ theta[..., None])[..., 0]
+            # Levenberg damping and a clipped step keep a far start point's steps bounded.
+            step = np.linalg.solve(normal + 1e-6 * eye, -grad[..., None])[..., 0]
+            theta = theta + _clip_step(step, params.search_radius_m)
+        return theta
+
+    def cost_of(theta: FloatArray) -> FloatArray:
+        _, res = _residuals(theta, tau_b, xn, xe, dz, yb)
+        return np.asarray((wb * res * res).sum(-1) + prior_v * (theta[..., 2:] ** 2).sum(-1))
+
+    # Coarse: a few iterations from every start; fine: the best start and the best two
+    # farther than ``separation_m`` from those before (candidates for a mirror image).
+    theta = iterate(theta, COARSE_ITERATIONS)
+    theta = _distinct_candidates(theta, cost_of(theta), params.separation_m, CANDIDATES)
+    theta = iterate(theta, params.gauss_newton_iterations - COARSE_ITERATIONS)
     jac, res = _residuals(theta, tau_b, xn, xe, dz, yb)
     cost = (wb * res * res).sum(-1) + prior_v * (theta[..., 2:] ** 2).sum(-1)  # (..., M, G)
     best = np.argmin(cost, axis=-1)
@@ -177,8 +197,7 @@ def fit_window(params: InitialiserParams, window: RangeWindow) -> InitialFit:
     dist = np.linalg.norm(theta[..., :2] - best_theta[..., None, :2], axis=-1)
     other = np.where(dist > params.separation_m, cost, np.inf).min(axis=-1)
     ambiguous = other - best_cost < params.ambiguity_chi2
-    jw = jac * wb[..., None]
-    normal = np.einsum("...wi,...wj->...ij", jw, jac) + prior
+    normal = np.swapaxes(jac * wb[..., None], -1, -2) @ jac + prior
     best_normal = np.take_along_axis(normal, take[..., None, None], axis=-3)[..., 0, :, :]
     cov = params.inflation * np.linalg.inv(best_normal + 1e-9 * eye)
     sigma = _horizontal_sigma(cov)
@@ -204,6 +223,23 @@ def fit_window(params: InitialiserParams, window: RangeWindow) -> InitialFit:
         ambiguous=np.asarray(ambiguous),
         ready=np.asarray(ready),
     )
+
+
+def _distinct_candidates(
+    theta: FloatArray, cost: FloatArray, separation_m: float, count: int
+) -> FloatArray:
+    """``count`` start points (..., count, 4): the cheapest, then the cheapest farther than
+    ``separation_m`` from every one taken (the cheapest again when none is left)."""
+    taken: list[FloatArray] = []
+    free = cost.copy()
+    for _ in range(count):
+        pick = np.argmin(free, axis=-1)[..., None]
+        chosen = np.take_along_axis(theta, pick[..., None], axis=-2)  # (..., 1, 4)
+        taken.append(chosen)
+        near = np.linalg.norm(theta[..., :2] - chosen[..., :2], axis=-1) <= separation_m
+        free = np.where(near, np.inf, free)
+        free = np.where(np.isinf(free).all(axis=-1, keepdims=True), cost, free)
+    return np.concatenate(taken, axis=-2)
 
 
 def _residuals(
@@ -324,11 +360,24 @@ def initialise_step(
         none = np.zeros(pending.shape, dtype=bool)
         return InitialiserStep(window, mean, covariance, masked, none)
     window = append_epoch(window, t_s, position_ned_m, ranges)
-    fit = fit_window(params, window)
-    take = pending & fit.ready
-    new_mean, new_cov = hand_over(model, mean, covariance, fit, take)
     masked = np.where(pending, np.nan, ranges)
-    return InitialiserStep(window, new_mean, new_cov, masked, take)
+    handed = np.zeros(pending.shape, dtype=bool)
+    # Fit only where a pending track has enough ranges (the batch: a few of many agents).
+    todo = pending & (np.isfinite(window.ranges_m).sum(axis=-2) >= params.min_epochs)
+    rows = np.asarray(todo.any(axis=-1))
+    if not rows.any():
+        return InitialiserStep(window, mean, covariance, masked, handed)
+    sub = RangeWindow(
+        t_s=window.t_s[rows],
+        position_ned_m=window.position_ned_m[rows],
+        ranges_m=window.ranges_m[rows],
+    )
+    fit = fit_window(params, sub)
+    take = todo[rows] & fit.ready
+    sub_mean, sub_cov = hand_over(model, mean[rows], covariance[rows], fit, take)
+    new_mean, new_cov = mean.copy(), covariance.copy()
+    new_mean[rows], new_cov[rows], handed[rows] = sub_mean, sub_cov, take
+    return InitialiserStep(window, new_mean, new_cov, masked, handed)
 
 
 def initialise_tracker(
