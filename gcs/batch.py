@@ -428,6 +428,8 @@ def _config_label(sc: Scenario) -> str:
         parts.append(f"iekf{sc.filter.iterations}")
     if sc.filter.q_tilde != 0.05**2:
         parts.append(f"q{sc.filter.q_tilde:g}")
+    if sc.filter.prior == "none":
+        parts.append("noprior")
     return "-".join(parts)
 
 
