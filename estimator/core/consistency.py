@@ -17,7 +17,6 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from scipy.stats import chi2
 
 from estimator.core.models import TargetModel
 from estimator.core.types import FloatArray
@@ -171,11 +170,15 @@ def chi2_band(dof: int, samples: int, confidence: float = 0.95) -> tuple[float, 
     """
     if dof < 1 or samples < 1 or not 0.0 < confidence < 1.0:
         raise ValueError("chi2_band needs dof >= 1, samples >= 1 and 0 < confidence < 1")
+    # χ²(k).ppf(q) = 2·P⁻¹(k/2, q), exactly what scipy.stats.chi2.ppf computes; scipy.special
+    # imports in a third of the time scipy.stats takes, and only where a band is drawn.
+    from scipy.special import gammaincinv
+
     tail = (1.0 - confidence) / 2.0
     total = dof * samples
     return (
-        float(chi2.ppf(tail, total)) / samples,
-        float(chi2.ppf(1.0 - tail, total)) / samples,
+        float(2.0 * gammaincinv(total / 2.0, tail)) / samples,
+        float(2.0 * gammaincinv(total / 2.0, 1.0 - tail)) / samples,
     )
 
 
