@@ -1,14 +1,19 @@
 """Write a run folder's products: metrics.json, the figures (PNG) and CSV time series.
 
 Shared by ``batch`` and (later) ``report``, so both leave the same files with the same
-definitions (docs/design.md §6).
+definitions (docs/design.md §6). The files are independent of one another, so they are written
+by ``workers`` forked processes (each inherits the runs; only file names and the small metric
+dictionaries travel back), giving the same bytes as one process does.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +64,11 @@ def run_label(run: RunData) -> str:
     return label
 
 
+def default_output_workers() -> int:
+    """Processes writing a run folder by default: one per core, at most two."""
+    return min(2, os.cpu_count() or 1)
+
+
 def write_outputs(
     out_dir: Path,
     runs: Sequence[RunData],
@@ -66,29 +76,62 @@ def write_outputs(
     parameters: dict[str, Any],
     *,
     make_figures: bool = True,
+    workers: int | None = None,
 ) -> tuple[dict[str, Any], list[Path]]:
     """Write metrics.json, one CSV (seed 0) per run and the figures; return the document and
-    the files written."""
+    the files written (in that order). ``workers`` processes share the work (default
+    :func:`default_output_workers`); the files do not depend on it."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    metrics = [compute_run_metrics(r) for r in runs]
+    figure_jobs = figure_jobs_for(out_dir, runs) if make_figures else []
+    csv_jobs: list[Callable[[], Any]] = [
+        partial(write_time_series_csv, run, 0, out_dir / f"timeseries-{run_label(run)}-seed0.csv")
+        for run in runs
+    ]
+    metric_jobs: list[Callable[[], Any]] = [partial(compute_run_metrics, run) for run in runs]
+    # The slowest jobs (figures) first, so the last ones to finish are short.
+    results = run_jobs([*figure_jobs, *metric_jobs, *csv_jobs], workers)
+    figure_paths = results[: len(figure_jobs)]
+    metrics = results[len(figure_jobs) : len(figure_jobs) + len(runs)]
+    csv_paths = results[len(figure_jobs) + len(runs) :]
     document = metrics_document(metrics, wall_s, parameters)
-    written: list[Path] = []
     path = out_dir / "metrics.json"
     path.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
-    written.append(path)
-    for run in runs:
-        written.append(
-            write_time_series_csv(run, 0, out_dir / f"timeseries-{run_label(run)}-seed0.csv")
-        )
-    if make_figures:
-        written.extend(write_figures(out_dir, runs))
-    return document, written
+    return document, [path, *csv_paths, *figure_paths]
+
+
+#: The jobs of the current :func:`run_jobs` call, inherited by its forked workers.
+_JOBS: Sequence[Callable[[], Any]] = ()
+
+
+def _run_job(index: int) -> Any:
+    return _JOBS[index]()
+
+
+def run_jobs(jobs: Sequence[Callable[[], Any]], workers: int | None = None) -> list[Any]:
+    """``[job() for job in jobs]``, shared by ``workers`` forked processes when there are
+    several (the jobs and their data are inherited, not pickled; results come back pickled,
+    in order). An exception in a job is raised here."""
+    global _JOBS
+    n = default_output_workers() if workers is None else workers
+    if n <= 1 or len(jobs) < 2 or "fork" not in mp.get_all_start_methods():
+        return [job() for job in jobs]
+    _JOBS = jobs
+    try:
+        with mp.get_context("fork").Pool(min(n, len(jobs))) as pool:
+            return pool.map(_run_job, range(len(jobs)), chunksize=1)
+    finally:
+        _JOBS = ()
 
 
 def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
     """Fig. 4 (inputs of the dual trackers, spreading case), Fig. 5/6 (RMSE vs time per case),
-    and a top view per case."""
-    written: list[Path] = []
+    and a top view per case (in this process)."""
+    return [job() for job in figure_jobs_for(out_dir, runs)]
+
+
+def figure_jobs_for(out_dir: Path, runs: Sequence[RunData]) -> list[Callable[[], Path]]:
+    """The figure files of :func:`write_figures`, each as a job writing one file."""
+    jobs: list[Callable[[], Path]] = []
     by_case: dict[str, list[RunData]] = {}
     for run in runs:
         by_case.setdefault(run.case, []).append(run)
@@ -98,20 +141,24 @@ def write_figures(out_dir: Path, runs: Sequence[RunData]) -> list[Path]:
         [r for r in dual if r.case == "spread"] or dual or [max(runs, key=lambda r: r.trackers)]
     )
     fig4 = preferred[0]
-    written.append(figures.plot_inputs(fig4, out_dir / f"fig4_inputs_{run_label(fig4)}.png"))
+    jobs.append(partial(figures.plot_inputs, fig4, out_dir / f"fig4_inputs_{run_label(fig4)}.png"))
     titles = {"sync": "synchronized targets (Fig. 5)", "spread": "spreading targets (Fig. 6)"}
     case_names = {"sync": "synchronized targets", "spread": "spreading targets"}
     for case, case_runs in by_case.items():
         number = {"sync": "fig5", "spread": "fig6"}.get(case, "rmse")
         title = f"Average estimation error, {titles.get(case, case)}"
-        written.append(figures.plot_rmse(case_runs, out_dir / f"{number}_rmse_{case}.png", title))
+        jobs.append(
+            partial(figures.plot_rmse, case_runs, out_dir / f"{number}_rmse_{case}.png", title)
+        )
         top = max(case_runs, key=lambda r: r.trackers)
-        written.append(figures.plot_top_view(top, out_dir / f"top_view_{run_label(top)}.png"))
+        jobs.append(partial(figures.plot_top_view, top, out_dir / f"top_view_{run_label(top)}.png"))
         if all(r.nees_position is not None for r in case_runs):
             nees_title = f"Position NEES, {case_names.get(case, case)}"
-            written.append(figures.plot_nees(case_runs, out_dir / f"nees_{case}.png", nees_title))
-            written.append(write_nees_series(case_runs, out_dir / f"nees_{case}.json"))
-    return written
+            jobs.append(
+                partial(figures.plot_nees, case_runs, out_dir / f"nees_{case}.png", nees_title)
+            )
+            jobs.append(partial(write_nees_series, case_runs, out_dir / f"nees_{case}.json"))
+    return jobs
 
 
 def write_nees_series(runs: Sequence[RunData], path: Path) -> Path:
