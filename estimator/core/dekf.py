@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.core import compiled
 from estimator.core.models import TargetModel
 from estimator.core.types import BoolArray, FloatArray, as_finite
 
@@ -43,6 +44,11 @@ def inverse_spd(matrix: FloatArray) -> FloatArray:
     flat = np.asarray(matrix, dtype=np.float64).reshape(-1, n, n)
     if flat.shape[0] < _UNROLLED_MIN_BATCH:  # LAPACK per matrix wins for a few matrices
         return _inverse_spd_lapack(flat).reshape(matrix.shape)
+    fast = compiled.kernels()
+    if fast is not None:  # the same operations, compiled (estimator.core.compiled)
+        out = np.empty((n, n, flat.shape[0]))
+        fast.inverse_spd(flat, out)
+        return np.asarray(out.transpose(2, 0, 1)).reshape(matrix.shape)
     return _inverse_spd_unrolled(flat).reshape(matrix.shape)
 
 
@@ -118,6 +124,9 @@ def _matvec(matrix: FloatArray, vector: FloatArray) -> FloatArray:
 
 def information_form(mean: FloatArray, covariance: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Algorithm 1 line 3: Ω = P⁻¹, z = Ω x̂ (shapes (..., n) and (..., n, n))."""
+    fused = _compiled_inverse_matvec("information_form", mean, covariance)
+    if fused is not None:
+        return fused
     omega = inverse_spd(covariance)
     return _matvec(omega, mean), omega
 
@@ -126,8 +135,32 @@ def state_form(
     information_vector: FloatArray, information_matrix: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """Algorithm 1 line 17: P = Ω⁻¹, x̂ = Ω⁻¹ z."""
+    fused = _compiled_inverse_matvec("state_form", information_vector, information_matrix)
+    if fused is not None:
+        return fused
     cov = inverse_spd(information_matrix)
     return _matvec(cov, information_vector), cov
+
+
+def _compiled_inverse_matvec(
+    kernel: str, vector: FloatArray, matrix: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """(M⁻¹ v, M⁻¹) by a compiled kernel, or None where numpy is to do it: no kernels, a small
+    batch (LAPACK's path), or shapes that broadcast. Same layout and bits as numpy's path."""
+    v = np.asarray(vector, dtype=np.float64)
+    m = np.asarray(matrix, dtype=np.float64)
+    n = m.shape[-1]
+    batch = m.shape[:-2]
+    size = int(np.prod(batch))
+    if size < _UNROLLED_MIN_BATCH or v.shape != (*batch, n):
+        return None
+    fast = compiled.kernels()
+    if fast is None:
+        return None
+    inverse = np.empty((n, n, size))
+    product = np.empty((size, n))
+    getattr(fast, kernel)(v.reshape(size, n), m.reshape(size, n, n), inverse, product)
+    return product.reshape(v.shape), np.asarray(inverse.transpose(2, 0, 1)).reshape(m.shape)
 
 
 def correct(
@@ -181,7 +214,11 @@ def correct(
     if range_weight is not None:
         weight = weight * np.where(present, np.asarray(range_weight, dtype=np.float64), 0.0)
     z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
-    omega_tilde = omega + weight[..., None, None] * (C[..., :, None] * C[..., None, :])  # line 10
+    # line 10; C order (Ω from the inverse is a transposed view), so that fusion's reshape of
+    # the messages is a view, not a strided copy. Same numbers either way.
+    omega_tilde = np.add(
+        omega, weight[..., None, None] * (C[..., :, None] * C[..., None, :]), order="C"
+    )
     return z_tilde, omega_tilde
 
 
@@ -282,6 +319,26 @@ def predict_constant_velocity(
     Same numbers as the general form (to rounding) at about half the cost, and exactly symmetric.
     """
     a = axes
+    fast = (
+        compiled.kernels() if mean.ndim >= 2 and mean.shape[:-1] == covariance.shape[:-2] else None
+    )
+    if fast is not None and mean.size >= _UNROLLED_MIN_BATCH * mean.shape[-1]:
+        n = mean.shape[-1]
+        size = mean.size // n
+        mean_next = np.empty(mean.shape)
+        # (n, n, B) memory, returned as a (..., n, n) view: the layout numpy's path keeps when
+        # P comes from the inverse, read contiguously by the next correction's inverse.
+        cov_next = np.empty((n, n, size))
+        fast.predict_constant_velocity(
+            mean.reshape(size, n),
+            covariance.reshape(size, n, n),
+            float(dt_s),
+            int(a),
+            np.asarray(Q, dtype=np.float64),
+            mean_next.reshape(size, n),
+            cov_next,
+        )
+        return mean_next, np.asarray(cov_next.transpose(2, 0, 1)).reshape(covariance.shape)
     mean_next = mean.copy()
     mean_next[..., :a] += dt_s * mean[..., a:]
     cov_next = covariance + Q
