@@ -262,10 +262,11 @@ def _fly(
         h["pos"][k] = position
         h["att"][k] = rotation_to_euler(rotation)
         h["gam"][k] = state.gamma_rad
+        truth_p = TP[row_of, k]  # (A, M, 3): each agent's row's vessels at step k
         if k % every == 0:
             e = k // every
             ranges = measure_ranges(
-                position[:, None, :], TP[row_of, k], NOISE[:, e], UNIF[:, e], sensor, OUTL[:, e]
+                position[:, None, :], truth_p, NOISE[:, e], UNIF[:, e], sensor, OUTL[:, e]
             )[:, 0]
         else:
             ranges = nan_ranges
@@ -301,7 +302,7 @@ def _fly(
             params.model,
             diag.estimate_mean,
             diag.estimate_covariance,
-            TP[row_of, k],
+            truth_p,
             TV[row_of, k],
             diag.estimate_information_matrix,
         )

@@ -147,15 +147,15 @@ def _compiled_inverse_matvec(
 ) -> tuple[FloatArray, FloatArray] | None:
     """(M⁻¹ v, M⁻¹) by a compiled kernel, or None where numpy is to do it: no kernels, a small
     batch (LAPACK's path), or shapes that broadcast. Same layout and bits as numpy's path."""
+    fast = compiled.kernels()
+    if fast is None:
+        return None
     v = np.asarray(vector, dtype=np.float64)
     m = np.asarray(matrix, dtype=np.float64)
     n = m.shape[-1]
     batch = m.shape[:-2]
     size = int(np.prod(batch))
     if size < _UNROLLED_MIN_BATCH or v.shape != (*batch, n):
-        return None
-    fast = compiled.kernels()
-    if fast is None:
         return None
     inverse = np.empty((n, n, size))
     product = np.empty((size, n))
@@ -206,7 +206,9 @@ def correct(
     z, omega = information_form(mean, covariance)
     present = np.isfinite(ranges_m)
     if not present.any():
-        return z, omega
+        # C order, as below: Ω from the inverse is a transposed view, and gathering or
+        # reshaping the messages for fusion would copy it element by element.
+        return z, np.ascontiguousarray(omega)
     predicted, C = model.range_and_jacobian(mean, tracker_position_ned_m[..., None, :])
     # line 8: ỹ = y − d(x̂) + C x̂ ; missing ranges contribute nothing (line 11)
     y_tilde = np.where(present, ranges_m, 0.0) - predicted + (C * mean).sum(axis=-1)
@@ -214,8 +216,7 @@ def correct(
     if range_weight is not None:
         weight = weight * np.where(present, np.asarray(range_weight, dtype=np.float64), 0.0)
     z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
-    # line 10; C order (Ω from the inverse is a transposed view), so that fusion's reshape of
-    # the messages is a view, not a strided copy. Same numbers either way.
+    # line 10, in C order (see above). Same numbers either way.
     omega_tilde = np.add(
         omega, weight[..., None, None] * (C[..., :, None] * C[..., None, :]), order="C"
     )
