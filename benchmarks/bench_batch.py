@@ -1,10 +1,18 @@
-"""Wall time of ``hullwatch-gcs batch --paper`` (issue 2 §5): simulation and figures apart.
+"""Wall time of the whole ``hullwatch-gcs batch --paper`` process, this tree next to a git ref.
 
-6 configurations (sync/spread × N = 1, 2, 3) × 50 seeds × 2000 steps, closed loop. Prints the
-median of ``--repeat`` runs of the simulation (``wall_s`` in metrics.json), the time to write
-metrics/CSV/figures, and the simulation's rate in (tracker, target) filter steps per second.
+The reference code (``--ref``, default ``main``) is checked out in a temporary ``git worktree``;
+both trees run ``python -m gcs batch --paper --no-progress`` as subprocesses of the same
+interpreter, alternating (ref, this, ref, this, …) ``--repeat`` times each, so that a busy
+machine slows both alike. Printed: the median wall time of each process (start-up, simulation,
+metrics, CSV and figures), the median simulation time each reports (``wall_s`` in
+metrics.json), their ratios, and whether the two trees wrote the same files (metrics.json but
+for ``wall_s``, the CSV series and the NEES series byte for byte; figures are PNGs drawn from
+those numbers).
 
-    python benchmarks/bench_batch.py [--repeat 3] [--workers 2] [--seeds 50] [--json PATH]
+    python benchmarks/bench_batch.py [--ref main] [--repeat 3] [--seeds 50] [--json PATH]
+
+Environment variables reach both processes unchanged (e.g. ``HULLWATCH_COMPILED=0``); the
+reference tree goes first on ``PYTHONPATH`` for its runs, this tree for its own.
 """
 
 from __future__ import annotations
@@ -14,68 +22,136 @@ import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
-from estimator.core.scenario import paper_scenario
-from gcs.batch import BatchConfig, run_batch
-from gcs.outputs import scenario_parameters, write_outputs
+ROOT = Path(__file__).resolve().parents[1]
+#: Files compared byte for byte between the two trees (metrics.json is compared without wall_s).
+COMPARED_SUFFIXES = (".csv", ".json")
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--seeds", type=int, default=50)
-    parser.add_argument("--json", type=Path)
-    args = parser.parse_args()
+def _git(*args: str) -> str:
+    return subprocess.run(
+        ["git", "-C", str(ROOT), *args], check=True, capture_output=True, text=True
+    ).stdout.strip()
 
-    configs = [
-        BatchConfig(scenario=paper_scenario(case, n), seeds=args.seeds)
-        for case in ("sync", "spread")
-        for n in (1, 2, 3)
+
+def _env(tree: Path) -> dict[str, str]:
+    """The environment with ``tree`` first on PYTHONPATH (and no other copy of the project)."""
+    others = [
+        p
+        for p in os.environ.get("PYTHONPATH", "").split(os.pathsep)
+        if p and Path(p).resolve() != ROOT
     ]
-    pairs = sum(c.seeds * c.scenario.trackers * len(c.scenario.vessels) for c in configs)
-    steps = configs[0].scenario.steps
-    sim_s: list[float] = []
-    fig_s: list[float] = []
-    for _ in range(args.repeat):
-        runs, wall = run_batch(configs, workers=args.workers)
-        sim_s.append(wall)
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            write_outputs(
-                Path(tmp), runs, wall, scenario_parameters(configs[0].scenario, "unicycle")
-            )
-            fig_s.append(time.perf_counter() - t0)
-    sim = statistics.median(sim_s)
-    figs = statistics.median(fig_s)
-    result = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"Python {platform.python_version()}",
-        "configurations": len(configs),
-        "seeds": args.seeds,
-        "steps": steps,
-        "workers": args.workers,
-        "simulation_s_median": sim,
-        "simulation_s_all": sim_s,
-        "outputs_s_median": figs,
-        "filter_pair_steps_per_s": pairs * (steps + 1) / sim,
-        "aim_simulation_s": 5.0,
-        "aim_met": sim <= 5.0,
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree), *others])}
+
+
+def _run(tree: Path, out_dir: Path, seeds: int, workers: int) -> tuple[float, float]:
+    """(process wall time, simulation wall_s) of one ``batch --paper`` in ``tree``."""
+    argv = [sys.executable, "-m", "gcs", "batch", "--paper", "--no-progress"]
+    argv += ["--seeds", str(seeds), "--workers", str(workers), "--out", str(out_dir)]
+    t0 = time.perf_counter()
+    subprocess.run(argv, cwd=tree, env=_env(tree), check=True, capture_output=True)
+    wall = time.perf_counter() - t0
+    sim = float(json.loads((out_dir / "metrics.json").read_text())["wall_s"])
+    return wall, sim
+
+
+def _same_outputs(a: Path, b: Path) -> tuple[bool, list[str]]:
+    """Whether two run folders hold the same numbers; the names of the files that differ."""
+    names = sorted(p.name for p in a.iterdir() if p.suffix in COMPARED_SUFFIXES)
+    if names != sorted(p.name for p in b.iterdir() if p.suffix in COMPARED_SUFFIXES):
+        return False, ["(different file sets)"]
+    differing = []
+    for name in names:
+        left, right = (a / name).read_bytes(), (b / name).read_bytes()
+        if name == "metrics.json":
+            docs = [json.loads(x) for x in (left, right)]
+            for doc in docs:
+                doc.pop("wall_s", None)
+            same = docs[0] == docs[1]
+        else:
+            same = left == right
+        if not same:
+            differing.append(name)
+    return not differing, differing
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ref", default="main", help="git ref of the reference code")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each tree (>= 1)")
+    parser.add_argument("--seeds", type=int, default=50)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    if args.repeat < 1 or args.seeds < 1 or args.workers < 1:
+        parser.error("--repeat, --seeds and --workers must be >= 1")
+
+    commit = _git("rev-parse", "--short", args.ref)
+    results: dict[str, dict[str, list[float]]] = {
+        "ref": {"wall_s": [], "simulation_s": []},
+        "this": {"wall_s": [], "simulation_s": []},
     }
-    print(f"machine: {result['machine']}")
-    print(f"--paper: {len(configs)} configurations × {args.seeds} seeds × {steps} steps, "
-          f"{args.workers} worker(s), {args.repeat} repeats")  # fmt: skip
-    print(
-        f"simulation (wall_s): median {sim:.2f} s  (runs: {', '.join(f'{s:.2f}' for s in sim_s)})"
+    with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp_name:
+        tmp = Path(tmp_name)
+        ref_tree = tmp / "ref"
+        _git("worktree", "add", "--detach", str(ref_tree), args.ref)
+        try:
+            trees = {"ref": ref_tree, "this": ROOT}
+            for i in range(args.repeat):
+                for name, tree in trees.items():
+                    out = tmp / f"out-{name}-{i}"
+                    wall, sim = _run(tree, out, args.seeds, args.workers)
+                    results[name]["wall_s"].append(wall)
+                    results[name]["simulation_s"].append(sim)
+                    print(f"  run {i + 1} {name:>4}: {wall:6.2f} s, simulation {sim:6.2f} s")
+            same, differing = _same_outputs(tmp / "out-ref-0", tmp / "out-this-0")
+        finally:
+            _git("worktree", "remove", "--force", str(ref_tree))
+
+    med = {
+        name: {key: statistics.median(values) for key, values in r.items()}
+        for name, r in results.items()
+    }
+    ratio_wall = med["this"]["wall_s"] / med["ref"]["wall_s"]
+    ratio_sim = med["this"]["simulation_s"] / med["ref"]["simulation_s"]
+    machine = (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}"
     )
-    print(f"metrics + CSV + figures: median {figs:.2f} s")
-    print(f"rate: {result['filter_pair_steps_per_s'] / 1e6:.2f} M (tracker, target) steps/s")
-    print(f"aim ≤ 5 s of simulation on 2 cores → {'PASS' if result['aim_met'] else 'MISS'}")
+    print(f"machine: {machine}; load average {os.getloadavg()[0]:.1f} at the end")
+    print(
+        f"batch --paper: 6 configurations × {args.seeds} seeds, {args.workers} worker(s), "
+        f"{args.repeat} alternating runs of each tree; reference = {args.ref} ({commit})"
+    )
+    for key, label in (("wall_s", "whole process"), ("simulation_s", "simulation (wall_s)")):
+        print(
+            f"{label:<20} median: ref {med['ref'][key]:6.2f} s, this {med['this'][key]:6.2f} s"
+            f"  → this / ref = {med['this'][key] / med['ref'][key]:.2f}"
+        )
+    print(
+        "same numbers (metrics.json but wall_s, CSV, NEES series): "
+        + ("yes" if same else "NO: " + ", ".join(differing))
+    )
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        document: dict[str, Any] = {
+            "machine": machine,
+            "ref": args.ref,
+            "ref_commit": commit,
+            "seeds": args.seeds,
+            "workers": args.workers,
+            "runs": results,
+            "median": med,
+            "ratio_whole_process": ratio_wall,
+            "ratio_simulation": ratio_sim,
+            "same_outputs": same,
+        }
+        args.json.write_text(json.dumps(document, indent=2) + "\n")
     return 0
 
 
