@@ -16,6 +16,8 @@ for tests.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from estimator.core import compiled
@@ -29,6 +31,10 @@ def symmetrize(matrix: FloatArray) -> FloatArray:
 
 
 _UNROLLED_MIN_BATCH = 64
+#: Batches from this size use the compiled kernels when numba is there (estimator.core.compiled):
+#: importing numba costs about a second, which a smaller batch (a companion, a short test run)
+#: would not win back.
+_COMPILED_MIN_BATCH = 512
 
 
 def inverse_spd(matrix: FloatArray) -> FloatArray:
@@ -44,7 +50,7 @@ def inverse_spd(matrix: FloatArray) -> FloatArray:
     flat = np.asarray(matrix, dtype=np.float64).reshape(-1, n, n)
     if flat.shape[0] < _UNROLLED_MIN_BATCH:  # LAPACK per matrix wins for a few matrices
         return _inverse_spd_lapack(flat).reshape(matrix.shape)
-    fast = compiled.kernels()
+    fast = compiled.kernels() if flat.shape[0] >= _COMPILED_MIN_BATCH else None
     if fast is not None:  # the same operations, compiled (estimator.core.compiled)
         out = np.empty((n, n, flat.shape[0]))
         fast.inverse_spd(flat, out)
@@ -147,15 +153,15 @@ def _compiled_inverse_matvec(
 ) -> tuple[FloatArray, FloatArray] | None:
     """(M⁻¹ v, M⁻¹) by a compiled kernel, or None where numpy is to do it: no kernels, a small
     batch (LAPACK's path), or shapes that broadcast. Same layout and bits as numpy's path."""
-    fast = compiled.kernels()
-    if fast is None:
-        return None
     v = np.asarray(vector, dtype=np.float64)
     m = np.asarray(matrix, dtype=np.float64)
     n = m.shape[-1]
     batch = m.shape[:-2]
-    size = int(np.prod(batch))
-    if size < _UNROLLED_MIN_BATCH or v.shape != (*batch, n):
+    size = math.prod(batch)
+    if size < _COMPILED_MIN_BATCH or v.shape != (*batch, n):
+        return None
+    fast = compiled.kernels()
+    if fast is None:
         return None
     inverse = np.empty((n, n, size))
     product = np.empty((size, n))
@@ -320,10 +326,9 @@ def predict_constant_velocity(
     Same numbers as the general form (to rounding) at about half the cost, and exactly symmetric.
     """
     a = axes
-    fast = (
-        compiled.kernels() if mean.ndim >= 2 and mean.shape[:-1] == covariance.shape[:-2] else None
-    )
-    if fast is not None and mean.size >= _UNROLLED_MIN_BATCH * mean.shape[-1]:
+    big = mean.ndim >= 2 and mean.size >= _COMPILED_MIN_BATCH * mean.shape[-1]
+    fast = compiled.kernels() if big and mean.shape[:-1] == covariance.shape[:-2] else None
+    if fast is not None:
         n = mean.shape[-1]
         size = mean.size // n
         mean_next = np.empty(mean.shape)
