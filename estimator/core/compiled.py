@@ -28,6 +28,7 @@ class Kernels:
     information_form: Any
     state_form: Any
     predict_constant_velocity: Any
+    correction_update: Any
 
 
 def enabled_by_environment() -> bool:
@@ -61,4 +62,5 @@ def _compile() -> Kernels:  # pragma: no cover - exercised only where numba is i
         information_form=k.inverse_matvec,
         state_form=k.inverse_matvec,
         predict_constant_velocity=k.predict_constant_velocity,
+        correction_update=k.correction_update,
     )

@@ -135,3 +135,20 @@ def predict_constant_velocity(
                 cov_next[a + i, j, b] += d_dt
                 cross = cov[b, i, a + j] + cov[b, j, a + i]
                 cov_next[i, j, b] += dt * cross + dt * d_dt
+
+
+@jit
+def correction_update(
+    z: Any, omega: Any, C: Any, w: Any, wy: Any, z_out: Any, omega_out: Any
+) -> None:
+    """Algorithm 1 lines 9–10 per range, in ``dekf.correct``'s op order: z̃ = z + C·(w ỹ),
+    Ω̃ = Ω + w·(C Cᵀ), for z (B, n), Ω (B, n, n), C (B, n), w and w ỹ (B,); Ω̃ in C order."""
+    B, n = z.shape
+    for s in range(0, B, BLOCK):
+        e = min(B, s + BLOCK)
+        for i in range(n):
+            for b in range(s, e):
+                z_out[b, i] = z[b, i] + C[b, i] * wy[b]
+            for j in range(n):
+                for b in range(s, e):
+                    omega_out[b, i, j] = omega[b, i, j] + w[b] * (C[b, i] * C[b, j])

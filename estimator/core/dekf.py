@@ -221,6 +221,21 @@ def correct(
     weight = np.where(present, 1.0 / range_sigma_m**2, 0.0)
     if range_weight is not None:
         weight = weight * np.where(present, np.asarray(range_weight, dtype=np.float64), 0.0)
+    fast = compiled.kernels() if weight.size >= _COMPILED_MIN_BATCH else None
+    if fast is not None and z.shape == C.shape and weight.shape == z.shape[:-1]:
+        n = z.shape[-1]
+        z_tilde = np.empty(z.shape)
+        omega_tilde = np.empty(omega.shape)
+        fast.correction_update(
+            z.reshape(-1, n),
+            omega.reshape(-1, n, n),
+            C.reshape(-1, n),
+            weight.reshape(-1),
+            (weight * y_tilde).reshape(-1),
+            z_tilde.reshape(-1, n),
+            omega_tilde.reshape(-1, n, n),
+        )
+        return z_tilde, omega_tilde
     z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
     # line 10, in C order (see above). Same numbers either way.
     omega_tilde = np.add(

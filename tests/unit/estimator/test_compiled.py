@@ -16,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from estimator.core import compiled, dekf
+from estimator.core.models import PAPER_MODEL
 from estimator.core.types import FloatArray
 
 pytest.importorskip("numba")
@@ -97,3 +98,21 @@ def test_a_matrix_that_is_not_positive_definite_gives_nan_only_for_itself(
     np.testing.assert_array_equal(np.isnan(fast[0]), np.isnan(reference[0]))
     ok = ~np.isnan(reference[0])
     np.testing.assert_allclose(fast[0][ok], reference[0][ok], rtol=0.0, atol=1e-12)
+
+
+@settings(max_examples=20)
+@given(seed=st.integers(0, 2**32 - 1), robust=st.booleans())
+def test_correction_equals_numpy(seed: int, robust: bool) -> None:
+    """Lines 6–11 with some ranges missing, with and without robust weights."""
+    rng = np.random.default_rng(seed)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HULLWATCH_COMPILED", "0")
+        P = dekf.predict_constant_velocity(
+            rng.standard_normal((*BATCH, 6)), dekf.inverse_spd(_spd(rng, 6)), 0.1, 3, np.eye(6)
+        )[1]
+        x = 50.0 * rng.standard_normal((*BATCH, 6))
+        position = 50.0 * rng.standard_normal((BATCH[0], 3))
+        ranges = np.abs(100.0 + 10.0 * rng.standard_normal(BATCH))
+        ranges[rng.random(BATCH) < 0.3] = np.nan
+        weight = rng.random(BATCH) if robust else None
+        _assert_same(*_both(mp, dekf.correct, PAPER_MODEL, x, P, ranges, position, 10.0, weight))
