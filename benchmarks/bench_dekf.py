@@ -10,8 +10,14 @@ core as it is optimised.
 The reference is filterpy's ``ExtendedKalmanFilter`` (``pip install 'hullwatch[bench]'``):
 one ``predict`` + ``update`` of a single 6-state constant-velocity filter with the same F, Q,
 R = σ² and a range measurement, on the same data. filterpy has no batching, so its cost per
-pair is its single-filter cost; the issue's aim is ≥ 30× faster per pair when batched
-(issue 2 §5).
+pair is its single-filter cost; the aim is ≥ 50× faster per pair when batched.
+
+BLAS runs on one thread (``OPENBLAS_NUM_THREADS`` and its kin default to 1 here; set them to
+change it): filterpy's 6 × 6 products never use more, and the fusion's one matrix product per
+step then costs the same on an idle machine as on a busy one, where BLAS threads waiting for a
+core they do not get made it many times slower. The compiled kernels
+(:mod:`estimator.core.compiled`, ``pip install 'hullwatch[fast]'``) are used when numba is
+importable; ``HULLWATCH_COMPILED=0`` measures the numpy path.
 
 This is a benchmark, not a test: it prints figures (and writes them with ``--json``) and exits
 0 unless it crashes.
@@ -23,31 +29,36 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
-import gc
-import json
 import os
-import platform
-import sys
-import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
-import numpy as np
+# Before numpy is imported: its BLAS reads these once (see the module docstring).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from estimator.core import dekf
-from estimator.core.models import PAPER_MODEL, TargetModel
-from estimator.core.types import FloatArray
+import argparse  # noqa: E402
+import gc  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from estimator.core import compiled, dekf  # noqa: E402
+from estimator.core.models import PAPER_MODEL, TargetModel  # noqa: E402
+from estimator.core.types import FloatArray  # noqa: E402
 
 #: Section IV values: Δt, σ, q̃ and the prior variances (NED), as estimator.core.scenario defaults.
 DT_S = 0.1
 RANGE_SIGMA_M = 10.0
 Q_TILDE = 0.05**2
 PRIOR_VARIANCE_NED = (100.0, 100.0, 100.0, 1.0, 1.0, 0.1)
-#: The issue's aim: filterpy µs / our µs per pair when batched.
-AIM_RATIO = 30.0
+#: The aim: filterpy µs / our µs per pair when batched.
+AIM_RATIO = 50.0
 SANITY_TOLERANCE_M = 1e-6
 
 
@@ -392,6 +403,8 @@ def main(argv: list[str] | None = None) -> int:
         f"machine: {info['cpu']}, {info['cores']} cores, Python {info['python']}, "
         f"numpy {info['numpy']}"
     )
+    kernels = "compiled (numba)" if compiled.kernels() is not None else "numpy"
+    print(f"kernels: {kernels}; BLAS threads: {os.environ['OPENBLAS_NUM_THREADS']}")
     print(
         "DEKF step = correct (range every step) → fuse (Metropolis, complete graph) "
         "→ state_form → predict; 6-state CV, Δt = 0.1 s, σ = 10 m"
@@ -432,13 +445,15 @@ def main(argv: list[str] | None = None) -> int:
             f"filterpy / hullwatch per pair: single {ratios['single']:.2f}×, "
             f"batched {ratios['batched']:.1f}×"
         )
-        print(f"aim (issue 2 §5): ≥ {AIM_RATIO:g}× faster per pair when batched → {verdict}")
+        print(f"aim: ≥ {AIM_RATIO:g}× faster per pair when batched → {verdict}")
 
     if args.json is not None:
         result = {
             "benchmark": "bench_dekf",
             "quick": bool(args.quick),
             "machine": info,
+            "kernels": kernels,
+            "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
             "config": {
                 "target_model": PAPER_MODEL.name,
                 "dt_s": DT_S,
