@@ -5,7 +5,7 @@ process loads it instead of compiling again. Each does, per matrix, what its num
 :mod:`estimator.core.dekf` does, operation for operation and in the same order.
 """
 
-# mypy: disable-error-code="misc"
+# mypy: disable-error-code="untyped-decorator"
 
 from __future__ import annotations
 
