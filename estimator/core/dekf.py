@@ -347,9 +347,14 @@ def predict_constant_velocity(
         n = mean.shape[-1]
         size = mean.size // n
         mean_next = np.empty(mean.shape)
-        # (n, n, B) memory, returned as a (..., n, n) view: the layout numpy's path keeps when
-        # P comes from the inverse, read contiguously by the next correction's inverse.
-        cov_next = np.empty((n, n, size))
+        # The layout numpy's path gives (that of P): C order, or (n, n, B) memory seen as
+        # (..., n, n) when P comes from the inverse.
+        if covariance.flags.c_contiguous:
+            cov_next = np.empty(covariance.shape)
+            target = cov_next.reshape(size, n, n).transpose(1, 2, 0)
+        else:
+            target = np.empty((n, n, size))
+            cov_next = np.asarray(target.transpose(2, 0, 1)).reshape(covariance.shape)
         fast.predict_constant_velocity(
             mean.reshape(size, n),
             covariance.reshape(size, n, n),
@@ -357,9 +362,9 @@ def predict_constant_velocity(
             int(a),
             np.asarray(Q, dtype=np.float64),
             mean_next.reshape(size, n),
-            cov_next,
+            target,
         )
-        return mean_next, np.asarray(cov_next.transpose(2, 0, 1)).reshape(covariance.shape)
+        return mean_next, cov_next
     mean_next = mean.copy()
     mean_next[..., :a] += dt_s * mean[..., a:]
     cov_next = covariance + Q

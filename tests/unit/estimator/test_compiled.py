@@ -83,6 +83,8 @@ def test_constant_velocity_prediction_equals_numpy(seed: int, axes: int) -> None
         Q = _spd(rng, n, ())
         x = rng.standard_normal((*BATCH, n))
         _assert_same(*_both(mp, dekf.predict_constant_velocity, x, P, 0.1, axes, Q))
+        contiguous = np.ascontiguousarray(P)
+        _assert_same(*_both(mp, dekf.predict_constant_velocity, x, contiguous, 0.1, axes, Q))
 
 
 def test_a_matrix_that_is_not_positive_definite_gives_nan_only_for_itself(
