@@ -92,7 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeat < 1 or args.seeds < 1 or args.workers < 1:
         parser.error("--repeat, --seeds and --workers must be >= 1")
 
-    commit = _git("rev-parse", "--short", args.ref)
+    try:
+        commit = _git("rev-parse", "--short", "--verify", f"{args.ref}^{{commit}}")
+    except subprocess.CalledProcessError:
+        parser.error(f"--ref {args.ref!r} is not a commit of this repository")
     results: dict[str, dict[str, list[float]]] = {
         "ref": {"wall_s": [], "simulation_s": []},
         "this": {"wall_s": [], "simulation_s": []},
