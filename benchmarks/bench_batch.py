@@ -5,9 +5,10 @@ both trees run ``python -m gcs batch --paper --no-progress`` as subprocesses of 
 interpreter, alternating (ref, this, ref, this, …) ``--repeat`` times each, so that a busy
 machine slows both alike. Printed: the median wall time of each process (start-up, simulation,
 metrics, CSV and figures), the median simulation time each reports (``wall_s`` in
-metrics.json), their ratios, and whether the two trees wrote the same files (metrics.json but
-for ``wall_s``, the CSV series and the NEES series byte for byte; figures are PNGs drawn from
-those numbers).
+metrics.json), the median CPU time (user + system, workers included: far steadier than wall
+time on a machine others load), their ratios, and whether the two trees wrote the same files
+(metrics.json but for ``wall_s``, the CSV series and the NEES series byte for byte; figures are
+PNGs drawn from those numbers).
 
     python benchmarks/bench_batch.py [--ref main] [--repeat 3] [--seeds 50] [--json PATH]
 
@@ -21,6 +22,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -50,15 +52,25 @@ def _env(tree: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree), *others])}
 
 
-def _run(tree: Path, out_dir: Path, seeds: int, workers: int) -> tuple[float, float]:
-    """(process wall time, simulation wall_s) of one ``batch --paper`` in ``tree``."""
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _run(tree: Path, out_dir: Path, seeds: int, workers: int) -> tuple[float, float, float]:
+    """(process wall time, simulation wall_s, CPU time) of one ``batch --paper`` in ``tree``.
+
+    The CPU time is user + system of the process and the workers it forked and waited for; on a
+    machine others load it varies far less than wall time does."""
     argv = [sys.executable, "-m", "gcs", "batch", "--paper", "--no-progress"]
     argv += ["--seeds", str(seeds), "--workers", str(workers), "--out", str(out_dir)]
+    cpu0 = _children_cpu_s()
     t0 = time.perf_counter()
     subprocess.run(argv, cwd=tree, env=_env(tree), check=True, capture_output=True)
     wall = time.perf_counter() - t0
+    cpu = _children_cpu_s() - cpu0
     sim = float(json.loads((out_dir / "metrics.json").read_text())["wall_s"])
-    return wall, sim
+    return wall, sim, cpu
 
 
 def _same_outputs(a: Path, b: Path) -> tuple[bool, list[str]]:
@@ -97,8 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     except subprocess.CalledProcessError:
         parser.error(f"--ref {args.ref!r} is not a commit of this repository")
     results: dict[str, dict[str, list[float]]] = {
-        "ref": {"wall_s": [], "simulation_s": []},
-        "this": {"wall_s": [], "simulation_s": []},
+        "ref": {"wall_s": [], "simulation_s": [], "cpu_s": []},
+        "this": {"wall_s": [], "simulation_s": [], "cpu_s": []},
     }
     with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp_name:
         tmp = Path(tmp_name)
@@ -109,10 +121,15 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(args.repeat):
                 for name, tree in trees.items():
                     out = tmp / f"out-{name}-{i}"
-                    wall, sim = _run(tree, out, args.seeds, args.workers)
+                    wall, sim, cpu = _run(tree, out, args.seeds, args.workers)
                     results[name]["wall_s"].append(wall)
                     results[name]["simulation_s"].append(sim)
-                    print(f"  run {i + 1} {name:>4}: {wall:6.2f} s, simulation {sim:6.2f} s")
+                    results[name]["cpu_s"].append(cpu)
+                    print(
+                        f"  run {i + 1} {name:>4}: {wall:6.2f} s, simulation {sim:6.2f} s, "
+                        f"CPU {cpu:6.2f} s",
+                        flush=True,
+                    )
             same, differing = _same_outputs(tmp / "out-ref-0", tmp / "out-this-0")
         finally:
             _git("worktree", "remove", "--force", str(ref_tree))
@@ -132,7 +149,12 @@ def main(argv: list[str] | None = None) -> int:
         f"batch --paper: 6 configurations × {args.seeds} seeds, {args.workers} worker(s), "
         f"{args.repeat} alternating runs of each tree; reference = {args.ref} ({commit})"
     )
-    for key, label in (("wall_s", "whole process"), ("simulation_s", "simulation (wall_s)")):
+    labels = (
+        ("wall_s", "whole process"),
+        ("simulation_s", "simulation (wall_s)"),
+        ("cpu_s", "CPU (user + sys)"),
+    )
+    for key, label in labels:
         print(
             f"{label:<20} median: ref {med['ref'][key]:6.2f} s, this {med['this'][key]:6.2f} s"
             f"  → this / ref = {med['this'][key] / med['ref'][key]:.2f}"
@@ -152,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             "median": med,
             "ratio_whole_process": ratio_wall,
             "ratio_simulation": ratio_sim,
+            "ratio_cpu": med["this"]["cpu_s"] / med["ref"]["cpu_s"],
             "same_outputs": same,
         }
         args.json.write_text(json.dumps(document, indent=2) + "\n")
