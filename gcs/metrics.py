@@ -554,7 +554,8 @@ def write_time_series_csv(run: RunData, seed_index: int, path: str | Path) -> Pa
     )
     out = Path(path)
     with out.open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(time_series_header(run.trackers, run.targets))
-        writer.writerows([repr(float(x)) for x in row] for row in table.tolist())
+        csv.writer(handle).writerow(time_series_header(run.trackers, run.targets))
+        # The rows as csv.writer writes them (a float's repr needs no quoting), joined directly:
+        # the same bytes in about half the time.
+        handle.writelines(",".join(map(repr, row)) + "\r\n" for row in table.tolist())
     return out
