@@ -60,6 +60,8 @@ PRIOR_VARIANCE_NED = (100.0, 100.0, 100.0, 1.0, 1.0, 0.1)
 #: The aim: filterpy µs / our µs per pair when batched.
 AIM_RATIO = 50.0
 SANITY_TOLERANCE_M = 1e-6
+#: Alternating rounds of the batched DEKF and filterpy (see main).
+ROUNDS = 4
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -372,6 +374,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def _joined(rounds: list[Timing]) -> Timing:
+    """The samples of several rounds of one figure as one Timing."""
+    phases = [r.phase_samples_us for r in rounds if r.phase_samples_us is not None]
+    return Timing(
+        samples_us=np.concatenate([r.samples_us for r in rounds]),
+        pairs=rounds[0].pairs,
+        phase_samples_us=np.concatenate(phases) if len(phases) == len(rounds) else None,
+    )
+
+
 def _line(label: str, timing: Timing) -> str:
     text = (
         f"{label:<44} median {timing.median_us:10.3f} µs   p90 {timing.p90_us:10.3f} µs"
@@ -423,10 +435,20 @@ def main(argv: list[str] | None = None) -> int:
         print("filterpy not installed (pip install 'hullwatch[bench]'): no comparison")
 
     single = time_dekf(single_data, reps.warmup_single, reps.single)
-    batched = time_dekf(batched_data, reps.warmup_batched, reps.batched)
-    reference = (
-        time_filterpy(single_data, reps.warmup_single, reps.filterpy) if have_filterpy else None
-    )
+    # Batched and filterpy in alternating rounds, so a load that comes and goes on a shared
+    # machine weighs on both figures alike; each round restarts the filters from the prior.
+    batched_rounds: list[Timing] = []
+    reference_rounds: list[Timing] = []
+    for _ in range(ROUNDS):
+        batched_rounds.append(
+            time_dekf(batched_data, reps.warmup_batched, max(1, reps.batched // ROUNDS))
+        )
+        if have_filterpy:
+            reference_rounds.append(
+                time_filterpy(single_data, reps.warmup_single, max(1, reps.filterpy // ROUNDS))
+            )
+    batched = _joined(batched_rounds)
+    reference = _joined(reference_rounds) if have_filterpy else None
 
     print()
     print(_line("hullwatch DEKF, single pair (1 × 1)", single))
