@@ -2,12 +2,13 @@
 
 Each kernel performs, per matrix, the same IEEE operations in the same order as the numpy
 reference it replaces (no fast-math, so no reassociation or fused multiply-adds), so the two
-agree bit for bit on the machines we measured; the tests hold them equal to 1e-12 and skip
+agree bit for bit on the machine we measured; the tests hold them equal to 1e-12 and skip
 this side when numba is not importable. The numpy functions of :mod:`estimator.core.dekf` stay
 the reference: they call :func:`kernels` and fall back to numpy when it returns None.
 
 ``HULLWATCH_COMPILED=0`` in the environment turns the kernels off (the numpy path everywhere).
-numba is imported, and the kernels compiled (cached on disk), on the first call that wants them.
+numba is imported, and the kernels compiled (cached on disk), on the first call that wants them:
+``dekf`` asks only for batches of 512 matrices or more.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ _LOADED: Kernels | bool | None = None
 
 @dataclass(frozen=True, slots=True)
 class Kernels:
-    """The compiled functions (numba dispatchers; see :func:`_compile` for their contracts)."""
+    """The compiled functions (numba dispatchers; their contracts are in compiled_kernels.py)."""
 
     inverse_spd: Any
     information_form: Any
@@ -49,7 +50,7 @@ def kernels() -> Kernels | None:
     if _LOADED is None:
         try:
             _LOADED = _compile()
-        except ImportError:
+        except (ImportError, OSError):  # no numba, or one whose llvmlite cannot load
             _LOADED = False
     return _LOADED if isinstance(_LOADED, Kernels) else None
 
