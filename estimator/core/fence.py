@@ -198,8 +198,8 @@ def _capped_heading(
     north, east = float(position_ned_m[0]), float(position_ned_m[1])
     distance = math.hypot(north, east)
     if distance > 0.0:
-        tangent = np.array([-east, north, 0.0]) / distance
-        return np.asarray(tangent if float(tangent @ x_body) >= 0.0 else -tangent, dtype=np.float64)
+        tangent: FloatArray = np.array([-east, north, 0.0]) / distance
+        return tangent if float(tangent @ x_body) >= 0.0 else -tangent
     level = np.array([x_body[0], x_body[1], 0.0])
     level_norm = float(np.linalg.norm(level))
     return level / level_norm if level_norm > 0.0 else np.array([1.0, 0.0, 0.0])

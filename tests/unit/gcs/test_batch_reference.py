@@ -33,7 +33,8 @@ HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
 def _close(actual: Any, expected: Any, where: str) -> None:
     if isinstance(expected, dict):
-        assert actual.keys() == expected.keys(), where
+        # Every stored number must be there and equal; metrics added since may be too.
+        assert actual.keys() >= expected.keys(), where
         for key in expected:
             _close(actual[key], expected[key], f"{where}.{key}")
     elif isinstance(expected, list) and expected and isinstance(expected[0], list):
