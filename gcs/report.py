@@ -190,7 +190,10 @@ def write_report(
     # wall_s is the simulation's wall time; unknown for a folder not written by `up`.
     params["wall_s_known"] = settings.wall_s is not None
     wall = settings.wall_s if settings.wall_s is not None else 0.0
-    return write_outputs(out_dir or directory, [run], wall, params, make_figures=make_figures)
+    # In this process (`up` calls it with its Zenoh and MAVLink threads alive: no fork).
+    return write_outputs(
+        out_dir or directory, [run], wall, params, make_figures=make_figures, workers=1
+    )
 
 
 def register(subparsers: Any) -> None:

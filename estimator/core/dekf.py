@@ -16,8 +16,11 @@ for tests.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from estimator.core import compiled
 from estimator.core.models import TargetModel
 from estimator.core.types import BoolArray, FloatArray, as_finite
 
@@ -28,6 +31,10 @@ def symmetrize(matrix: FloatArray) -> FloatArray:
 
 
 _UNROLLED_MIN_BATCH = 64
+#: Batches from this size use the compiled kernels when numba is there (estimator.core.compiled):
+#: importing numba costs about a second, which a smaller batch (a companion, a short test run)
+#: would not win back.
+_COMPILED_MIN_BATCH = 512
 
 
 def inverse_spd(matrix: FloatArray) -> FloatArray:
@@ -43,6 +50,11 @@ def inverse_spd(matrix: FloatArray) -> FloatArray:
     flat = np.asarray(matrix, dtype=np.float64).reshape(-1, n, n)
     if flat.shape[0] < _UNROLLED_MIN_BATCH:  # LAPACK per matrix wins for a few matrices
         return _inverse_spd_lapack(flat).reshape(matrix.shape)
+    fast = compiled.kernels() if flat.shape[0] >= _COMPILED_MIN_BATCH else None
+    if fast is not None:  # the same operations, compiled (estimator.core.compiled)
+        out = np.empty((n, n, flat.shape[0]))
+        fast.inverse_spd(flat, out)
+        return np.asarray(out.transpose(2, 0, 1)).reshape(matrix.shape)
     return _inverse_spd_unrolled(flat).reshape(matrix.shape)
 
 
@@ -118,6 +130,9 @@ def _matvec(matrix: FloatArray, vector: FloatArray) -> FloatArray:
 
 def information_form(mean: FloatArray, covariance: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Algorithm 1 line 3: Ω = P⁻¹, z = Ω x̂ (shapes (..., n) and (..., n, n))."""
+    fused = _compiled_inverse_matvec("information_form", mean, covariance)
+    if fused is not None:
+        return fused
     omega = inverse_spd(covariance)
     return _matvec(omega, mean), omega
 
@@ -126,8 +141,32 @@ def state_form(
     information_vector: FloatArray, information_matrix: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """Algorithm 1 line 17: P = Ω⁻¹, x̂ = Ω⁻¹ z."""
+    fused = _compiled_inverse_matvec("state_form", information_vector, information_matrix)
+    if fused is not None:
+        return fused
     cov = inverse_spd(information_matrix)
     return _matvec(cov, information_vector), cov
+
+
+def _compiled_inverse_matvec(
+    kernel: str, vector: FloatArray, matrix: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """(M⁻¹ v, M⁻¹) by a compiled kernel, or None where numpy is to do it: no kernels, a small
+    batch (LAPACK's path), or shapes that broadcast. Same layout and bits as numpy's path."""
+    v = np.asarray(vector, dtype=np.float64)
+    m = np.asarray(matrix, dtype=np.float64)
+    n = m.shape[-1]
+    batch = m.shape[:-2]
+    size = math.prod(batch)
+    if size < _COMPILED_MIN_BATCH or v.shape != (*batch, n):
+        return None
+    fast = compiled.kernels()
+    if fast is None:
+        return None
+    inverse = np.empty((n, n, size))
+    product = np.empty((size, n))
+    getattr(fast, kernel)(v.reshape(size, n), m.reshape(size, n, n), inverse, product)
+    return product.reshape(v.shape), np.asarray(inverse.transpose(2, 0, 1)).reshape(m.shape)
 
 
 def correct(
@@ -173,15 +212,35 @@ def correct(
     z, omega = information_form(mean, covariance)
     present = np.isfinite(ranges_m)
     if not present.any():
-        return z, omega
+        # C order, as below: Ω from the inverse is a transposed view, and gathering or
+        # reshaping the messages for fusion would copy it element by element.
+        return z, np.ascontiguousarray(omega)
     predicted, C = model.range_and_jacobian(mean, tracker_position_ned_m[..., None, :])
     # line 8: ỹ = y − d(x̂) + C x̂ ; missing ranges contribute nothing (line 11)
     y_tilde = np.where(present, ranges_m, 0.0) - predicted + (C * mean).sum(axis=-1)
     weight = np.where(present, 1.0 / range_sigma_m**2, 0.0)
     if range_weight is not None:
         weight = weight * np.where(present, np.asarray(range_weight, dtype=np.float64), 0.0)
+    fast = compiled.kernels() if weight.size >= _COMPILED_MIN_BATCH else None
+    if fast is not None and z.shape == C.shape and weight.shape == z.shape[:-1]:
+        n = z.shape[-1]
+        z_tilde = np.empty(z.shape)
+        omega_tilde = np.empty(omega.shape)
+        fast.correction_update(
+            z.reshape(-1, n),
+            omega.reshape(-1, n, n),
+            C.reshape(-1, n),
+            weight.reshape(-1),
+            (weight * y_tilde).reshape(-1),
+            z_tilde.reshape(-1, n),
+            omega_tilde.reshape(-1, n, n),
+        )
+        return z_tilde, omega_tilde
     z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
-    omega_tilde = omega + weight[..., None, None] * (C[..., :, None] * C[..., None, :])  # line 10
+    # line 10, in C order (see above). Same numbers either way.
+    omega_tilde = np.add(
+        omega, weight[..., None, None] * (C[..., :, None] * C[..., None, :]), order="C"
+    )
     return z_tilde, omega_tilde
 
 
@@ -282,6 +341,30 @@ def predict_constant_velocity(
     Same numbers as the general form (to rounding) at about half the cost, and exactly symmetric.
     """
     a = axes
+    big = mean.ndim >= 2 and mean.size >= _COMPILED_MIN_BATCH * mean.shape[-1]
+    fast = compiled.kernels() if big and mean.shape[:-1] == covariance.shape[:-2] else None
+    if fast is not None:
+        n = mean.shape[-1]
+        size = mean.size // n
+        mean_next = np.empty(mean.shape)
+        # The layout numpy's path gives (that of P): C order, or (n, n, B) memory seen as
+        # (..., n, n) when P comes from the inverse.
+        if covariance.flags.c_contiguous:
+            cov_next = np.empty(covariance.shape)
+            target = cov_next.reshape(size, n, n).transpose(1, 2, 0)
+        else:
+            target = np.empty((n, n, size))
+            cov_next = np.asarray(target.transpose(2, 0, 1)).reshape(covariance.shape)
+        fast.predict_constant_velocity(
+            mean.reshape(size, n),
+            covariance.reshape(size, n, n),
+            float(dt_s),
+            int(a),
+            np.asarray(Q, dtype=np.float64),
+            mean_next.reshape(size, n),
+            target,
+        )
+        return mean_next, cov_next
     mean_next = mean.copy()
     mean_next[..., :a] += dt_s * mean[..., a:]
     cov_next = covariance + Q
