@@ -62,9 +62,9 @@ NETNS := unshare --net --mount
 NETNS_SETUP := ip link set lo up && mount -t tmpfs hullwatch-tmp /tmp
 NETNS_PYTEST := TMPDIR=/var/tmp exec $(PY) -m pytest -q -p no:cacheprovider
 
-# Two pytest workers (pytest-xdist) where the tests are mostly waiting on processes and
-# sockets; each test file stays on one worker so its module-scoped fleet runs once. The faults
-# stage stays serial: its lossy links' short lockstep waits are what it measures.
+# Two pytest workers (pytest-xdist): most tests wait on processes and sockets; each test file
+# stays on one worker so its module-scoped fleet runs once. The real-autopilot stage is serial
+# (PX4 fails over after 0.5 s without a setpoint).
 XDIST := -n 2 --dist loadfile
 
 # The test command of the README: five timed stages (pytest's exit 5, "no tests collected",
@@ -73,7 +73,7 @@ XDIST := -n 2 --dist loadfile
 test: install
 	@for stage in fast integration slow faults autopilot; do \
 	  case $$stage in fast) m="$(FAST)"; x="$(XDIST)";; integration) m="$(INTEGRATION)"; x="$(XDIST)";; \
-	    slow) m="$(SLOW)"; x="$(XDIST)";; faults) m="$(FAULTS)"; x="";; autopilot) m="$(AUTOPILOT)"; x="";; esac; \
+	    slow) m="$(SLOW)"; x="$(XDIST)";; faults) m="$(FAULTS)"; x="$(XDIST)";; autopilot) m="$(AUTOPILOT)"; x="";; esac; \
 	  start=$$(date +%s); \
 	  if [ $$stage != autopilot ]; then \
 	    $(PY) -m pytest -q -p no:cacheprovider $$x -m "$$m"; rc=$$?; \
@@ -97,7 +97,7 @@ test-slow: install
 	$(PY) -m pytest -q $(XDIST) -m "$(SLOW)"
 
 test-faults: install
-	$(PY) -m pytest -q -m "$(FAULTS)"
+	$(PY) -m pytest -q $(XDIST) -m "$(FAULTS)"
 
 # The real-autopilot tests alone, in their private network namespace (root: unshare --net).
 test-autopilots: install
