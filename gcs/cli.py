@@ -74,6 +74,7 @@ def _register(module: str) -> Callable[[Any], None]:
 
 
 _positive_int = cli_values.integer_in(1)
+_north_east = cli_values.north_east
 _positive_float = cli_values.positive_float
 
 
@@ -222,6 +223,24 @@ def build_parser(command: str | None = None) -> OneLineParser:
         choices=["none", "gate", "huber"],
         help="robust range correction (filter.robust; default: the scenario's)",
     )
+    b.add_argument(
+        "--prior",
+        choices=["given", "none"],
+        help="target prior: the scenario's priors, or none (search a disc, fit each vessel from "
+        "the first ranges; filter.prior; default: the scenario's)",
+    )
+    b.add_argument(
+        "--search-centre",
+        type=_north_east,
+        metavar="N,E",
+        help="centre of the search disc [m] with --prior none (filter.search_centre_ne_m)",
+    )
+    b.add_argument(
+        "--search-radius",
+        type=cli_values.positive_float,
+        metavar="M",
+        help="radius of the search disc [m], at most 500 (filter.search_radius_m)",
+    )
     b.add_argument("--out", type=Path, metavar="DIR", help="output folder (default runs/batch-…)")
     b.add_argument(
         "--workers",
@@ -289,6 +308,12 @@ def _configs(args: argparse.Namespace, preset: str | None = None) -> tuple[list[
                 sc = replace(sc, sensor=replace(sc.sensor, outlier_probability=p_out))
             if args.robust:
                 sc = replace(sc, filter=replace(sc.filter, robust=args.robust))
+            if args.prior:
+                sc = replace(sc, filter=replace(sc.filter, prior=args.prior))
+            if args.search_centre is not None:
+                sc = replace(sc, filter=replace(sc.filter, search_centre_ne_m=args.search_centre))
+            if args.search_radius is not None:
+                sc = replace(sc, filter=replace(sc.filter, search_radius_m=args.search_radius))
             configs.append(BatchConfig(scenario=sc, seeds=seeds, vehicle_model=vehicle_model))
     return configs, configs[0].scenario
 

@@ -49,6 +49,14 @@ def finite_float(text: str) -> float:
     return real(text)
 
 
+def north_east(text: str) -> tuple[float, float]:
+    """``N,E``: a horizontal position in metres (two finite numbers)."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NORTH,EAST in metres")
+    return (real(parts[0].strip()), real(parts[1].strip()))
+
+
 def integer_in(
     low: int, high: int | None = None, *, what: str = "", unit: str = ""
 ) -> Callable[[str], int]:

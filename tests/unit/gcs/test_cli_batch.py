@@ -71,6 +71,9 @@ def test_bad_scenario_exits_2_with_one_line_naming_the_key(
         ["--duration", "nan"],
         ["--case", "wobble"],
         ["--target-model", "spherical"],
+        ["--search-centre", "1,x"],
+        ["--search-centre", "1"],
+        ["--prior", "maybe"],
     ],
 )
 def test_bad_flags_exit_2_with_one_line(
@@ -166,10 +169,23 @@ def test_estimation_flags_reach_the_scenario() -> None:
     assert plain.scenario.filter.robust == "none"
 
 
+def test_prior_flags_reach_the_scenario() -> None:
+    from gcs.cli import _configs, build_parser
+
+    flags = ["batch", "--prior", "none", "--search-centre", "120,-90", "--search-radius", "250"]
+    (config, *_), _ = _configs(build_parser().parse_args(flags))
+    f = config.scenario.filter
+    assert f.prior == "none" and f.search_centre_ne_m == (120.0, -90.0)
+    assert f.search_radius_m == 250.0
+    (plain, *_), _ = _configs(build_parser().parse_args(["batch"]))
+    assert plain.scenario.filter.prior == "given"
+
+
 @pytest.mark.parametrize(
     ("flags", "key"),
     [(["--outlier-probability", "1.5"], "outlier_probability"),
-     (["--margin-sigma-gain", "-2"], "margin_sigma_gain")],
+     (["--margin-sigma-gain", "-2"], "margin_sigma_gain"),
+     (["--prior", "none", "--search-radius", "900"], "search_radius_m")],
 )  # fmt: skip
 def test_bad_estimation_flag_is_one_line(
     flags: list[str], key: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
