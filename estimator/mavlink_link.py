@@ -38,6 +38,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # after MAVLINK20 is set
 
 from estimator.core import signing
+from estimator.mavlink_resync import resync_fast
 
 __all__ = [
     "ATTITUDE_MASK_RATES_THRUST",
@@ -71,6 +72,8 @@ _MAV_AUTOPILOT_PX4: Final = 12
 _SET_MESSAGE_INTERVAL: Final = 511
 _REQUEST_MESSAGE: Final = 512
 _MAX_MESSAGES_PER_POLL: Final = 5000
+_MAX_FRAME_BYTES: Final = 280  # a signed MAVLink 2 frame: 10 + 255 + 2 + 13
+_STREAM_READ_BYTES: Final = 65536
 # REQUEST_DATA_STREAM groups covering a message (ArduPilot's grouping).
 _DATA_STREAM_OF: Final[Mapping[str, int]] = {
     "SYS_STATUS": 2,
@@ -158,6 +161,24 @@ def _check_signatures(mav: Any, key: bytes, count: Callable[[str], None]) -> Non
     mav.check_signature = check
 
 
+def _read_greedily(conn: Any) -> None:
+    """Have a pymavlink stream connection read what is waiting in one call.
+
+    pymavlink asks a stream for the bytes its parser needs next: one byte at a time while it
+    looks for a magic byte, so hostile bytes on TCP cost a system call each (about 800 fuzzed
+    datagrams/s). Reading up to 64 KiB, and nothing while a whole frame is buffered (the parser
+    then always returns a message or BAD_DATA), bounds the buffer and parses the same frames.
+    """
+    plain = conn.recv
+
+    def recv(n: int | None = None) -> bytes:
+        if conn.mav.buf_len() >= _MAX_FRAME_BYTES:
+            return b""
+        return bytes(plain(max(n or 0, _STREAM_READ_BYTES)))
+
+    conn.recv = recv
+
+
 def _fields(msg: Any) -> dict[str, Any]:
     return {name: getattr(msg, name) for name in msg.get_fieldnames()}
 
@@ -241,6 +262,9 @@ class MavlinkLink:
         if self._key is not None:
             conn.setup_signing(self._key, sign_outgoing=True, allow_unsigned_callback=None)
             _check_signatures(conn.mav, self._key, self._count)
+        resync_fast(conn.mav)  # junk skipped at C speed, the same messages
+        if isinstance(conn, mavutil.mavtcp):
+            _read_greedily(conn)
         self._conn = conn
         self._opened_s = self._clock()
 

@@ -37,6 +37,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # after MAVLINK20 is set
 
 from estimator.core import signing
+from estimator.mavlink_resync import resync_fast
 
 __all__ = [
     "ARDUCOPTER_MODES",
@@ -565,6 +566,7 @@ class _Link:
             self.connects = 1
 
     def _sign(self, conn: Any) -> None:
+        resync_fast(conn.mav)  # junk skipped at C speed, the same messages (every connection)
         if self._key is not None:
             # A link id per process, so two ground stations are two signing streams.
             conn.setup_signing(

@@ -38,6 +38,7 @@ from typing import Any, Literal
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from estimator.core import signing
+from estimator.mavlink_resync import resync_fast
 
 __all__ = [
     "COMPANION_DEFAULT_RATES_HZ",
@@ -291,6 +292,8 @@ def _new_mav(
     """An encoder (``count`` None) or a parser whose rejected signatures go to ``count``."""
     mav = mavlink2.MAVLink(_NullFile(), srcSystem=srcsystem, srcComponent=srccomponent)
     mav.robust_parsing = True
+    if count is not None:
+        resync_fast(mav)  # a parser: junk skipped at C speed, the same messages
     if key is not None:
         mav.signing.secret_key = key
         mav.signing.sign_outgoing = True

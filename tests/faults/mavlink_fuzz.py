@@ -20,6 +20,7 @@ socket proves it.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import random
@@ -233,6 +234,35 @@ def parse_stream(chunks: Sequence[bytes]) -> tuple[list[Parsed], int]:
     return out, errors
 
 
+@dataclass(frozen=True)
+class StreamRun:
+    """A run of autopilot telemetry fuzz and what a stream parser makes of it."""
+
+    chunks: tuple[bytes, ...]
+    messages: tuple[Parsed, ...]
+    leftover: bytes  # what the parser holds unfinished after the last chunk
+
+    def then(self, tail: Sequence[bytes]) -> list[Parsed]:
+        """The messages of ``tail`` sent after the run (completing what it left unfinished)."""
+        messages, errors = parse_stream([self.leftover, *tail])
+        assert errors == 0
+        return messages
+
+
+@functools.cache
+def telemetry_run(seed: int = 21, n: int = N_DATAGRAMS, sysid: int = 1) -> StreamRun:
+    """``n`` fuzzed datagrams of autopilot ``sysid``'s telemetry, parsed as one stream (once per
+    session: every receiver that keeps a stream — the companion's UDP and TCP links, the monitor,
+    the recorder — gets the same run, so the parse that predicts their counts is paid once)."""
+    datagrams = pool(seed, Sender(sysid, 1, 0, telemetry=True))
+    chunks = tuple(datagrams[j] for j in sequence(seed, datagrams, n))
+    mav = parser(mavutil.mavlink)
+    out: list[Parsed] = []
+    for data in chunks:  # a parser error would reset the parser: the run must have none
+        out.extend(_parsed(m) for m in mav.parse_buffer(data) or [])
+    return StreamRun(chunks, tuple(out), bytes(mav.buf[mav.buf_index :]))
+
+
 def tally(messages: Sequence[Parsed], classify: Callable[[Parsed], str]) -> Counter[str]:
     return Counter(classify(m) for m in messages)
 
@@ -295,6 +325,21 @@ def send_paced(
     end = udp_socket_state(port)
     assert end is not None
     return end[1] - drops0
+
+
+def send_stream(sock: socket.socket, chunks: Sequence[bytes], block_bytes: int = 1 << 18) -> None:
+    """Send ``chunks`` on a connected stream socket in blocks of about ``block_bytes`` (the
+    kernel's flow control paces it: ``sendall`` blocks while the receiver's window is full)."""
+    block: list[bytes] = []
+    size = 0
+    for chunk in chunks:
+        block.append(chunk)
+        size += len(chunk)
+        if size >= block_bytes:
+            sock.sendall(b"".join(block))
+            block, size = [], 0
+    if block:
+        sock.sendall(b"".join(block))
 
 
 def wait_drained(port: int, *, alive: Callable[[], bool], wall_s: float) -> None:

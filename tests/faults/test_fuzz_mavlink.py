@@ -87,9 +87,6 @@ def _counts(text: str) -> dict[str, int]:
     return {k: int(v) for k, v in re.findall(r"'(\w+)': (\d+)", text)}
 
 
-_SIM_GCS_DATAGRAMS = 30_000
-
-
 def test_simulator_links_count_fuzzed_datagrams() -> None:
     n_vehicles = 2
     with running_sim(vehicles=n_vehicles, speedup=2.0) as sim:
@@ -111,10 +108,7 @@ def test_simulator_links_count_fuzzed_datagrams() -> None:
             for address, sysid, seed in links:
                 sender = fz.Sender(255, 190, sysid or 1, telemetry=False)
                 datagrams = fz.pool(seed, sender)
-                # The GCS socket answers most hostile commands (ACK, STATUSTEXT to every peer):
-                # 100,000 took ~35 s there alone; it gets 30,000 within the stage's budget.
-                n = fz.N_DATAGRAMS if sysid is not None else _SIM_GCS_DATAGRAMS
-                order = fz.sequence(seed, datagrams, n)
+                order = fz.sequence(seed, datagrams)
                 per = fz.parse_each(datagrams)
                 expected += _sim_expected([per[j] for j in order], sysid, n_vehicles)
                 drops = fz.send_paced(
@@ -197,12 +191,6 @@ def _autopilot_heartbeat(sysid: int, custom_mode: int, armed: bool) -> bytes:
     return mav.heartbeat_encode(2, 3, 129 if armed else 1, custom_mode, 4).pack(mav)
 
 
-# pymavlink reads a TCP stream in pieces of the bytes its parser asks for, so hostile bytes are
-# parsed about 780 datagrams/s on this 2-core machine (100,000 took 128 s): the TCP link gets
-# 20,000, the same mix.
-_TCP_DATAGRAMS = 20_000
-
-
 class _TcpAutopilot:
     """A TCP server the companion dials (``tcp:``); it accepts every (re)connection, keeps the
     newest, and discards what the companion sends."""
@@ -232,6 +220,12 @@ class _TcpAutopilot:
         if peer is not None:
             with contextlib.suppress(OSError):  # a reconnect in progress
                 peer.sendall(data)
+
+    def send_all(self, chunks: tuple[bytes, ...]) -> None:
+        """The chunks in large blocks, on the connection the fuzz starts on (no reconnect in
+        the middle: the companion hears from its autopilot all along)."""
+        assert self.peer is not None
+        fz.send_stream(self.peer, chunks)
 
     def close(self) -> None:
         self._closed = True
@@ -264,11 +258,9 @@ def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transp
     tcp = _TcpAutopilot() if transport == "tcp" else None
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        seed = 21 if transport == "udp" else 22
-        datagrams = fz.pool(seed, fz.Sender(sysid, 1, 0, telemetry=True))
-        n = fz.N_DATAGRAMS if tcp is None else _TCP_DATAGRAMS
-        chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, n)]
-        expected = _link_expected(fz.parse_stream(chunks)[0], sysid)
+        run = fz.telemetry_run(sysid=sysid)
+        chunks = run.chunks
+        expected = _link_expected(list(run.messages), sysid)
         hello, bye = _autopilot_heartbeat(sysid, 0, False), _autopilot_heartbeat(sysid, 4, True)
 
         def send(data: bytes) -> None:
@@ -293,8 +285,7 @@ def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transp
         assert watcher.latest(sysid)["mode"] == 0
         started = time.monotonic()
         if tcp is not None:
-            for chunk in chunks:
-                tcp.send(chunk)
+            tcp.send_all(chunks)
         else:
             drops = fz.send_paced(
                 ("127.0.0.1", fleet.companion_base), chunks, alive=proc.alive, wall_s=90
@@ -335,11 +326,7 @@ def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transp
             if key != "received":
                 assert got[key] == want[key], (key, dict(got), dict(want))
         assert 1 <= got["received"] - want["received"] <= beats[0], (dict(got), dict(want))
-        bad = got["bad_data"] - before["bad_data"]
-        if tcp is None:
-            _assert_bad_data(bad, expected["bad_data"])
-        else:  # pymavlink reads a stream a frame's bytes at a time: more, smaller BAD_DATA
-            assert bad >= expected["bad_data"], (bad, dict(expected))
+        _assert_bad_data(got["bad_data"] - before["bad_data"], expected["bad_data"])
         assert got.get("recv_error", 0) == 0
         assert status["dropped"].get("telemetry_value", 0) > 0, status["dropped"]
         print(f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
@@ -361,12 +348,6 @@ def _discard(sock: socket.socket) -> None:
 # --------------------------------------------------------------------------- monitor, recorder
 
 
-# The ground-station client parses and handles every frame in pure Python: about 2,000 frames/s
-# for the monitor on this loaded 2-core machine (100,000 datagrams, 116,000 frames, were not
-# through in 60 s): the monitor and the recorder get 30,000 datagrams each, the same mix.
-_GCS_DATAGRAMS = 30_000
-
-
 def _gcs_expected(messages: list[fz.Parsed]) -> Counter[str]:
     """What a ground-station client (gcs/mavlink_client.py) counts: every frame but BAD_DATA is
     a frame (forwarded, recorded), ids outside the dialect also count as ``unknown_id``."""
@@ -380,6 +361,14 @@ def _gcs_expected(messages: list[fz.Parsed]) -> Counter[str]:
         if m.name.startswith("UNKNOWN"):
             out["unknown_id"] += 1
     return out
+
+
+def _around(run: fz.StreamRun, before: list[bytes], after: list[bytes]) -> list[fz.Parsed]:
+    """The messages of ``before`` (whole frames: the parser is clean after them), the run and
+    ``after``, parsed as one stream."""
+    head, errors = fz.parse_stream(before)
+    assert errors == 0
+    return head + list(run.messages) + run.then(after)
 
 
 def _gcs_proc(*argv: str) -> subprocess.Popen[str]:
@@ -408,9 +397,8 @@ def _vehicle_heartbeat(sysid: int, armed: bool) -> bytes:
 
 def test_monitor_counts_fuzzed_datagrams() -> None:
     port = free_ports(1)[0]
-    seed = 31
-    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
-    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
+    run = fz.telemetry_run()
+    chunks = run.chunks
     hello, bye = _vehicle_heartbeat(99, False), _vehicle_heartbeat(98, True)
     proc = _gcs_proc("monitor", "--json", "--no-zenoh", "--interval", "0.2",
                      "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{port}")  # fmt: skip
@@ -465,9 +453,7 @@ def test_monitor_counts_fuzzed_datagrams() -> None:
         reader.join(timeout=5)
         udp.close()
     assert "Traceback" not in err, err
-    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
-    assert errors == 0
-    want = _gcs_expected(messages)
+    want = _gcs_expected(_around(run, [hello] * hellos, [bye] * byes))
     counters = snap["mavlink_counters"]
     frames = snap["links"][0]["frames"]
     # Snapshots are taken between polls: the last HEARTBEATs may still be on their way.
@@ -481,10 +467,9 @@ def test_monitor_counts_fuzzed_datagrams() -> None:
 
 def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
     port = free_ports(1)[0]
-    seed = 41
-    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
-    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
-    fuzz_bytes = _gcs_expected(fz.parse_stream(chunks)[0])["tlog_bytes"]
+    run = fz.telemetry_run()
+    chunks = run.chunks
+    fuzz_bytes = _gcs_expected(list(run.messages))["tlog_bytes"]
     tlog = tmp_path / "mavlink.tlog"
     proc = _gcs_proc("record", str(tmp_path), "--no-zenoh", "--mavlink",
                      f"udpin:127.0.0.1:{port}")  # fmt: skip
@@ -526,9 +511,7 @@ def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
         out, err = _stop(proc)
         udp.close()
     assert proc.returncode == 0 and "Traceback" not in err, err
-    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
-    assert errors == 0
-    want = _gcs_expected(messages)
+    want = _gcs_expected(_around(run, [hello] * hellos, [bye] * byes))
     summary = out.strip().splitlines()[-1]
     match = re.search(r"(\d+) packets .*bad data (\d+), unknown ids (\d+)", summary)
     assert match, summary
