@@ -20,6 +20,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -87,25 +88,38 @@ def _counts(text: str) -> dict[str, int]:
     return {k: int(v) for k, v in re.findall(r"'(\w+)': (\d+)", text)}
 
 
-def test_simulator_links_count_fuzzed_datagrams() -> None:
+def _concurrently(*bodies: Callable[[], str]) -> None:
+    """Run the bodies (each fuzzing its own processes) in threads; print their lines, raise the
+    first failure. The receivers are separate processes: two of them use both cores."""
+    with ThreadPoolExecutor(len(bodies)) as pool:
+        futures = [pool.submit(body) for body in bodies]
+        lines = [f.result() for f in futures]
+    print("\n".join(lines))
+
+
+def _fuzz_simulator(links: str) -> str:
+    """One simulator (2 vehicles) fuzzed on its two vehicles' companion links (``links`` =
+    "vehicles") or on its shared GCS socket ("gcs"): 100,000 datagrams on each."""
     n_vehicles = 2
     with running_sim(vehicles=n_vehicles, speedup=2.0) as sim:
         sources = _sim_sources("".join(sim.output))
         assert sorted(sources) == [1, 2], "".join(sim.output)
-        comps = [companion_client(sim, i) for i in range(n_vehicles)]
-        gcs = gcs_client(sim)
-        try:
-            # Control: the links answer before the fuzz.
-            for i, c in enumerate(comps):
-                c.wait_type("HEARTBEAT", sysid=i + 1)
-            expected: Counter[str] = Counter()
-            links: list[tuple[tuple[str, int], int | None, int]] = [
+        if links == "vehicles":
+            clients = [companion_client(sim, i) for i in range(n_vehicles)]
+            plan: list[tuple[tuple[str, int], int | None, int]] = [
                 (("127.0.0.1", sources[1]), 1, 11),
                 (("127.0.0.1", sources[2]), 2, 12),
-                (("127.0.0.1", sim.gcs_bind), None, 13),
             ]
+        else:
+            clients = [gcs_client(sim)]
+            plan = [(("127.0.0.1", sim.gcs_bind), None, 13)]
+        try:
+            # Control: the links answer before the fuzz.
+            for i, c in enumerate(clients):
+                c.wait_type("HEARTBEAT", sysid=i + 1)
+            expected: Counter[str] = Counter()
             started = time.monotonic()
-            for address, sysid, seed in links:
+            for address, sysid, seed in plan:
                 sender = fz.Sender(255, 190, sysid or 1, telemetry=False)
                 datagrams = fz.pool(seed, sender)
                 order = fz.sequence(seed, datagrams)
@@ -115,44 +129,46 @@ def test_simulator_links_count_fuzzed_datagrams() -> None:
                     address,
                     [datagrams[j] for j in order],
                     alive=lambda: sim.proc.poll() is None,
-                    wall_s=60,
+                    wall_s=120,
                 )
                 assert drops == 0, f"the kernel dropped {drops} datagrams to {address}"
             fuzz_s = time.monotonic() - started
-            # A valid command on every link still works after the fuzz.
-            for i, c in enumerate(comps):
-                _drain(c, sim.companion_base + i)
-                # Replies to the fuzz's own hostile REQUEST_MESSAGEs may still be on their way.
+            # A valid command on every link still works after the fuzz (the GCS socket: to
+            # each vehicle). Replies to the fuzz's own hostile REQUEST_MESSAGEs may still be on
+            # their way: up to three tries.
+            targets = [(c, i + 1, sim.companion_base + i) for i, c in enumerate(clients)]
+            if links == "gcs":
+                targets = [(clients[0], sysid, sim.gcs_target) for sysid in (1, 2)]
+            for c, sysid, port in targets:
+                _drain(c, port)
                 for _ in range(3):
-                    ack = c.command(i + 1, 512, 148, wall_s=15)
+                    ack = c.command(sysid, 512, 148, wall_s=15)
                     if ack.result == 0:
                         break
                 assert ack.result == 0
-                c.wait_type("AUTOPILOT_VERSION", sysid=i + 1)
-            for sysid in (1, 2):
-                _drain(gcs, sim.gcs_target)
-                for _ in range(3):
-                    ack = gcs.command(sysid, 512, 148, wall_s=15)
-                    if ack.result == 0:
-                        break
-                assert ack.result == 0
+                if links == "vehicles":
+                    c.wait_type("AUTOPILOT_VERSION", sysid=sysid)
         finally:
-            for c in comps:
+            for c in clients:
                 c.close()
-            gcs.close()
         assert sim.proc.poll() is None, "simulator died"
     out = "".join(sim.output)
     stop = [ln for ln in out.splitlines() if "stopped at" in ln][-1]
     inputs = [ln for ln in out.splitlines() if "MAVLink input" in ln][-1]
     got = Counter(_counts(stop.split("dropped", 1)[1])) + Counter(_counts(inputs))
-    # The valid commands after the fuzz (and HEARTBEATs from the two clients) come on top.
+    # The valid commands after the fuzz (and HEARTBEATs from the clients) come on top.
     extra = got["received"] - expected["received"]
     assert 0 < extra < 200, (got, expected)
     for key in ("dropped_bad_crc", "dropped_bad_length", "dropped_garbage", "dropped_unknown_id",
                 "dropped_other_sysid", "dropped_parser_error"):  # fmt: skip
         assert got[key] == expected[key], (key, got, expected)
     assert 0 < got["datagrams"] - expected["datagrams"] <= extra, (got, expected)
-    print(f"simulator: {expected['datagrams']} datagrams in {fuzz_s:.1f} s; {dict(expected)}")
+    n = expected["datagrams"]
+    return f"simulator {links}: {n} datagrams in {fuzz_s:.1f} s; {dict(expected)}"
+
+
+def test_simulator_links_count_fuzzed_datagrams() -> None:
+    _concurrently(lambda: _fuzz_simulator("vehicles"), lambda: _fuzz_simulator("gcs"))
 
 
 # --------------------------------------------------------------------------- the companion
@@ -250,15 +266,22 @@ def _settled(watcher: StatusWatcher, sysid: int, key: str) -> dict[str, Any]:
     return box[-1]
 
 
-@pytest.mark.parametrize("transport", ["udp", "tcp"])
-def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transport: str) -> None:
-    sysid = 1
+def test_companion_autopilot_links_count_fuzzed_datagrams(tmp_path: Path) -> None:
+    """A companion on UDP and one on TCP, fuzzed at once with the same 100,000 datagrams."""
+    run = fz.telemetry_run()
+    _concurrently(
+        lambda: _fuzz_companion(tmp_path / "udp", "udp", run),
+        lambda: _fuzz_companion(tmp_path / "tcp", "tcp", run),
+    )
+
+
+def _fuzz_companion(tmp_path: Path, transport: str, run: fz.StreamRun) -> str:
+    sysid = 1  # the telemetry run's autopilot
     fleet = Fleet.allocate(tmp_path / "run", 1)
     watcher = StatusWatcher(fleet, hub=True)
     tcp = _TcpAutopilot() if transport == "tcp" else None
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        run = fz.telemetry_run(sysid=sysid)
         chunks = run.chunks
         expected = _link_expected(list(run.messages), sysid)
         hello, bye = _autopilot_heartbeat(sysid, 0, False), _autopilot_heartbeat(sysid, 4, True)
@@ -329,8 +352,8 @@ def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transp
         _assert_bad_data(got["bad_data"] - before["bad_data"], expected["bad_data"])
         assert got.get("recv_error", 0) == 0
         assert status["dropped"].get("telemetry_value", 0) > 0, status["dropped"]
-        print(f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
-              f"{fuzz_s:.1f} s; {dict(got)}; dropped {status['dropped']}")  # fmt: skip
+        return (f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
+                f"{fuzz_s:.1f} s; {dict(got)}; dropped {status['dropped']}")  # fmt: skip
     finally:
         watcher.close()
         fleet.stop_all()
@@ -395,9 +418,14 @@ def _vehicle_heartbeat(sysid: int, armed: bool) -> bytes:
     return _autopilot_heartbeat(sysid, 4 if armed else 0, armed)
 
 
-def test_monitor_counts_fuzzed_datagrams() -> None:
-    port = free_ports(1)[0]
+def test_ground_station_clients_count_fuzzed_datagrams(tmp_path: Path) -> None:
+    """The monitor and the recorder, fuzzed at once with the same 100,000 datagrams."""
     run = fz.telemetry_run()
+    _concurrently(lambda: _fuzz_monitor(run), lambda: _fuzz_recorder(tmp_path, run))
+
+
+def _fuzz_monitor(run: fz.StreamRun) -> str:
+    port = free_ports(1)[0]
     chunks = run.chunks
     hello, bye = _vehicle_heartbeat(99, False), _vehicle_heartbeat(98, True)
     proc = _gcs_proc("monitor", "--json", "--no-zenoh", "--interval", "0.2",
@@ -462,11 +490,10 @@ def test_monitor_counts_fuzzed_datagrams() -> None:
     _assert_bad_data(counters.get("bad_data", 0), want["bad_data"])
     assert counters.get("recv_errors", 0) == 0, counters
     assert counters.get("invalid_values", 0) > 0, counters  # NaN positions, 214° latitudes
-    print(f"monitor: {len(chunks)} in {fuzz_s:.1f} s; frames {frames}, {counters}")
+    return f"monitor: {len(chunks)} in {fuzz_s:.1f} s; frames {frames}, {counters}"
 
 
-def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
-    port = free_ports(1)[0]
+def _fuzz_recorder(tmp_path: Path, run: fz.StreamRun) -> str:
     run = fz.telemetry_run()
     chunks = run.chunks
     fuzz_bytes = _gcs_expected(list(run.messages))["tlog_bytes"]
@@ -520,4 +547,4 @@ def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
     assert unknown == want["unknown_id"], (summary, dict(want))
     assert tlog.stat().st_size == want["tlog_bytes"]
     _assert_bad_data(bad, want["bad_data"])
-    print(f"recorder: {len(chunks)} in {fuzz_s:.1f} s; {summary}")
+    return f"recorder: {len(chunks)} in {fuzz_s:.1f} s; {summary}"
