@@ -494,7 +494,7 @@ def _fuzz_monitor(run: fz.StreamRun) -> str:
 
 
 def _fuzz_recorder(tmp_path: Path, run: fz.StreamRun) -> str:
-    run = fz.telemetry_run()
+    port = free_ports(1)[0]
     chunks = run.chunks
     fuzz_bytes = _gcs_expected(list(run.messages))["tlog_bytes"]
     tlog = tmp_path / "mavlink.tlog"
