@@ -374,6 +374,14 @@ class Publisher(Declaration):
         super().__init__(bus, publisher, key)
         self._publisher = publisher
 
+    def matched(self) -> bool:
+        """Whether a subscriber matches the key now (what is put before that reaches nobody);
+        True where zenoh cannot tell."""
+        try:
+            return bool(self._publisher.matching_status.matching)
+        except (zenoh.ZError, AttributeError):
+            return True
+
     def put(self, payload: bytes) -> None:
         """Publish ``payload``; raise :class:`BusError` if the session is closed."""
         try:

@@ -244,9 +244,11 @@ class Simulator:
             self.zenoh.publish_epoch(k=k, t_s=t, epoch_unix_s=self.epoch_unix_s)
 
     def dropped(self) -> dict[str, int]:
-        """Counts of dropped input by reason (endpoint and runtime)."""
+        """Counts of dropped input by reason (endpoint, runtime and Zenoh side)."""
         counts = {k: v for k, v in self.endpoint.counters.items() if k.startswith("dropped")}
         counts.update({k: v for k, v in self.counters.items() if k.startswith("dropped")})
+        if self.zenoh is not None:  # malformed Zenoh payloads (clock)
+            counts.update(self.zenoh.rejected())
         return counts
 
     def _report_drops(self) -> None:

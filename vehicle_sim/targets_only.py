@@ -142,11 +142,8 @@ class TargetsOnly:
 
     def dropped(self) -> dict[str, int]:
         """Counts of dropped input by reason."""
-        counts = {
-            k: v
-            for k, v in self.zenoh.counts().items()
-            if "invalid" in k or k.startswith("dropped")
-        }
+        counts = {k: v for k, v in self.zenoh.counts().items() if k.startswith("dropped")}
+        counts.update(self.zenoh.rejected())
         counts.update({k: v for k, v in self.counters.items() if k.startswith("dropped")})
         return counts
 

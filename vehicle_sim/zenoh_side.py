@@ -176,6 +176,12 @@ class ZenohSide:
         with self._lock:
             return dict(self.counters)
 
+    def rejected(self) -> dict[str, int]:
+        """The payloads received and rejected, by key kind and reason (``clock_invalid_length``,
+        ``pose_invalid``, …): what the runtimes report with their dropped input."""
+        with self._lock:
+            return {k: v for k, v in self.counters.items() if "invalid" in k}
+
     # ------------------------------------------------------------------ callbacks (zenoh threads)
 
     def _on_alive(self, key: str, alive: bool) -> None:
@@ -197,7 +203,7 @@ class ZenohSide:
             message = decode_sample(key, payload, fleet=self.fleet, expected_type=ClockMessage)
         except WireError as exc:
             with self._lock:
-                self._count(f"clock_{exc.reason}")
+                self._count(f"clock_invalid_{exc.reason}")
             return
         if message.kind is not ClockKind.ACK:
             return

@@ -1,14 +1,26 @@
-"""Malformed payloads on every Zenoh key a companion subscribes to (dekf, gamma, pose, ranges,
-clock; cmd queries): truncated, extended to absurd sizes, wrong version, another fleet, another
-message type on the key, NaN/±Inf in every float slot, duplicate target ids, out-of-bounds ranges
-and random bytes. Every one is rejected and counted (``dropped.invalid`` in the status), the
-companion keeps running, and it still answers and publishes afterwards."""
+"""Malformed payloads on every Zenoh key a process subscribes to: the companion (dekf, gamma,
+pose, ranges, the fleet's and the peers' clocks; cmd queries), the simulator (``--targets-only``:
+the clocks and the poses) and the monitor (status, truth). Truncated, extended to absurd sizes,
+wrong version, another fleet, another message type on the key, NaN/±Inf in every float slot
+(and in a status's JSON), duplicate target ids, out-of-bounds ranges and random bytes: 100,000
+on each key. Every one is rejected and counted (the companion's ``dropped.invalid``, the
+simulator's drop report, the monitor's ``invalid_zenoh_messages``), each process keeps running,
+and the companion still answers and publishes afterwards. The companion is flooded while the
+simulator and then the monitor are (each on its own Zenoh network): two receivers at a time."""
 
 from __future__ import annotations
 
+import ast
+import json
+import re
+import socket
 import struct
+import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -18,29 +30,50 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "integration"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "property"))
 
 from companion_testkit import Fleet, StatusWatcher, wait_for
+from sim_testkit import REPO, free_ports, start_sim
 from test_property_wire import HEADER_SIZE, float_slots, seed_messages
 
 from estimator import wire
+from estimator.peer_bus import PeerBus, ZenohOptions
 from estimator.wire import (
     ClockMessage,
     DekfMessage,
     GammaMessage,
     PoseMessage,
     RangesMessage,
+    StatusMessage,
+    TruthMessage,
     encode,
     key_clock,
+    key_clock_uav,
     key_cmd,
     key_dekf,
     key_gamma,
     key_pose,
     key_ranges,
+    key_status,
+    key_truth,
 )
 
 pytestmark = [pytest.mark.timeout(240)]
 
 FLEET = "default"
-N_PER_KEY = 50_000  # 100,000 per key took 95 s here: the 4-minute budget of tests/faults
+N_PER_KEY = 100_000
+# A query is a round trip (about 5,000/s with 8 in flight here): 100,000 would add ~20 s to the
+# longest flood, so the queryable gets 20,000.
+N_QUERIES = 20_000
+_QUERY_THREADS = 8  # queries in flight at once (each waits for its reply)
 BAD_FLOATS = (float("nan"), float("inf"), float("-inf"))
+
+
+def _float_slots(message: wire.Message) -> list[int]:
+    """Byte offsets of every float64 of an encoded message (the truth's arrays included)."""
+    if not isinstance(message, TruthMessage):
+        return float_slots(message)
+    m, n = message.target_ids.shape[0], message.vehicle_sysids.shape[0]
+    targets = HEADER_SIZE + 4 + 4 * m
+    vehicles = targets + 8 * 6 * m + 2 * n
+    return [18, *range(targets, targets + 48 * m, 8), *range(vehicles, vehicles + 48 * n, 8)]
 
 
 def _malformed(rng: np.random.Generator, kind: type, pool_size: int = 3000) -> list[bytes]:
@@ -69,9 +102,13 @@ def _malformed(rng: np.random.Generator, kind: type, pool_size: int = 3000) -> l
             out.append(bytes(data))
         elif choice == 4:  # another message type on this key
             out.append(foreign[int(rng.integers(len(foreign)))])
+        elif choice == 5 and kind is StatusMessage:  # NaN / ±Inf in the JSON body
+            bad = (b"NaN", b"Infinity", b"-Infinity")[int(rng.integers(3))]
+            body = b'{"mode": "GUIDED", "sigma_m": [' + bad + b", 2.5]}"
+            out.append(payload[:HEADER_SIZE] + struct.pack("<I", len(body)) + body)
         elif choice == 5:  # NaN / ±Inf in a float slot (t_s included)
             data = bytearray(payload)
-            slot = int(rng.choice(float_slots(seeds[i])))
+            slot = int(rng.choice(_float_slots(seeds[i])))
             struct.pack_into("<d", data, slot, BAD_FLOATS[int(rng.integers(3))])
             out.append(bytes(data))
         elif choice == 6:  # random bytes, or a valid header in front of random bytes
@@ -100,10 +137,51 @@ def _invalid(watcher: StatusWatcher) -> int:
     return int(watcher.latest(1).get("dropped", {}).get("invalid", 0))
 
 
-def test_companion_counts_every_malformed_zenoh_payload(tmp_path: Path) -> None:
+def _flood(bus: PeerBus, key: str, pool: list[bytes], n: int = N_PER_KEY) -> None:
+    """``n`` payloads of ``pool`` on ``key``, back to back (a blocking publisher: Zenoh's
+    congestion control paces the loop by the subscriber, nothing is dropped on the way)."""
+    pub = bus.publisher(key, drop_if_congested=False)
+    wait_for(pub.matched, 30, f"a subscriber of {key}")
+    put = pub.put
+    for j in range(n):
+        put(pool[j % len(pool)])
+
+
+def _control(bus: PeerBus, key: str, count: Callable[[], int], what: str) -> int:
+    """Once a subscriber matches ``key``, one malformed payload, counted (so a count that stays
+    is not a lost route); the count it leaves."""
+    pub = bus.publisher(key, drop_if_congested=False)
+    wait_for(pub.matched, 30, f"the {what}'s subscriber")
+    pub.put(b"junk")
+    wait_for(lambda: count() >= 1, 30, f"the first {what} count")
+    return 1
+
+
+def _concurrently(*bodies: Callable[[], str]) -> None:
+    """Run the bodies (each flooding its own process on its own Zenoh network) in threads;
+    print their lines, raise the first failure."""
+    with ThreadPoolExecutor(len(bodies)) as pool:
+        futures = [pool.submit(body) for body in bodies]
+        lines = [f.result() for f in futures]
+    print("\n".join(lines))
+
+
+def test_every_subscriber_counts_every_malformed_zenoh_payload(tmp_path: Path) -> None:
+    """The companion, the simulator (``--targets-only``: clock and pose) and the monitor
+    (status, truth), flooded at once, 100,000 malformed payloads on each of their keys."""
+    rng = np.random.default_rng(20261216)
+    kinds = (DekfMessage, GammaMessage, PoseMessage, RangesMessage, ClockMessage, StatusMessage,
+             TruthMessage)  # fmt: skip
+    pools = {kind: _malformed(rng, kind) for kind in kinds}
+    _concurrently(
+        lambda: _companion(tmp_path, pools, np.random.default_rng(7)),
+        lambda: f"{_simulator(pools)}\n{_monitor(pools)}",
+    )
+
+
+def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Generator) -> str:
     fleet = Fleet.allocate(tmp_path / "run", 1)
     watcher = StatusWatcher(fleet, hub=True)
-    rng = np.random.default_rng(20261216)
     keys = [
         (key_dekf(FLEET, 2), DekfMessage),
         # On the key of the seed's sender (1), so a body is rejected for what is wrong in it.
@@ -111,47 +189,41 @@ def test_companion_counts_every_malformed_zenoh_payload(tmp_path: Path) -> None:
         (key_pose(FLEET, 1), PoseMessage),
         (key_ranges(FLEET, 1), RangesMessage),
         (key_clock(FLEET), ClockMessage),
+        (key_clock_uav(FLEET, 2), ClockMessage),  # a peer's epochs
     ]
-    pools = {key: _malformed(rng, kind) for key, kind in keys}
     figures: list[str] = []
     try:
         proc = fleet.start_companion(1, ["--mavlink", fleet.mavlink_url(1)])
         wait_for(lambda: bool(watcher.latest(1)), 30, "the companion's status")
-        # Control: one malformed payload is counted (so a count that stays is not a lost link).
-        pub0 = watcher.bus.publisher(keys[0][0], drop_if_congested=False)
-        junk = [0]
-
-        def first_counted() -> bool:
-            if _invalid(watcher) >= 1:
-                return True
-            pub0.put(b"junk")
-            junk[0] += 1
-            return False
-
-        wait_for(first_counted, 20, "the first count")
-        sent = junk[0]
-        wait_for(lambda: _invalid(watcher) == sent, 10, "the control payloads counted")
+        sent = _control(watcher.bus, keys[0][0], lambda: _invalid(watcher), "companion")
         for key, kind in keys:
-            pool = pools[key]
-            pub = watcher.bus.publisher(key, drop_if_congested=False)
             started = time.monotonic()
-            for j in range(N_PER_KEY):
-                pub.put(pool[j % len(pool)])
+            _flood(watcher.bus, key, pools[kind])
             sent += N_PER_KEY
-            wait_for(
-                lambda n=sent: _invalid(watcher) >= n or not proc.alive(), 120, f"{key} counted"
-            )
+            try:
+                wait_for(lambda n=sent: _invalid(watcher) >= n or not proc.alive(), 60, key)
+            except AssertionError:
+                raise AssertionError(f"{key}: {_invalid(watcher)} of {sent} counted") from None
             assert proc.alive(), proc.output()[-3000:]
-            figures.append(f"{kind.__name__} {time.monotonic() - started:.1f} s")
+            figures.append(f"{key.rsplit('/', 2)[-1]} {time.monotonic() - started:.1f} s")
         # cmd: malformed queries, each answered with a refusal and counted.
+        started = time.monotonic()
         cmd = key_cmd(FLEET, 1)
-        n_cmd = 2000
-        for j in range(n_cmd):
-            bad = rng.bytes(int(rng.integers(0, 300))) if j % 2 else b"\x00\x01" + bytes(j % 7)
-            replies = watcher.bus.query(cmd, bad, timeout_s=5.0)
-            assert replies and not wire.decode_reply(replies[0]).accepted
-        sent += n_cmd
+        bad = [
+            rng.bytes(int(rng.integers(0, 300))) if j % 2 else b"\x00\x01" + bytes(j % 7)
+            for j in range(200)
+        ]
+
+        def ask(j: int) -> bool:
+            replies = watcher.bus.query(cmd, bad[j % len(bad)], timeout_s=5.0)
+            return bool(replies) and not wire.decode_reply(replies[0]).accepted
+
+        with ThreadPoolExecutor(_QUERY_THREADS) as pool:
+            refused = sum(pool.map(ask, range(N_QUERIES), chunksize=64))
+        assert refused == N_QUERIES
+        sent += N_QUERIES
         wait_for(lambda: _invalid(watcher) >= sent, 30, "the cmd queries counted")
+        figures.append(f"cmd {time.monotonic() - started:.1f} s")
         status = watcher.latest(1)
         assert status["dropped"]["invalid"] == sent, (status["dropped"], sent)
         # Still at work: it answers a valid command and keeps publishing its status.
@@ -160,7 +232,102 @@ def test_companion_counts_every_malformed_zenoh_payload(tmp_path: Path) -> None:
         count = len(watcher.history(1))
         wait_for(lambda: len(watcher.history(1)) >= count + 2, 10, "statuses after the flood")
         assert proc.alive()
-        print(f"companion zenoh: {sent} payloads; {', '.join(figures)}; {status['dropped']}")
+        return f"companion: {sent} payloads; {', '.join(figures)}; {status['dropped']}"
     finally:
         watcher.close()
         fleet.stop_all()
+
+
+def _sim_report(output: str) -> tuple[int, dict[str, int]]:
+    """The last drop report of a ``--targets-only`` simulator: (total, counts by reason)."""
+    reports = re.findall(r"dropped \d+ bad messages \(total (\d+)\): (\{.*\})", output)
+    if not reports:
+        return 0, {}
+    total, counts = reports[-1]
+    return int(total), ast.literal_eval(counts)
+
+
+def _simulator(pools: dict[type, list[bytes]]) -> str:
+    """``--targets-only`` subscribes to the fleet's clock, the companions' clocks (ACKs) and
+    their poses; it reports its drops every few seconds (a warning) and when it stops."""
+    port = free_ports(1, socket.SOCK_STREAM)[0]
+    sim = start_sim(vehicles=2, zenoh=True, extra=["--targets-only", "--fleet", FLEET,
+                    "--zenoh-listen", f"tcp/127.0.0.1:{port}"])  # fmt: skip
+    bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",)))
+    keys = [
+        (key_clock(FLEET), ClockMessage),
+        (key_clock_uav(FLEET, 2), ClockMessage),
+        (key_pose(FLEET, 1), PoseMessage),
+    ]
+    try:
+
+        def total() -> int:
+            assert sim.proc.poll() is None, "".join(sim.output)[-3000:]
+            return _sim_report("".join(sim.output))[0]
+
+        sent = _control(bus, keys[0][0], total, "simulator")
+        started = time.monotonic()
+        for key, kind in keys:
+            _flood(bus, key, pools[kind])
+        sent += len(keys) * N_PER_KEY
+        try:
+            wait_for(lambda: total() >= sent, 60, "the simulator's drop report")
+        except AssertionError:
+            raise AssertionError(f"{_sim_report(''.join(sim.output))} of {sent}") from None
+        flood_s = time.monotonic() - started
+    finally:
+        bus.close()
+        out = sim.stop()
+    match = re.search(r"stopped at t = [0-9.]+ s; dropped (\{.*\})", out)
+    assert match, out[-3000:]
+    counts: dict[str, int] = ast.literal_eval(match.group(1))
+    clock = sum(v for k, v in counts.items() if k.startswith("clock_invalid_"))
+    assert clock == 2 * N_PER_KEY + (sent - len(keys) * N_PER_KEY), counts
+    assert counts.get("pose_invalid", 0) == N_PER_KEY, counts
+    assert sum(counts.values()) == sent, (counts, sent)
+    assert "Traceback" not in out, out[-3000:]
+    return f"simulator: {sent} payloads in {flood_s:.1f} s; {counts}"
+
+
+def _monitor(pools: dict[type, list[bytes]]) -> str:
+    """The monitor subscribes to every status and the truth; its JSON snapshot counts what it
+    rejected (``invalid_zenoh_messages``)."""
+    hub = f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM)[0]}"
+    bus = PeerBus(ZenohOptions(listen=(hub,)))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gcs", "monitor", "--json", "--interval", "0.2",
+         "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{free_ports(1)[0]}",
+         "--fleet", FLEET, "--zenoh-connect", hub],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    latest: list[int] = [0]
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            latest[0] = int(json.loads(line)["summary"]["invalid_zenoh_messages"])
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    keys = [(key_status(FLEET, 2), StatusMessage), (key_truth(FLEET), TruthMessage)]
+    try:
+
+        def invalid() -> int:
+            assert proc.poll() is None, "the monitor exited"
+            return latest[0]
+
+        sent = _control(bus, keys[0][0], invalid, "monitor")
+        started = time.monotonic()
+        for key, kind in keys:
+            _flood(bus, key, pools[kind])
+        sent += len(keys) * N_PER_KEY
+        wait_for(lambda: invalid() >= sent, 60, "the monitor's count")
+        flood_s = time.monotonic() - started
+        assert invalid() == sent, (latest[0], sent)
+    finally:
+        bus.close()
+        proc.terminate()
+        _, err = proc.communicate(timeout=15)
+        reader.join(timeout=5)
+    assert "Traceback" not in err, err
+    return f"monitor: {sent} payloads in {flood_s:.1f} s"
