@@ -4,6 +4,11 @@ The simulator (each vehicle's companion link and the shared GCS socket), the com
 autopilot link (UDP and TCP), the monitor and the recorder. Each receiver keeps running, counts
 exactly what pymavlink makes of the datagrams (computed here with pymavlink: see
 ``mavlink_fuzz``), the kernel dropped none of them, and a valid message afterwards takes effect.
+
+Every receiver is a real process on real sockets, and parsing hostile bytes is what bounds a
+run: two receivers are fuzzed at a time (two simulators; the UDP and the TCP companion; the
+monitor and the recorder), one on each core, and the four stream receivers get the same
+telemetry run, whose expected counts are parsed once.
 """
 
 from __future__ import annotations

@@ -69,12 +69,14 @@ def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
 
 
 @contextlib.contextmanager
-def _router(directory: Path, config_text: str) -> Iterator[str]:
-    """``hullwatch-gcs router`` with ``config_text`` on a free port, its dictionary written
-    beside it under the name the example reads; yields its endpoint."""
+def _router(
+    directory: Path, config_text: str, *, endpoint: str | None = None, security: str = "usrpwd"
+) -> Iterator[str]:
+    """``hullwatch-gcs router`` with ``config_text`` on ``endpoint`` (a free TCP port), its
+    dictionary written beside it under the name the example reads; yields its endpoint."""
     (directory / "router-acl.json5").write_text(config_text)
     write_dictionary(directory / "fleet-users.txt", USERS)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = endpoint or f"tcp/127.0.0.1:{_free_port()}"
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
     log_path = directory / "router.log"
     log = log_path.open("w")
@@ -88,7 +90,7 @@ def _router(directory: Path, config_text: str) -> Iterator[str]:
             lambda: "listening on" in log_path.read_text() or proc.poll() is not None, 15, "router"
         )
         assert proc.poll() is None, log_path.read_text()
-        assert "security: usrpwd" in log_path.read_text()
+        assert f"security: {security})" in log_path.read_text(), log_path.read_text()
         yield endpoint
     finally:
         _stop(proc)
