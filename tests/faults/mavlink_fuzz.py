@@ -241,6 +241,14 @@ class StreamRun:
     chunks: tuple[bytes, ...]
     messages: tuple[Parsed, ...]
     leftover: bytes  # what the parser holds unfinished after the last chunk
+    # chunk count → (messages parsed by then, what the parser held unfinished), every 10,000
+    checkpoints: dict[int, tuple[int, bytes]]
+
+    def prefix(self, n: int) -> StreamRun:
+        """The run's first ``n`` chunks (a multiple of 10,000) and what the parser made of them."""
+        count, leftover = self.checkpoints[n]
+        marks = {k: v for k, v in self.checkpoints.items() if k <= n}
+        return StreamRun(self.chunks[:n], self.messages[:count], leftover, marks)
 
     def then(self, tail: Sequence[bytes]) -> list[Parsed]:
         """The messages of ``tail`` sent after the run (completing what it left unfinished)."""
@@ -258,9 +266,12 @@ def telemetry_run(seed: int = 21, n: int = N_DATAGRAMS, sysid: int = 1) -> Strea
     chunks = tuple(datagrams[j] for j in sequence(seed, datagrams, n))
     mav = parser(mavutil.mavlink)
     out: list[Parsed] = []
-    for data in chunks:  # a parser error would reset the parser: the run must have none
+    checkpoints: dict[int, tuple[int, bytes]] = {}
+    for i, data in enumerate(chunks, 1):  # a parser error would reset the parser: none here
         out.extend(_parsed(m) for m in mav.parse_buffer(data) or [])
-    return StreamRun(chunks, tuple(out), bytes(mav.buf[mav.buf_index :]))
+        if i % 10_000 == 0:
+            checkpoints[i] = (len(out), bytes(mav.buf[mav.buf_index :]))
+    return StreamRun(chunks, tuple(out), bytes(mav.buf[mav.buf_index :]), checkpoints)
 
 
 def tally(messages: Sequence[Parsed], classify: Callable[[Parsed], str]) -> Counter[str]:

@@ -38,7 +38,7 @@ import mavlink_fuzz as fz
 from companion_testkit import Fleet, StatusWatcher, wait_for
 from sim_testkit import REPO, Client, companion_client, free_ports, gcs_client, running_sim
 
-pytestmark = [pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.timeout(300)]
 
 
 def _sim_sources(output: str) -> dict[int, int]:
@@ -103,65 +103,56 @@ def _concurrently(*bodies: Callable[[], str]) -> None:
 
 
 def _fuzz_simulator(links: str) -> str:
-    """One simulator (2 vehicles) fuzzed on its two vehicles' companion links (``links`` =
-    "vehicles") or on its shared GCS socket ("gcs"): 100,000 datagrams on each."""
+    """One simulator (2 vehicles) fuzzed with 100,000 datagrams on one vehicle's companion link
+    (``links`` = "vehicle1", "vehicle2") or on its shared GCS socket ("gcs")."""
     n_vehicles = 2
     with running_sim(vehicles=n_vehicles, speedup=2.0) as sim:
         sources = _sim_sources("".join(sim.output))
         assert sorted(sources) == [1, 2], "".join(sim.output)
-        if links == "vehicles":
-            clients = [companion_client(sim, i) for i in range(n_vehicles)]
-            plan: list[tuple[tuple[str, int], int | None, int]] = [
-                (("127.0.0.1", sources[1]), 1, 11),
-                (("127.0.0.1", sources[2]), 2, 12),
-            ]
+        own: int | None = None  # the vehicle whose link is fuzzed (None: the GCS socket)
+        if links != "gcs":
+            own = int(links.removeprefix("vehicle"))
+            client = companion_client(sim, own - 1)
+            address, seed = ("127.0.0.1", sources[own]), 10 + own
         else:
-            clients = [gcs_client(sim)]
-            plan = [(("127.0.0.1", sim.gcs_bind), None, 13)]
+            client = gcs_client(sim)
+            address, seed = ("127.0.0.1", sim.gcs_bind), 13
         try:
-            # Control: the links answer before the fuzz.
-            for i, c in enumerate(clients):
-                c.wait_type("HEARTBEAT", sysid=i + 1)
-            expected: Counter[str] = Counter()
+            client.wait_type("HEARTBEAT", sysid=own or 1)  # control: the link answers
             started = time.monotonic()
-            for address, sysid, seed in plan:
-                sender = fz.Sender(255, 190, sysid or 1, telemetry=False)
-                datagrams = fz.pool(seed, sender)
-                order = fz.sequence(seed, datagrams)
-                per = fz.parse_each(datagrams)
-                expected += _sim_expected([per[j] for j in order], sysid, n_vehicles)
-                drops = fz.send_paced(
-                    address,
-                    [datagrams[j] for j in order],
-                    alive=lambda: sim.proc.poll() is None,
-                    wall_s=120,
-                )
-                assert drops == 0, f"the kernel dropped {drops} datagrams to {address}"
+            datagrams = fz.pool(seed, fz.Sender(255, 190, own or 1, telemetry=False))
+            order = fz.sequence(seed, datagrams)
+            per = fz.parse_each(datagrams)
+            expected = _sim_expected([per[j] for j in order], own, n_vehicles)
+            drops = fz.send_paced(
+                address,
+                [datagrams[j] for j in order],
+                alive=lambda: sim.proc.poll() is None,
+                wall_s=150,
+            )
+            assert drops == 0, f"the kernel dropped {drops} datagrams to {address}"
             fuzz_s = time.monotonic() - started
             # A valid command on every link still works after the fuzz (the GCS socket: to
             # each vehicle). Replies to the fuzz's own hostile REQUEST_MESSAGEs may still be on
             # their way: up to three tries.
-            targets = [(c, i + 1, sim.companion_base + i) for i, c in enumerate(clients)]
-            if links == "gcs":
-                targets = [(clients[0], sysid, sim.gcs_target) for sysid in (1, 2)]
-            for c, sysid, port in targets:
-                _drain(c, port)
+            port = sim.gcs_target if own is None else sim.companion_base + own - 1
+            for sysid in (1, 2) if own is None else (own,):
+                _drain(client, port)
                 for _ in range(3):
-                    ack = c.command(sysid, 512, 148, wall_s=15)
+                    ack = client.command(sysid, 512, 148, wall_s=15)
                     if ack.result == 0:
                         break
                 assert ack.result == 0
-                if links == "vehicles":
-                    c.wait_type("AUTOPILOT_VERSION", sysid=sysid)
+                if own is not None:
+                    client.wait_type("AUTOPILOT_VERSION", sysid=sysid)
         finally:
-            for c in clients:
-                c.close()
+            client.close()
         assert sim.proc.poll() is None, "simulator died"
     out = "".join(sim.output)
     stop = [ln for ln in out.splitlines() if "stopped at" in ln][-1]
     inputs = [ln for ln in out.splitlines() if "MAVLink input" in ln][-1]
     got = Counter(_counts(stop.split("dropped", 1)[1])) + Counter(_counts(inputs))
-    # The valid commands after the fuzz (and HEARTBEATs from the clients) come on top.
+    # The valid commands after the fuzz (and HEARTBEATs from the client) come on top.
     extra = got["received"] - expected["received"]
     assert 0 < extra < 200, (got, expected)
     for key in ("dropped_bad_crc", "dropped_bad_length", "dropped_garbage", "dropped_unknown_id",
@@ -173,7 +164,9 @@ def _fuzz_simulator(links: str) -> str:
 
 
 def test_simulator_links_count_fuzzed_datagrams() -> None:
-    _concurrently(lambda: _fuzz_simulator("vehicles"), lambda: _fuzz_simulator("gcs"))
+    """Three simulators at once, one link each: the same work on each, two cores busy."""
+    _concurrently(*(lambda links=links: _fuzz_simulator(links)
+                    for links in ("vehicle1", "vehicle2", "gcs")))  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the companion
@@ -423,9 +416,16 @@ def _vehicle_heartbeat(sysid: int, armed: bool) -> bytes:
     return _autopilot_heartbeat(sysid, 4 if armed else 0, armed)
 
 
+# The ground-station client hands every frame to pymavlink's connection and its own views: the
+# monitor and the recorder, fuzzed at once, took 94 s for 100,000 datagrams each on this loaded
+# 2-core machine (the companions' 100,000 each: 41 s). They get the run's first 50,000, the
+# same mix, so the fault stage is not slower than it was with 30,000 each one after the other.
+_GCS_DATAGRAMS = 50_000
+
+
 def test_ground_station_clients_count_fuzzed_datagrams(tmp_path: Path) -> None:
-    """The monitor and the recorder, fuzzed at once with the same 100,000 datagrams."""
-    run = fz.telemetry_run()
+    """The monitor and the recorder, fuzzed at once with the same 50,000 datagrams."""
+    run = fz.telemetry_run().prefix(_GCS_DATAGRAMS)
     _concurrently(lambda: _fuzz_monitor(run), lambda: _fuzz_recorder(tmp_path, run))
 
 

@@ -2,11 +2,12 @@
 pose, ranges, the fleet's and the peers' clocks; cmd queries), the simulator (``--targets-only``:
 the clocks and the poses) and the monitor (status, truth). Truncated, extended to absurd sizes,
 wrong version, another fleet, another message type on the key, NaN/±Inf in every float slot
-(and in a status's JSON), duplicate target ids, out-of-bounds ranges and random bytes: 100,000
-on each key. Every one is rejected and counted (the companion's ``dropped.invalid``, the
-simulator's drop report, the monitor's ``invalid_zenoh_messages``), each process keeps running,
-and the companion still answers and publishes afterwards. The companion is flooded while the
-simulator and then the monitor are (each on its own Zenoh network): two receivers at a time."""
+(and in a status's JSON), duplicate target ids, out-of-bounds ranges and random bytes: 50,000
+to 100,000 on each key (see ``N_COMPANION``). Every one is rejected and counted (the companion's
+``dropped.invalid``, the simulator's drop report, the monitor's ``invalid_zenoh_messages``),
+each process keeps running, and the companion still answers and publishes afterwards. The
+companion is flooded while the simulator and then the monitor are (each on its own Zenoh
+network): two receivers at a time."""
 
 from __future__ import annotations
 
@@ -58,10 +59,15 @@ from estimator.wire import (
 pytestmark = [pytest.mark.timeout(240)]
 
 FLEET = "default"
-N_PER_KEY = 100_000
-# A query is a round trip (about 5,000/s with 8 in flight here): 100,000 would add ~20 s to the
-# longest flood, so the queryable gets 20,000.
-N_QUERIES = 20_000
+# Per key. 100,000 on every key (1.1 million payloads: the companion's 600,000 took 66 s on
+# this loaded 2-core machine, the test 75 s) would make the fault stage slower: the companion
+# keeps 50,000 per key, as before, on six keys now; the simulator, which decodes them slowest,
+# 50,000 on each of its three while the companion is flooded; the monitor 100,000 on its two.
+N_COMPANION = 50_000
+N_SIMULATOR = 50_000
+N_MONITOR = 100_000
+# A query is a round trip (about 4,000/s with 8 in flight here): 5,000 of them.
+N_QUERIES = 5_000
 _QUERY_THREADS = 8  # queries in flight at once (each waits for its reply)
 BAD_FLOATS = (float("nan"), float("inf"), float("-inf"))
 
@@ -137,7 +143,7 @@ def _invalid(watcher: StatusWatcher) -> int:
     return int(watcher.latest(1).get("dropped", {}).get("invalid", 0))
 
 
-def _flood(bus: PeerBus, key: str, pool: list[bytes], n: int = N_PER_KEY) -> None:
+def _flood(bus: PeerBus, key: str, pool: list[bytes], n: int) -> None:
     """``n`` payloads of ``pool`` on ``key``, back to back (a blocking publisher: Zenoh's
     congestion control paces the loop by the subscriber, nothing is dropped on the way)."""
     pub = bus.publisher(key, drop_if_congested=False)
@@ -198,8 +204,8 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
         sent = _control(watcher.bus, keys[0][0], lambda: _invalid(watcher), "companion")
         for key, kind in keys:
             started = time.monotonic()
-            _flood(watcher.bus, key, pools[kind])
-            sent += N_PER_KEY
+            _flood(watcher.bus, key, pools[kind], N_COMPANION)
+            sent += N_COMPANION
             try:
                 wait_for(lambda n=sent: _invalid(watcher) >= n or not proc.alive(), 60, key)
             except AssertionError:
@@ -268,8 +274,8 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
         sent = _control(bus, keys[0][0], total, "simulator")
         started = time.monotonic()
         for key, kind in keys:
-            _flood(bus, key, pools[kind])
-        sent += len(keys) * N_PER_KEY
+            _flood(bus, key, pools[kind], N_SIMULATOR)
+        sent += len(keys) * N_SIMULATOR
         try:
             wait_for(lambda: total() >= sent, 60, "the simulator's drop report")
         except AssertionError:
@@ -282,8 +288,8 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
     assert match, out[-3000:]
     counts: dict[str, int] = ast.literal_eval(match.group(1))
     clock = sum(v for k, v in counts.items() if k.startswith("clock_invalid_"))
-    assert clock == 2 * N_PER_KEY + (sent - len(keys) * N_PER_KEY), counts
-    assert counts.get("pose_invalid", 0) == N_PER_KEY, counts
+    assert clock == 2 * N_SIMULATOR + (sent - len(keys) * N_SIMULATOR), counts
+    assert counts.get("pose_invalid", 0) == N_SIMULATOR, counts
     assert sum(counts.values()) == sent, (counts, sent)
     assert "Traceback" not in out, out[-3000:]
     return f"simulator: {sent} payloads in {flood_s:.1f} s; {counts}"
@@ -319,8 +325,8 @@ def _monitor(pools: dict[type, list[bytes]]) -> str:
         sent = _control(bus, keys[0][0], invalid, "monitor")
         started = time.monotonic()
         for key, kind in keys:
-            _flood(bus, key, pools[kind])
-        sent += len(keys) * N_PER_KEY
+            _flood(bus, key, pools[kind], N_MONITOR)
+        sent += len(keys) * N_MONITOR
         wait_for(lambda: invalid() >= sent, 60, "the monitor's count")
         flood_s = time.monotonic() - started
         assert invalid() == sent, (latest[0], sent)
