@@ -165,9 +165,10 @@ def _read_greedily(conn: Any) -> None:
     """Have a pymavlink stream connection read what is waiting in one call.
 
     pymavlink asks a stream for the bytes its parser needs next: one byte at a time while it
-    looks for a magic byte, so hostile bytes on TCP cost a system call each (about 800 fuzzed
-    datagrams/s). Reading up to 64 KiB, and nothing while a whole frame is buffered (the parser
-    then always returns a message or BAD_DATA), bounds the buffer and parses the same frames.
+    looks for a magic byte, so hostile bytes on TCP cost a system call each (a fuzzed TCP link
+    was read about 5 times slower than UDP). Reading up to 64 KiB, and nothing while a whole
+    frame is buffered (the parser then always returns a message or BAD_DATA), bounds the buffer
+    and parses the same frames.
     """
     plain = conn.recv
 

@@ -2,8 +2,9 @@
 
 pymavlink's robust parser steps over bytes that cannot start a frame one at a time in Python
 (``while buf[i] not in (0xFD, 0xFE): i += 1``): hostile or noisy input — random bytes, the tail
-of a frame with a bad CRC — costs a loop turn per byte, about half a receiver's time under a
-fuzz. :func:`resync_fast` has one parser find the next magic byte with a regular expression and
+of a frame with a bad CRC — costs a loop turn per byte (the MAVLink fuzz corpus parses 1.3 to
+1.6 times faster without it). :func:`resync_fast` has one parser find the next magic byte with a
+regular expression and
 return the same ``BAD_DATA`` ("Bad prefix", the same bytes) pymavlink would, so every counter a
 receiver keeps stays what it was. It takes the parser object and imports no pymavlink itself
 (each package keeps its one pymavlink adapter).
