@@ -166,9 +166,9 @@ def _read_greedily(conn: Any) -> None:
 
     pymavlink asks a stream for the bytes its parser needs next: one byte at a time while it
     looks for a magic byte, so hostile bytes on TCP cost a system call each (the fuzz test's
-    TCP link counted 4,500 datagrams/s, its UDP link 11,000). Reading up to 64 KiB, and nothing while a whole
-    frame is buffered (the parser then always returns a message or BAD_DATA), bounds the buffer
-    and parses the same frames.
+    TCP link counted 4,500 datagrams/s, its UDP link 11,000). Reading up to 64 KiB, and
+    nothing while a whole frame is buffered (the parser then always returns a message or
+    BAD_DATA), bounds the buffer and parses the same frames.
     """
     plain = conn.recv
 
