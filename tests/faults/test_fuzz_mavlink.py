@@ -82,10 +82,15 @@ def _sim_expected(parsed: list[list[fz.Parsed] | None], sysid: int | None, n: in
 
 
 def _drain(client: Client, port: int, wall_s: float = 15.0) -> None:
-    """Read what queued up at a client while it was not reading (until its socket is empty)."""
+    """Read what queued up at a client while it was not reading: its socket and what pymavlink
+    holds parsed or unparsed (a connection reads a datagram per message it returns, so after a
+    flood of replies most of them wait in its buffer when the socket is already empty)."""
     deadline = time.monotonic() + wall_s
-    while (fz.udp_socket_state(port) or (0, 0))[0] > 0 and time.monotonic() < deadline:
-        client.recv(0.0)
+    while time.monotonic() < deadline:
+        if client.conn.recv_match(blocking=False) is not None:
+            continue
+        if (fz.udp_socket_state(port) or (0, 0))[0] == 0:
+            break
     client.drain(0.05)
 
 
