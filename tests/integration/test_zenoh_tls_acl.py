@@ -78,9 +78,12 @@ def _session(
     return PeerBus(options)
 
 
+@pytest.mark.parametrize("rules", ["acl", "acl-off"])
 def test_tls_and_the_shipped_rules_let_only_uav1_publish_its_own_pose(
-    tls_pki: Pki, tmp_path: Path
+    tls_pki: Pki, tmp_path: Path, rules: str
 ) -> None:
+    """``acl-off`` is the control: the same file with ``access_control.enabled`` false lets
+    uav2's forgery through (the authentication still keeps the anonymous peer out)."""
     pki = tls_pki
     port = _free_port()
     endpoint = f"tls/127.0.0.1:{port}"
@@ -91,6 +94,9 @@ def test_tls_and_the_shipped_rules_let_only_uav1_publish_its_own_pose(
         "another CA": {"name": "uav1", "cert": rogue_cert, "key": rogue_key},
     }
     text = _router_text(pki, endpoint)
+    if rules == "acl-off":
+        assert text.count("enabled: true") == 1
+        text = text.replace("enabled: true", "enabled: false")
     with _router(tmp_path, text, endpoint=endpoint, security="tls, mtls, usrpwd"):
         lock = threading.Lock()
         seen: Counter[bytes] = Counter()
@@ -135,7 +141,11 @@ def test_tls_and_the_shipped_rules_let_only_uav1_publish_its_own_pose(
                 before = seen[own[2]]
             _wait(lambda: arrived(before + 1), 20, "uav1's pose sent after the forgeries")
             with lock:
-                assert all(seen[p] == 0 for _, _, p in forged), dict(seen)
+                assert seen[b"anonymous as uav1"] == 0, dict(seen)
+                if rules == "acl":
+                    assert seen[b"uav2 as uav1"] == 0, dict(seen)
+                else:
+                    assert seen[b"uav2 as uav1"] > 0, dict(seen)
         finally:
             for bus in sessions.values():
                 bus.close()
