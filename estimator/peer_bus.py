@@ -378,9 +378,10 @@ class Publisher(Declaration):
         """Whether a subscriber matches the key now (what is put before that reaches nobody);
         True where zenoh cannot tell."""
         try:
-            return bool(self._publisher.matching_status.matching)
+            status: Any = self._publisher.matching_status  # typed bool, a MatchingStatus in 1.x
         except (zenoh.ZError, AttributeError):
             return True
+        return bool(getattr(status, "matching", status))
 
     def put(self, payload: bytes) -> None:
         """Publish ``payload``; raise :class:`BusError` if the session is closed."""
