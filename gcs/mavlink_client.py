@@ -37,7 +37,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # after MAVLINK20 is set
 
 from estimator.core import signing
-from estimator.mavlink_resync import resync_fast
+from estimator.core.mavlink_resync import resync_fast
 
 __all__ = [
     "ARDUCOPTER_MODES",

@@ -38,7 +38,7 @@ from typing import Any, Literal
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from estimator.core import signing
-from estimator.mavlink_resync import resync_fast
+from estimator.core.mavlink_resync import resync_fast
 
 __all__ = [
     "COMPANION_DEFAULT_RATES_HZ",

@@ -13,7 +13,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from estimator.mavlink_resync import resync_fast
+from estimator.core.mavlink_resync import resync_fast
 
 
 class _Null:

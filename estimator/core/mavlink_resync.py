@@ -7,13 +7,12 @@ of a frame with a bad CRC — costs a loop turn per byte (the MAVLink fuzz corpu
 regular expression and
 return the same ``BAD_DATA`` ("Bad prefix", the same bytes) pymavlink would, so every counter a
 receiver keeps stays what it was. It takes the parser object and imports no pymavlink itself
-(each package keeps its one pymavlink adapter).
+(each package keeps its one pymavlink adapter, and the simulator may use it: no I/O here).
 """
 
 from __future__ import annotations
 
 import re
-import sys
 from collections.abc import Sequence
 from typing import Any, Final
 
@@ -30,9 +29,9 @@ def resync_fast(mav: Any) -> Any:
     before (a parser without ``robust_parsing`` is left to pymavlink entirely).
     """
     plain = mav.parse_char
-    module = sys.modules[type(mav).__module__]
-    bad_data = module.MAVLink_bad_data
-    after_junk = module.HEADER_LEN_V1 + 2  # what pymavlink expects after a bad prefix
+    dialect = type(mav).parse_char.__globals__  # the parser's own dialect module
+    bad_data = dialect["MAVLink_bad_data"]
+    after_junk = dialect["HEADER_LEN_V1"] + 2  # what pymavlink expects after a bad prefix
     callbacks = getattr(mav, "_MAVLink__callbacks", None)
 
     def parse_char(c: Sequence[int]) -> Any:
