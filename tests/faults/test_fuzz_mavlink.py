@@ -138,16 +138,18 @@ def _fuzz_simulator(links: str) -> str:
             assert drops == 0, f"the kernel dropped {drops} datagrams to {address}"
             fuzz_s = time.monotonic() - started
             # A valid command on every link still works after the fuzz (the GCS socket: to
-            # each vehicle). Replies to the fuzz's own hostile REQUEST_MESSAGEs may still be on
-            # their way: up to three tries.
+            # each vehicle). Replies to the fuzz's own hostile REQUEST_MESSAGEs (UNSUPPORTED)
+            # may still be on their way while the simulator handles the last datagrams it read:
+            # drained and asked again until accepted, within a deadline.
             port = sim.gcs_target if own is None else sim.companion_base + own - 1
             for sysid in (1, 2) if own is None else (own,):
-                _drain(client, port)
-                for _ in range(3):
+                deadline = time.monotonic() + 60
+                while True:
+                    _drain(client, port)
                     ack = client.command(sysid, 512, 148, wall_s=15)
                     if ack.result == 0:
                         break
-                assert ack.result == 0
+                    assert time.monotonic() < deadline, f"REQUEST_MESSAGE refused: {ack}"
                 if own is not None:
                     client.wait_type("AUTOPILOT_VERSION", sysid=sysid)
         finally:
