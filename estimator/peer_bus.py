@@ -374,6 +374,15 @@ class Publisher(Declaration):
         super().__init__(bus, publisher, key)
         self._publisher = publisher
 
+    def matched(self) -> bool:
+        """Whether a subscriber matches the key now (what is put before that reaches nobody);
+        True where zenoh cannot tell."""
+        try:
+            status: Any = self._publisher.matching_status  # typed bool, a MatchingStatus in 1.x
+        except (zenoh.ZError, AttributeError):
+            return True
+        return bool(getattr(status, "matching", status))
+
     def put(self, payload: bytes) -> None:
         """Publish ``payload``; raise :class:`BusError` if the session is closed."""
         try:

@@ -4,6 +4,11 @@ The simulator (each vehicle's companion link and the shared GCS socket), the com
 autopilot link (UDP and TCP), the monitor and the recorder. Each receiver keeps running, counts
 exactly what pymavlink makes of the datagrams (computed here with pymavlink: see
 ``mavlink_fuzz``), the kernel dropped none of them, and a valid message afterwards takes effect.
+
+Every receiver is a real process on real sockets, and parsing hostile bytes is what bounds a
+run: two receivers are fuzzed at a time (two simulators; the UDP and the TCP companion; the
+monitor and the recorder), one on each core, and the four stream receivers get the same
+telemetry run, whose expected counts are parsed once.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +38,7 @@ import mavlink_fuzz as fz
 from companion_testkit import Fleet, StatusWatcher, wait_for
 from sim_testkit import REPO, Client, companion_client, free_ports, gcs_client, running_sim
 
-pytestmark = [pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.timeout(300)]
 
 
 def _sim_sources(output: str) -> dict[int, int]:
@@ -76,10 +82,15 @@ def _sim_expected(parsed: list[list[fz.Parsed] | None], sysid: int | None, n: in
 
 
 def _drain(client: Client, port: int, wall_s: float = 15.0) -> None:
-    """Read what queued up at a client while it was not reading (until its socket is empty)."""
+    """Read what queued up at a client while it was not reading: its socket and what pymavlink
+    holds parsed or unparsed (a connection reads a datagram per message it returns, so after a
+    flood of replies most of them wait in its buffer when the socket is already empty)."""
     deadline = time.monotonic() + wall_s
-    while (fz.udp_socket_state(port) or (0, 0))[0] > 0 and time.monotonic() < deadline:
-        client.recv(0.0)
+    while time.monotonic() < deadline:
+        if client.conn.recv_match(blocking=False) is not None:
+            continue
+        if (fz.udp_socket_state(port) or (0, 0))[0] == 0:
+            break
     client.drain(0.05)
 
 
@@ -87,78 +98,82 @@ def _counts(text: str) -> dict[str, int]:
     return {k: int(v) for k, v in re.findall(r"'(\w+)': (\d+)", text)}
 
 
-_SIM_GCS_DATAGRAMS = 30_000
+def _concurrently(*bodies: Callable[[], str]) -> None:
+    """Run the bodies (each fuzzing its own processes) in threads; print their lines, raise the
+    first failure. The receivers are separate processes: two of them use both cores."""
+    with ThreadPoolExecutor(len(bodies)) as pool:
+        futures = [pool.submit(body) for body in bodies]
+        lines = [f.result() for f in futures]
+    print("\n".join(lines))
 
 
-def test_simulator_links_count_fuzzed_datagrams() -> None:
+def _fuzz_simulator(links: str) -> str:
+    """One simulator (2 vehicles) fuzzed with 100,000 datagrams on one vehicle's companion link
+    (``links`` = "vehicle1", "vehicle2") or on its shared GCS socket ("gcs")."""
     n_vehicles = 2
     with running_sim(vehicles=n_vehicles, speedup=2.0) as sim:
         sources = _sim_sources("".join(sim.output))
         assert sorted(sources) == [1, 2], "".join(sim.output)
-        comps = [companion_client(sim, i) for i in range(n_vehicles)]
-        gcs = gcs_client(sim)
+        own: int | None = None  # the vehicle whose link is fuzzed (None: the GCS socket)
+        if links != "gcs":
+            own = int(links.removeprefix("vehicle"))
+            client = companion_client(sim, own - 1)
+            address, seed = ("127.0.0.1", sources[own]), 10 + own
+        else:
+            client = gcs_client(sim)
+            address, seed = ("127.0.0.1", sim.gcs_bind), 13
         try:
-            # Control: the links answer before the fuzz.
-            for i, c in enumerate(comps):
-                c.wait_type("HEARTBEAT", sysid=i + 1)
-            expected: Counter[str] = Counter()
-            links: list[tuple[tuple[str, int], int | None, int]] = [
-                (("127.0.0.1", sources[1]), 1, 11),
-                (("127.0.0.1", sources[2]), 2, 12),
-                (("127.0.0.1", sim.gcs_bind), None, 13),
-            ]
+            client.wait_type("HEARTBEAT", sysid=own or 1)  # control: the link answers
             started = time.monotonic()
-            for address, sysid, seed in links:
-                sender = fz.Sender(255, 190, sysid or 1, telemetry=False)
-                datagrams = fz.pool(seed, sender)
-                # The GCS socket answers most hostile commands (ACK, STATUSTEXT to every peer):
-                # 100,000 took ~35 s there alone; it gets 30,000 within the stage's budget.
-                n = fz.N_DATAGRAMS if sysid is not None else _SIM_GCS_DATAGRAMS
-                order = fz.sequence(seed, datagrams, n)
-                per = fz.parse_each(datagrams)
-                expected += _sim_expected([per[j] for j in order], sysid, n_vehicles)
-                drops = fz.send_paced(
-                    address,
-                    [datagrams[j] for j in order],
-                    alive=lambda: sim.proc.poll() is None,
-                    wall_s=60,
-                )
-                assert drops == 0, f"the kernel dropped {drops} datagrams to {address}"
+            datagrams = fz.pool(seed, fz.Sender(255, 190, own or 1, telemetry=False))
+            order = fz.sequence(seed, datagrams)
+            per = fz.parse_each(datagrams)
+            expected = _sim_expected([per[j] for j in order], own, n_vehicles)
+            drops = fz.send_paced(
+                address,
+                [datagrams[j] for j in order],
+                alive=lambda: sim.proc.poll() is None,
+                wall_s=150,
+            )
+            assert drops == 0, f"the kernel dropped {drops} datagrams to {address}"
             fuzz_s = time.monotonic() - started
-            # A valid command on every link still works after the fuzz.
-            for i, c in enumerate(comps):
-                _drain(c, sim.companion_base + i)
-                # Replies to the fuzz's own hostile REQUEST_MESSAGEs may still be on their way.
-                for _ in range(3):
-                    ack = c.command(i + 1, 512, 148, wall_s=15)
+            # A valid command on every link still works after the fuzz (the GCS socket: to
+            # each vehicle). Replies to the fuzz's own hostile REQUEST_MESSAGEs (UNSUPPORTED)
+            # may still be on their way while the simulator handles the last datagrams it read:
+            # drained and asked again until accepted, within a deadline.
+            port = sim.gcs_target if own is None else sim.companion_base + own - 1
+            for sysid in (1, 2) if own is None else (own,):
+                deadline = time.monotonic() + 60
+                while True:
+                    _drain(client, port)
+                    ack = client.command(sysid, 512, 148, wall_s=15)
                     if ack.result == 0:
                         break
-                assert ack.result == 0
-                c.wait_type("AUTOPILOT_VERSION", sysid=i + 1)
-            for sysid in (1, 2):
-                _drain(gcs, sim.gcs_target)
-                for _ in range(3):
-                    ack = gcs.command(sysid, 512, 148, wall_s=15)
-                    if ack.result == 0:
-                        break
-                assert ack.result == 0
+                    assert time.monotonic() < deadline, f"REQUEST_MESSAGE refused: {ack}"
+                if own is not None:
+                    client.wait_type("AUTOPILOT_VERSION", sysid=sysid)
         finally:
-            for c in comps:
-                c.close()
-            gcs.close()
+            client.close()
         assert sim.proc.poll() is None, "simulator died"
     out = "".join(sim.output)
     stop = [ln for ln in out.splitlines() if "stopped at" in ln][-1]
     inputs = [ln for ln in out.splitlines() if "MAVLink input" in ln][-1]
     got = Counter(_counts(stop.split("dropped", 1)[1])) + Counter(_counts(inputs))
-    # The valid commands after the fuzz (and HEARTBEATs from the two clients) come on top.
+    # The valid commands after the fuzz (and HEARTBEATs from the client) come on top.
     extra = got["received"] - expected["received"]
     assert 0 < extra < 200, (got, expected)
     for key in ("dropped_bad_crc", "dropped_bad_length", "dropped_garbage", "dropped_unknown_id",
                 "dropped_other_sysid", "dropped_parser_error"):  # fmt: skip
         assert got[key] == expected[key], (key, got, expected)
     assert 0 < got["datagrams"] - expected["datagrams"] <= extra, (got, expected)
-    print(f"simulator: {expected['datagrams']} datagrams in {fuzz_s:.1f} s; {dict(expected)}")
+    n = expected["datagrams"]
+    return f"simulator {links}: {n} datagrams in {fuzz_s:.1f} s; {dict(expected)}"
+
+
+def test_simulator_links_count_fuzzed_datagrams() -> None:
+    """Three simulators at once, one link each: the same work on each, two cores busy."""
+    _concurrently(*(lambda links=links: _fuzz_simulator(links)
+                    for links in ("vehicle1", "vehicle2", "gcs")))  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the companion
@@ -197,12 +212,6 @@ def _autopilot_heartbeat(sysid: int, custom_mode: int, armed: bool) -> bytes:
     return mav.heartbeat_encode(2, 3, 129 if armed else 1, custom_mode, 4).pack(mav)
 
 
-# pymavlink reads a TCP stream in pieces of the bytes its parser asks for, so hostile bytes are
-# parsed about 780 datagrams/s on this 2-core machine (100,000 took 128 s): the TCP link gets
-# 20,000, the same mix.
-_TCP_DATAGRAMS = 20_000
-
-
 class _TcpAutopilot:
     """A TCP server the companion dials (``tcp:``); it accepts every (re)connection, keeps the
     newest, and discards what the companion sends."""
@@ -233,6 +242,12 @@ class _TcpAutopilot:
             with contextlib.suppress(OSError):  # a reconnect in progress
                 peer.sendall(data)
 
+    def send_all(self, chunks: tuple[bytes, ...]) -> None:
+        """The chunks in large blocks, on the connection the fuzz starts on (no reconnect in
+        the middle: the companion hears from its autopilot all along)."""
+        assert self.peer is not None
+        fz.send_stream(self.peer, chunks)
+
     def close(self) -> None:
         self._closed = True
         self.server.close()
@@ -256,19 +271,24 @@ def _settled(watcher: StatusWatcher, sysid: int, key: str) -> dict[str, Any]:
     return box[-1]
 
 
-@pytest.mark.parametrize("transport", ["udp", "tcp"])
-def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transport: str) -> None:
-    sysid = 1
+def test_companion_autopilot_links_count_fuzzed_datagrams(tmp_path: Path) -> None:
+    """A companion on UDP and one on TCP, fuzzed at once with the same 100,000 datagrams."""
+    run = fz.telemetry_run()
+    _concurrently(
+        lambda: _fuzz_companion(tmp_path / "udp", "udp", run),
+        lambda: _fuzz_companion(tmp_path / "tcp", "tcp", run),
+    )
+
+
+def _fuzz_companion(tmp_path: Path, transport: str, run: fz.StreamRun) -> str:
+    sysid = 1  # the telemetry run's autopilot
     fleet = Fleet.allocate(tmp_path / "run", 1)
     watcher = StatusWatcher(fleet, hub=True)
     tcp = _TcpAutopilot() if transport == "tcp" else None
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        seed = 21 if transport == "udp" else 22
-        datagrams = fz.pool(seed, fz.Sender(sysid, 1, 0, telemetry=True))
-        n = fz.N_DATAGRAMS if tcp is None else _TCP_DATAGRAMS
-        chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, n)]
-        expected = _link_expected(fz.parse_stream(chunks)[0], sysid)
+        chunks = run.chunks
+        expected = _link_expected(list(run.messages), sysid)
         hello, bye = _autopilot_heartbeat(sysid, 0, False), _autopilot_heartbeat(sysid, 4, True)
 
         def send(data: bytes) -> None:
@@ -293,8 +313,7 @@ def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transp
         assert watcher.latest(sysid)["mode"] == 0
         started = time.monotonic()
         if tcp is not None:
-            for chunk in chunks:
-                tcp.send(chunk)
+            tcp.send_all(chunks)
         else:
             drops = fz.send_paced(
                 ("127.0.0.1", fleet.companion_base), chunks, alive=proc.alive, wall_s=90
@@ -335,15 +354,11 @@ def test_companion_autopilot_link_counts_fuzzed_datagrams(tmp_path: Path, transp
             if key != "received":
                 assert got[key] == want[key], (key, dict(got), dict(want))
         assert 1 <= got["received"] - want["received"] <= beats[0], (dict(got), dict(want))
-        bad = got["bad_data"] - before["bad_data"]
-        if tcp is None:
-            _assert_bad_data(bad, expected["bad_data"])
-        else:  # pymavlink reads a stream a frame's bytes at a time: more, smaller BAD_DATA
-            assert bad >= expected["bad_data"], (bad, dict(expected))
+        _assert_bad_data(got["bad_data"] - before["bad_data"], expected["bad_data"])
         assert got.get("recv_error", 0) == 0
         assert status["dropped"].get("telemetry_value", 0) > 0, status["dropped"]
-        print(f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
-              f"{fuzz_s:.1f} s; {dict(got)}; dropped {status['dropped']}")  # fmt: skip
+        return (f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
+                f"{fuzz_s:.1f} s; {dict(got)}; dropped {status['dropped']}")  # fmt: skip
     finally:
         watcher.close()
         fleet.stop_all()
@@ -361,12 +376,6 @@ def _discard(sock: socket.socket) -> None:
 # --------------------------------------------------------------------------- monitor, recorder
 
 
-# The ground-station client parses and handles every frame in pure Python: about 2,000 frames/s
-# for the monitor on this loaded 2-core machine (100,000 datagrams, 116,000 frames, were not
-# through in 60 s): the monitor and the recorder get 30,000 datagrams each, the same mix.
-_GCS_DATAGRAMS = 30_000
-
-
 def _gcs_expected(messages: list[fz.Parsed]) -> Counter[str]:
     """What a ground-station client (gcs/mavlink_client.py) counts: every frame but BAD_DATA is
     a frame (forwarded, recorded), ids outside the dialect also count as ``unknown_id``."""
@@ -380,6 +389,14 @@ def _gcs_expected(messages: list[fz.Parsed]) -> Counter[str]:
         if m.name.startswith("UNKNOWN"):
             out["unknown_id"] += 1
     return out
+
+
+def _around(run: fz.StreamRun, before: list[bytes], after: list[bytes]) -> list[fz.Parsed]:
+    """The messages of ``before`` (whole frames: the parser is clean after them), the run and
+    ``after``, parsed as one stream."""
+    head, errors = fz.parse_stream(before)
+    assert errors == 0
+    return head + list(run.messages) + run.then(after)
 
 
 def _gcs_proc(*argv: str) -> subprocess.Popen[str]:
@@ -406,11 +423,22 @@ def _vehicle_heartbeat(sysid: int, armed: bool) -> bytes:
     return _autopilot_heartbeat(sysid, 4 if armed else 0, armed)
 
 
-def test_monitor_counts_fuzzed_datagrams() -> None:
+# The ground-station client hands every frame to pymavlink's connection and its own views: the
+# monitor and the recorder, fuzzed at once, took 94 s for 100,000 datagrams each on this loaded
+# 2-core machine (the companions' 100,000 each: 41 s). They get the run's first 50,000, the
+# same mix, so the fault stage is not slower than it was with 30,000 each one after the other.
+_GCS_DATAGRAMS = 50_000
+
+
+def test_ground_station_clients_count_fuzzed_datagrams(tmp_path: Path) -> None:
+    """The monitor and the recorder, fuzzed at once with the same 50,000 datagrams."""
+    run = fz.telemetry_run().prefix(_GCS_DATAGRAMS)
+    _concurrently(lambda: _fuzz_monitor(run), lambda: _fuzz_recorder(tmp_path, run))
+
+
+def _fuzz_monitor(run: fz.StreamRun) -> str:
     port = free_ports(1)[0]
-    seed = 31
-    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
-    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
+    chunks = run.chunks
     hello, bye = _vehicle_heartbeat(99, False), _vehicle_heartbeat(98, True)
     proc = _gcs_proc("monitor", "--json", "--no-zenoh", "--interval", "0.2",
                      "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{port}")  # fmt: skip
@@ -465,9 +493,7 @@ def test_monitor_counts_fuzzed_datagrams() -> None:
         reader.join(timeout=5)
         udp.close()
     assert "Traceback" not in err, err
-    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
-    assert errors == 0
-    want = _gcs_expected(messages)
+    want = _gcs_expected(_around(run, [hello] * hellos, [bye] * byes))
     counters = snap["mavlink_counters"]
     frames = snap["links"][0]["frames"]
     # Snapshots are taken between polls: the last HEARTBEATs may still be on their way.
@@ -476,15 +502,13 @@ def test_monitor_counts_fuzzed_datagrams() -> None:
     _assert_bad_data(counters.get("bad_data", 0), want["bad_data"])
     assert counters.get("recv_errors", 0) == 0, counters
     assert counters.get("invalid_values", 0) > 0, counters  # NaN positions, 214° latitudes
-    print(f"monitor: {len(chunks)} in {fuzz_s:.1f} s; frames {frames}, {counters}")
+    return f"monitor: {len(chunks)} in {fuzz_s:.1f} s; frames {frames}, {counters}"
 
 
-def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
+def _fuzz_recorder(tmp_path: Path, run: fz.StreamRun) -> str:
     port = free_ports(1)[0]
-    seed = 41
-    datagrams = fz.pool(seed, fz.Sender(1, 1, 0, telemetry=True))
-    chunks = [datagrams[j] for j in fz.sequence(seed, datagrams, _GCS_DATAGRAMS)]
-    fuzz_bytes = _gcs_expected(fz.parse_stream(chunks)[0])["tlog_bytes"]
+    chunks = run.chunks
+    fuzz_bytes = _gcs_expected(list(run.messages))["tlog_bytes"]
     tlog = tmp_path / "mavlink.tlog"
     proc = _gcs_proc("record", str(tmp_path), "--no-zenoh", "--mavlink",
                      f"udpin:127.0.0.1:{port}")  # fmt: skip
@@ -526,9 +550,7 @@ def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
         out, err = _stop(proc)
         udp.close()
     assert proc.returncode == 0 and "Traceback" not in err, err
-    messages, errors = fz.parse_stream([hello] * hellos + chunks + [bye] * byes)
-    assert errors == 0
-    want = _gcs_expected(messages)
+    want = _gcs_expected(_around(run, [hello] * hellos, [bye] * byes))
     summary = out.strip().splitlines()[-1]
     match = re.search(r"(\d+) packets .*bad data (\d+), unknown ids (\d+)", summary)
     assert match, summary
@@ -537,4 +559,4 @@ def test_recorder_counts_fuzzed_datagrams(tmp_path: Path) -> None:
     assert unknown == want["unknown_id"], (summary, dict(want))
     assert tlog.stat().st_size == want["tlog_bytes"]
     _assert_bad_data(bad, want["bad_data"])
-    print(f"recorder: {len(chunks)} in {fuzz_s:.1f} s; {summary}")
+    return f"recorder: {len(chunks)} in {fuzz_s:.1f} s; {summary}"
