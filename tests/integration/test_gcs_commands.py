@@ -29,7 +29,9 @@ GUIDED, RTL, LAND = 4, 6, 9
 ARMED = 128  # MAV_MODE_FLAG_SAFETY_ARMED
 
 
-def gcs(*argv: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
+# 60 s: a CLI call is seconds, but a machine running a 20-process fleet beside the suite was
+# seen to take over 30 s to start and finish one.
+def gcs(*argv: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "gcs", *argv],
         cwd=REPO,

@@ -40,7 +40,7 @@ from gcs.monitor import _Status, render, snapshot, summary_line
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
 
-def gcs(*argv: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
+def gcs(*argv: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "gcs", *argv],
         cwd=REPO,
