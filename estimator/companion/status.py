@@ -15,6 +15,9 @@ from estimator.companion.state import _LOG, CompanionState
 from estimator.wire import StatusMessage, WireError, encode
 
 _PEER_OFFSET_WARN_STEPS = 2.0  # a peer whose messages run this many steps off: clocks disagree
+#: Seconds of autopilot clock samples before the skew warning: its rate figure (and the speedup
+#: it suggests) rests on the fit over this span, not on the first few noisy samples.
+_SKEW_WARN_MIN_SPAN_S = 2.0
 
 
 class StatusReport(CompanionState):
@@ -97,7 +100,7 @@ class StatusReport(CompanionState):
         clock = self.fleet_clock
         if isinstance(clock, HostClock) and not self._skew_warned:
             skew = clock.skew
-            if abs(skew.lag_s) > dt and skew.span_s > 0:
+            if abs(skew.lag_s) > dt and skew.span_s >= _SKEW_WARN_MIN_SPAN_S:
                 behind = skew.lag_s > 0
                 remedy = (
                     "lower --speedup (of the autopilots and the companions), or give the "
