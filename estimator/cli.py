@@ -17,6 +17,7 @@ from pathlib import Path
 from types import FrameType
 
 from estimator.core import cli_values
+from estimator.core.link_ports import DEFAULT_COMPANION_BASE_PORT, companion_link_port
 from estimator.core.mavlink_url import mavlink_url_arg, parse_url, sysid_arg
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from estimator.mavlink_link import LinkError
@@ -95,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="URL",
         help="the autopilot's MAVLink URL: pymavlink (udpin:HOST:PORT, tcp:HOST:PORT, "
         "/dev/ttyUSB0,57600) or MAVSDK form (udp://:14540, serial:///dev/ttyUSB0:57600) "
-        "(default udpin:127.0.0.1:<14539+sysid>)",
+        "(default udpin:127.0.0.1:<14539+sysid>, skipping 14550: 14551+ from sysid 11)",
     )
     p.add_argument(
         "--baud", type=_baud, default=115200, help="serial baud rate, unless the URL gives one"
@@ -234,7 +235,8 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
     scenario = _scenario(args)
     defaults = default_endpoints("companion", args.sysid)
     zenoh = zenoh_options_from_args(args, defaults)
-    url = parse_url(args.mavlink or f"udpin:127.0.0.1:{14539 + args.sysid}")
+    default_port = companion_link_port(DEFAULT_COMPANION_BASE_PORT, args.sysid - 1)
+    url = parse_url(args.mavlink or f"udpin:127.0.0.1:{default_port}")
     return CompanionOptions(
         sysid=args.sysid,
         mavlink_url=url.connection,

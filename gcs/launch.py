@@ -41,6 +41,7 @@ from typing import Any
 
 from estimator.core import cli_values
 from estimator.core.frames import GeodeticOrigin
+from estimator.core.link_ports import companion_link_port
 from estimator.core.scenario import Scenario, ScenarioError, load_scenario, paper_scenario
 from gcs import progress
 from gcs.processes import Launcher as _Launcher
@@ -72,17 +73,32 @@ class Ports:
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
                 raise ValueError(f"{name} port must be in [1, 65535], got {value!r}")
 
+    def companion_port(self, index: int) -> int:
+        """Vehicle ``index``'s (0-based) companion link: BASE + index, skipping the GCS port."""
+        return companion_link_port(self.companion_base, index, self.gcs)
+
     def wanted(self, vehicles: int, monitor: bool) -> list[tuple[int, int, str, str]]:
-        """(port, socket type, what, option) of every port this run binds."""
+        """(port, socket type, what, option) of every port this run binds.
+
+        The GCS port is listed even without the monitor: the simulator sends every vehicle's
+        GCS stream there, so a companion link on it would read the whole fleet's telemetry.
+        """
+        return self._wanted(vehicles, monitor=True)
+
+    def bound(self, vehicles: int, monitor: bool) -> list[tuple[int, int, str, str]]:
+        """The ports of :meth:`wanted` this run binds itself (the GCS port only with the monitor)."""
+        return self._wanted(vehicles, monitor=monitor)
+
+    def _wanted(self, vehicles: int, *, monitor: bool) -> list[tuple[int, int, str, str]]:
         out: list[tuple[int, int, str, str]] = [
-            (self.companion_base + i, socket.SOCK_DGRAM, f"companion link of vehicle {i + 1}",
+            (self.companion_port(i), socket.SOCK_DGRAM, f"companion link of vehicle {i + 1}",
              "--companion-port BASE")
             for i in range(vehicles)
         ]  # fmt: skip
         out.append((self.command, socket.SOCK_DGRAM, "simulator GCS/command port",
                     "--command-port PORT"))  # fmt: skip
         if monitor:
-            out.append((self.gcs, socket.SOCK_DGRAM, "monitor GCS port", "--gcs-port PORT"))
+            out.append((self.gcs, socket.SOCK_DGRAM, "GCS port", "--gcs-port PORT"))
         out.append((self.zenoh, socket.SOCK_STREAM, "simulator Zenoh", "--zenoh-port BASE"))
         out += [
             (self.zenoh + s, socket.SOCK_STREAM, f"Zenoh of companion {s}", "--zenoh-port BASE")
@@ -93,14 +109,19 @@ class Ports:
 
 def port_conflict(ports: Ports, vehicles: int, *, monitor: bool) -> str | None:
     """One line naming the first port of this run already in use (None if all are free)."""
-    seen: set[tuple[int, int]] = set()
+    seen: dict[tuple[int, int], str] = {}
     for port, kind, what, option in ports.wanted(vehicles, monitor):
         proto = "udp" if kind == socket.SOCK_DGRAM else "tcp"
         if not 1 <= port <= 65535:
             return f"port {port}/{proto} ({what}) is out of range; choose another with {option}"
         if (port, kind) in seen:
-            return f"port {port}/{proto} ({what}) is used twice; choose another with {option}"
-        seen.add((port, kind))
+            return (
+                f"port {port}/{proto} ({what}) is also the {seen[port, kind]}; "
+                f"choose another with {option}"
+            )
+        seen[port, kind] = what
+    for port, kind, what, option in ports.bound(vehicles, monitor):
+        proto = "udp" if kind == socket.SOCK_DGRAM else "tcp"
         probe = socket.socket(socket.AF_INET, kind)
         try:
             if kind == socket.SOCK_STREAM:
@@ -320,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
         for sysid in range(1, n + 1):
             argv = [
                 py, "-m", "estimator", "--sysid", str(sysid), *world, "--trackers", str(n),
-                "--mavlink", f"udpin:127.0.0.1:{ports.companion_base + sysid - 1}",
+                "--mavlink", f"udpin:127.0.0.1:{ports.companion_port(sysid - 1)}",
                 "--zenoh-listen", f"tcp/127.0.0.1:{ports.zenoh + sysid}",
                 "--zenoh-connect", hub, "--profile", args.profile, "--autostart",
                 "--record", str(directory),

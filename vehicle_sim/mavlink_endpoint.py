@@ -38,6 +38,7 @@ from typing import Any, Literal
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from estimator.core import signing
+from estimator.core.link_ports import companion_link_port
 
 __all__ = [
     "COMPANION_DEFAULT_RATES_HZ",
@@ -269,7 +270,10 @@ class EndpointConfig:
     def companion_address(self, index: int) -> tuple[str, int]:
         """Where vehicle ``index`` (0-based) sends its companion link."""
         host = self.companion_hosts[index] if self.companion_hosts else self.companion_host
-        return host, self.companion_base_port + index
+        # The GCS target's port is skipped: a fleet of more than ten would otherwise send
+        # vehicle 11's companion link into the ground station's stream (link_ports).
+        skip = self.gcs_target[1] if self.gcs_target is not None else None
+        return host, companion_link_port(self.companion_base_port, index, skip)
 
 
 class _NullFile:
