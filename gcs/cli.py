@@ -79,17 +79,32 @@ _positive_float = cli_values.positive_float
 
 
 def parse_graph(text: str) -> GraphConfig:
-    """``complete`` | ``ring`` | ``path`` | explicit edges ``1-2,2-3``."""
-    from estimator.core.scenario import GraphConfig
+    """``complete`` | ``ring`` | ``path`` | ``geometric:RADIUS[:SEED]`` | edges ``1-2,2-3``."""
+    from estimator.core.scenario import GraphConfig, ScenarioError
 
     if text in ("complete", "ring", "path"):
         return GraphConfig(kind=text)  # type: ignore[arg-type]
+    if text.startswith("geometric"):
+        parts = text.split(":")
+        try:
+            if not 2 <= len(parts) <= 3 or parts[0] != "geometric":
+                raise ValueError
+            radius = float(parts[1])
+            seed = int(parts[2]) if len(parts) == 3 else 0
+            return GraphConfig(kind="geometric", radius=radius, seed=seed)
+        except ScenarioError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"a geometric graph is geometric:RADIUS or geometric:RADIUS:SEED; got {text!r}"
+            ) from None
     edges = []
     for part in text.split(","):
         a, sep, b = part.strip().partition("-")
         if not sep or not a.isdigit() or not b.isdigit():
             raise argparse.ArgumentTypeError(
-                f"graph must be complete, ring, path or edges like 1-2,2-3; got {text!r}"
+                "graph must be complete, ring, path, geometric:RADIUS[:SEED] or edges like "
+                f"1-2,2-3; got {text!r}"
             )
         edges.append((int(a), int(b)))
     return GraphConfig(kind="edges", edges=tuple(edges))
@@ -140,7 +155,7 @@ def build_parser(command: str | None = None) -> OneLineParser:
         nargs="+",
         type=_positive_int,
         metavar="N",
-        help="N (several ok; default: 3; --paper: 1 2 3)",
+        help="N (several ok; default: the scenario's, 3 for a paper case; --paper: 1 2 3)",
     )
     b.add_argument(
         "--seeds",
@@ -181,7 +196,9 @@ def build_parser(command: str | None = None) -> OneLineParser:
     b.add_argument(
         "--graph",
         type=parse_graph,
-        help="communication graph: complete | ring | path | 1-2,2-3,… (default: the scenario's)",
+        help="communication graph: complete | ring | path | geometric:RADIUS[:SEED] (random "
+        "geometric, connected; RADIUS a fraction of the unit square) | 1-2,2-3,… "
+        "(default: the scenario's)",
     )
     b.add_argument(
         "--gamma-dynamics",
@@ -271,7 +288,7 @@ def _configs(args: argparse.Namespace, preset: str | None = None) -> tuple[list[
     preset = preset or args.filter
 
     paper = bool(args.paper)
-    trackers = args.trackers or ([1, 2, 3] if paper else [3])
+    trackers = args.trackers or ([1, 2, 3] if paper else None)
     seeds = args.seeds or (50 if paper else 10)
     vehicle_model = args.vehicle_model or "unicycle"
     if args.scenario is not None:
@@ -281,7 +298,7 @@ def _configs(args: argparse.Namespace, preset: str | None = None) -> tuple[list[
         base_list = [paper_scenario(c) for c in cases]
     configs = []
     for base in base_list:
-        for n in trackers:
+        for n in trackers or [base.trackers]:  # default: the scenario's (3 for the paper's)
             sc = replace(base, trackers=n)
             if preset:
                 sc = apply_preset(sc, preset)

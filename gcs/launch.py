@@ -86,7 +86,7 @@ class Ports:
         return self._wanted(vehicles, monitor=True)
 
     def bound(self, vehicles: int, monitor: bool) -> list[tuple[int, int, str, str]]:
-        """The ports of :meth:`wanted` this run binds itself (the GCS port only with the monitor)."""
+        """The ports of :meth:`wanted` this run binds (the GCS port only with the monitor)."""
         return self._wanted(vehicles, monitor=monitor)
 
     def _wanted(self, vehicles: int, *, monitor: bool) -> list[tuple[int, int, str, str]]:

@@ -63,8 +63,16 @@ class ZenohInbox(CompanionState):
         self._pub_clock: Publisher = bus.publisher(
             key_clock_uav(fleet, me), drop_if_congested=False
         )  # ACKs and epochs on the own key; the simulator's STEPs and epochs on key_clock
-        bus.subscribe(key_all(fleet, "dekf"), self._on_dekf)
-        bus.subscribe(key_all(fleet, "gamma"), self._on_gamma)
+        graph_peers = self.graph_peers()
+        if graph_peers is None:
+            bus.subscribe(key_all(fleet, "dekf"), self._on_dekf)
+            bus.subscribe(key_all(fleet, "gamma"), self._on_gamma)
+        else:
+            # A sparse graph: only the neighbours' DEKF and γ are fused, so only theirs are
+            # received and decoded (on a 20-ring, 2 of 19 peers' messages: the fan-out).
+            for peer in graph_peers:
+                bus.subscribe(key_dekf(fleet, peer), self._on_dekf)
+                bus.subscribe(key_gamma(fleet, peer), self._on_gamma)
         bus.subscribe(key_all(fleet, "pose"), self._on_pose)
         bus.subscribe(key_ranges(fleet, me), self._on_ranges)
         bus.subscribe(key_clock(fleet), self._on_clock)

@@ -14,7 +14,7 @@ import numpy as np
 
 from estimator.companion.state import _LOG, CompanionState, _Pending
 from estimator.core.reference_path import phase_slots, rank_among_live
-from estimator.core.scenario import adjacency
+from estimator.core.scenario import GraphConfig, adjacency
 from estimator.core.tracker import InformationMessage, TrackerState
 from estimator.core.types import FloatArray
 from estimator.wire import DekfMessage, PoseMessage, encode
@@ -23,6 +23,10 @@ from estimator.wire import DekfMessage, PoseMessage, encode
 # or not: on a lossy link a liveliness declaration can be lost for good while the data flows,
 # and two companions that disagree on who is live take the same slot (docs/design.md §5).
 _HEARD_LIVE_STEPS = 10
+
+# (graph, trackers, sysid) → the graph neighbours: the graph is fixed for a run, and the step
+# loop asks every step.
+_GRAPH_PEERS: dict[tuple[GraphConfig, int, int], tuple[int, ...]] = {}
 
 
 class Membership(CompanionState):
@@ -42,9 +46,29 @@ class Membership(CompanionState):
                 live |= {s for s, k in self._heard_k.items() if k >= last - _HEARD_LIVE_STEPS}
             return tuple(sorted(live))
 
+    def graph_peers(self) -> tuple[int, ...] | None:
+        """This tracker's neighbours in a sparse graph (other than complete) over the scenario's
+        ``trackers`` sysids; None with the complete graph, or for a sysid outside the graph."""
+        graph, n = self.scenario.graph, self.scenario.trackers
+        if graph.kind == "complete" or self.sysid > n:
+            return None
+        key = (graph, n, self.sysid)
+        cached = _GRAPH_PEERS.get(key)
+        if cached is None:
+            row = adjacency(graph, n)[self.sysid - 1]
+            cached = _GRAPH_PEERS[key] = tuple(int(s) + 1 for s in np.flatnonzero(row))
+        return cached
+
     def neighbours(self, live: tuple[int, ...]) -> tuple[int, ...]:
-        """Live peers this tracker fuses with (the scenario's graph among known trackers)."""
+        """Live peers this tracker fuses with (the scenario's graph among known trackers).
+
+        In a sparse graph a tracker hears only its graph neighbours (:meth:`graph_peers`), so
+        it fuses with those of them that are live, whoever else joins.
+        """
         peers = tuple(s for s in live if s != self.sysid)
+        graph_peers = self.graph_peers()
+        if graph_peers is not None:
+            return tuple(s for s in peers if s in graph_peers)
         graph = self.scenario.graph
         if graph.kind == "complete":
             return peers

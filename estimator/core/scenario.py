@@ -19,6 +19,7 @@ from typing import Any, Literal
 import numpy as np
 
 from estimator.core.frames import DEFAULT_ORIGIN, GeodeticOrigin
+from estimator.core.geometric_graph import random_geometric_adjacency
 from estimator.core.initialiser import InitialiserParams, placeholder_prior
 from estimator.core.models import target_model
 from estimator.core.presets import PRESETS
@@ -227,16 +228,29 @@ class MultirotorConfig:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class GraphConfig:
-    """Communication graph: complete, ring, path, or explicit edges (sysid pairs)."""
+    """Communication graph: complete, ring, path, explicit edges (sysid pairs), or geometric
+    (a seeded, connected random geometric graph, :mod:`geometric_graph`)."""
 
-    kind: Literal["complete", "ring", "path", "edges"] = "complete"
+    kind: Literal["complete", "ring", "path", "edges", "geometric"] = "complete"
     edges: tuple[tuple[int, int], ...] = ()
+    #: kind = "geometric": link reach as a fraction of the unit square's side, in (0, √2].
+    radius: float = 0.3
+    #: kind = "geometric": the seed of the points (the same seed, the same graph).
+    seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.kind not in ("complete", "ring", "path", "edges"):
-            raise ScenarioError("graph.kind must be complete, ring, path or edges")
+        if self.kind not in ("complete", "ring", "path", "edges", "geometric"):
+            raise ScenarioError("graph.kind must be complete, ring, path, edges or geometric")
         if self.kind == "edges" and not self.edges:
             raise ScenarioError("graph.edges is required when graph.kind = 'edges'")
+        if not (
+            isinstance(self.radius, int | float)
+            and math.isfinite(self.radius)
+            and 0 < self.radius <= math.sqrt(2.0)
+        ):
+            raise ScenarioError(f"graph.radius must be in (0, 1.414], got {self.radius}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ScenarioError(f"graph.seed must be an integer >= 0, got {self.seed!r}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -354,6 +368,11 @@ class Scenario:
                 raise ScenarioError(
                     f"graph.edges: bad edge [{a}, {b}] for {self.trackers} trackers"
                 )
+        if self.graph.kind == "geometric":
+            try:
+                random_geometric_adjacency(self.trackers, self.graph.radius, self.graph.seed)
+            except ValueError as exc:
+                raise ScenarioError(str(exc)) from None
         if not (1 <= len(self.fleet) <= 32 and all(c.isalnum() or c in "_-" for c in self.fleet)):
             raise ScenarioError("fleet must be 1-32 characters of A-Z a-z 0-9 _ -")
 
@@ -507,6 +526,8 @@ def adjacency(graph: GraphConfig, n: int) -> BoolArray:
             adj[i, i + 1] = adj[i + 1, i] = True
         if graph.kind == "ring" and n > 2:
             adj[0, n - 1] = adj[n - 1, 0] = True
+    elif graph.kind == "geometric":
+        adj = random_geometric_adjacency(n, graph.radius, graph.seed)
     else:
         for a, b in graph.edges:
             if a <= n and b <= n:
