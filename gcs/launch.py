@@ -55,7 +55,8 @@ __all__ = ["Ports", "port_conflict", "register", "run"]
 _PROG = "hullwatch-gcs up"
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 _STOP_WAIT_S = 10.0  # per shutdown: SIGTERM, then SIGKILL after this
-_READY_WAIT_S = 30.0  # a companion must print "ready" within this (wall)
+_READY_WAIT_S = 30.0  # a companion must print "ready" within this (wall) …
+_READY_WAIT_PER_VEHICLE_S = 1.5  # … plus this per vehicle: N start at once, each imports ~1 CPU s
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -357,7 +358,7 @@ def run(args: argparse.Namespace) -> int:
              "--zenoh-connect", hub],
         )  # fmt: skip
         feed, bus = _open_feed(scenario.fleet, hub)
-        failed = _wait_ready(companions, stop, _READY_WAIT_S)
+        failed = _wait_ready(companions, stop, _READY_WAIT_S + _READY_WAIT_PER_VEHICLE_S * n)
         if failed is not None:
             why = failed.last_line() or "no output"
             state = "exited" if not failed.alive() else "not ready"

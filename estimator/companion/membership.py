@@ -165,7 +165,9 @@ class Membership(CompanionState):
         if not peers:
             self._min_separation_m = None
             return
-        d = min(float(np.linalg.norm(m.position_ned_m - position)) for m in peers.values())
+        # One array operation over the peers (a 20-UAV fleet has 19 poses each step).
+        others = np.array([m.position_ned_m for m in peers.values()], dtype=np.float64)
+        d = float(np.sqrt(np.min(np.sum((others - position) ** 2, axis=1))))
         self._min_separation_m = d
         if d < self.options.min_separation_m and not self._separation_warned:
             _LOG.warning("sysid %d: separation to a peer %.1f m < %.1f m", self.sysid, d,
