@@ -154,13 +154,13 @@ def _run_up(folder: Path, scenario: Path, duration_s: float) -> dict[str, Any]:
     t0 = time.monotonic()
     log = (folder.parent / f"{folder.name}.up.log").open("w")
     proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    roles: dict[int, str] = {}
+    roles: dict[int, str] = {proc.pid: "up"}
     first: dict[int, tuple[float, float]] = {}
     last: dict[int, tuple[float, float]] = {}
     sim_seen: float | None = None
     while proc.poll() is None:
         now = time.monotonic()
-        for pid in _descendants(proc.pid):
+        for pid in [proc.pid, *_descendants(proc.pid)]:
             if pid not in roles:
                 role = _role(pid)
                 if role is None:
@@ -302,6 +302,9 @@ def stack(args: argparse.Namespace) -> dict[str, Any]:
         row["companion_cpu_pct_median"] = float(np.median(companions)) if companions else None
         row["companion_cpu_pct_max"] = max(companions) if companions else None
         row["sim_cpu_pct"] = run["cpu_pct"].get("sim")
+        row["record_cpu_pct"] = run["cpu_pct"].get("record")
+        row["up_cpu_pct"] = run["cpu_pct"].get("up")
+        row["total_cpu_pct"] = sum(run["cpu_pct"].values())
         row["holds_real_time"] = holds_real_time(row)
         row["folder"] = str(folder)
         rows.append(row)
@@ -322,7 +325,9 @@ def _stack_line(r: dict[str, Any]) -> str:
     return (
         f"N={r['N']:3d} M={r['M']:2d} {r['duration_s']:.0f}s exit {r['exit_code']}: companion CPU "
         f"{f(r['companion_cpu_pct_median'], '.1f')}% (max {f(r['companion_cpu_pct_max'], '.1f')}"
-        f"%), sim {f(r['sim_cpu_pct'], '.1f')}%; fused {f(r['fused_all_share'], '.4f')}, missed "
+        f"%), sim {f(r['sim_cpu_pct'], '.1f')}%, recorder {f(r['record_cpu_pct'], '.1f')}%, up "
+        f"{f(r['up_cpu_pct'], '.1f')}%, all {r['total_cpu_pct']:.0f}%; fused "
+        f"{f(r['fused_all_share'], '.4f')}, missed "
         f"{r['missed_periods']} (longest {r['longest_period_steps']}), inside "
         f"{f(r['inside_after_60s'], '.4f')}; latency p50 {f(r['latency_ms_p50'], '.1f')} ms p99 "
         f"{f(r['latency_ms_p99'], '.1f')} ms; zenoh out "
