@@ -175,6 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="added to this tracker's flying height, m")  # fmt: skip
     p.add_argument("--min-separation", type=_positive, default=5.0, metavar="M",
                    help="warn when a peer is closer than M m")  # fmt: skip
+    p.add_argument("--peer-poses", choices=("auto", "all", "neighbours"), default="auto",
+                   help="whose poses to receive for the separation watch: all peers, the graph "
+                   "neighbours, or auto: the neighbours on a sparse graph of more than 10 "
+                   "trackers, else all (default auto)")  # fmt: skip
     p.add_argument(
         "--fusion-deadline",
         type=_positive,
@@ -258,6 +262,7 @@ def options_from_args(args: argparse.Namespace) -> CompanionOptions:
         fence_max_height_m=args.fence_max_height,
         height_offset_m=args.height_offset,
         min_separation_m=args.min_separation,
+        peer_poses=args.peer_poses,
         fusion_deadline_fraction=min(1.0, args.fusion_deadline),
         lockstep_peer_wait_s=args.lockstep_peer_wait,
         lockstep_pose_wait_s=args.lockstep_pose_wait,

@@ -73,7 +73,12 @@ class ZenohInbox(CompanionState):
             for peer in graph_peers:
                 bus.subscribe(key_dekf(fleet, peer), self._on_dekf)
                 bus.subscribe(key_gamma(fleet, peer), self._on_gamma)
-        bus.subscribe(key_all(fleet, "pose"), self._on_pose)
+        pose_peers = self.pose_peers()
+        if pose_peers is None:
+            bus.subscribe(key_all(fleet, "pose"), self._on_pose)
+        else:
+            for peer in pose_peers:  # the separation watch over the graph neighbours
+                bus.subscribe(key_pose(fleet, peer), self._on_pose)
         bus.subscribe(key_ranges(fleet, me), self._on_ranges)
         bus.subscribe(key_clock(fleet), self._on_clock)
         bus.subscribe(key_all(fleet, "clock"), self._on_clock)  # peers' epochs

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.companion.options import POSE_FANOUT_TRACKERS
 from estimator.companion.state import _LOG, CompanionState, _Pending
 from estimator.core.reference_path import phase_slots, rank_among_live
 from estimator.core.scenario import GraphConfig, adjacency
@@ -58,6 +59,16 @@ class Membership(CompanionState):
             row = adjacency(graph, n)[self.sysid - 1]
             cached = _GRAPH_PEERS[key] = tuple(int(s) + 1 for s in np.flatnonzero(row))
         return cached
+
+    def pose_peers(self) -> tuple[int, ...] | None:
+        """The peers whose poses this companion receives (``peer_poses``); None: every peer."""
+        choice = self.options.peer_poses
+        graph_peers = self.graph_peers()
+        if choice == "all" or graph_peers is None:
+            return None
+        if choice == "auto" and self.scenario.trackers <= POSE_FANOUT_TRACKERS:
+            return None
+        return graph_peers
 
     def neighbours(self, live: tuple[int, ...]) -> tuple[int, ...]:
         """Live peers this tracker fuses with (the scenario's graph among known trackers).

@@ -19,6 +19,10 @@ Profile = Literal["rates", "velocity"]
 ProfileChoice = Literal["auto", "rates", "velocity"]
 ClockChoice = Literal["auto", "host", "autopilot"]
 TargetModelChoice = Literal["auto", "paper", "surface"]
+PeerPosesChoice = Literal["auto", "all", "neighbours"]
+
+#: ``peer_poses = "auto"`` receives only the graph neighbours' poses above this many trackers.
+POSE_FANOUT_TRACKERS = 10
 
 
 Engagement = Phase  # engagement phases (the machine is estimator.core.engagement)
@@ -65,6 +69,12 @@ class CompanionOptions:
         Added to this tracker's flying height (the law sees the vehicle that much lower).
     min_separation_m : float
         Warn when a peer is closer.
+    peer_poses : str
+        Whose poses to receive (the separation watch): ``all`` peers, the graph
+        ``neighbours`` only, or ``auto``: the neighbours on a sparse graph of more than
+        :data:`POSE_FANOUT_TRACKERS` trackers (on a ring, the UAVs beside it on the circle),
+        else all. A pose costs every receiver a callback each step: N − 1 of them per step
+        is what limits a 20-UAV fleet on 2 cores.
     fusion_deadline_fraction : float
         Free running: fuse what arrived after this fraction of a step's wall duration.
     lockstep_peer_wait_s : float
@@ -95,6 +105,7 @@ class CompanionOptions:
     fence_max_height_m: float = 120.0
     height_offset_m: float = 0.0
     min_separation_m: float = 5.0
+    peer_poses: PeerPosesChoice = "auto"
     fusion_deadline_fraction: float = 0.5
     lockstep_peer_wait_s: float = 5.0
     lockstep_pose_wait_s: float = 1.0
@@ -106,6 +117,8 @@ class CompanionOptions:
             raise ValueError(f"profile {self.profile!r} must be auto, rates or velocity")
         if self.clock not in ("auto", "host", "autopilot"):
             raise ValueError(f"clock {self.clock!r} must be auto, host or autopilot")
+        if self.peer_poses not in ("auto", "all", "neighbours"):
+            raise ValueError(f"peer_poses {self.peer_poses!r} must be auto, all or neighbours")
         if self.target_model not in ("auto", "paper", "surface"):
             raise ValueError(f"target_model {self.target_model!r} must be auto, paper or surface")
         if not (math.isfinite(self.speedup) and self.speedup > 0):

@@ -52,3 +52,18 @@ def test_companion_links_skip_the_gcs_port() -> None:
     assert companion_link_port(24540, 12, skip=None) == 24552
     with pytest.raises(ValueError):
         companion_link_port(14540, -1)
+
+
+def test_peer_poses_auto_keeps_small_fleets_and_complete_graphs_on_every_peer() -> None:
+    from types import SimpleNamespace
+
+    def poses(trackers: int, kind: str, choice: str) -> tuple[int, ...] | None:
+        m = _member(Scenario(trackers=trackers, graph=GraphConfig(kind=kind)), 3)  # type: ignore[arg-type]
+        m.options = SimpleNamespace(peer_poses=choice)  # type: ignore[assignment]
+        return m.pose_peers()
+
+    assert poses(20, "ring", "auto") == (2, 4)
+    assert poses(10, "ring", "auto") is None  # up to 10 trackers: every peer's pose
+    assert poses(20, "complete", "auto") is None
+    assert poses(20, "ring", "all") is None
+    assert poses(6, "ring", "neighbours") == (2, 4)
