@@ -158,9 +158,14 @@ def _run_up(folder: Path, scenario: Path, duration_s: float) -> dict[str, Any]:
     first: dict[int, tuple[float, float]] = {}
     last: dict[int, tuple[float, float]] = {}
     sim_seen: float | None = None
-    while proc.poll() is None:
+    sim_done = False
+    while proc.poll() is None and not sim_done:
         now = time.monotonic()
-        for pid in [proc.pid, *_descendants(proc.pid)]:
+        pids = [proc.pid, *_descendants(proc.pid)]
+        if sim_seen is not None and not any(roles.get(p) == "sim" for p in pids):
+            sim_done = True  # the flight is over: what follows is shutdown and the report
+            continue
+        for pid in pids:
             if pid not in roles:
                 role = _role(pid)
                 if role is None:
@@ -176,6 +181,7 @@ def _run_up(folder: Path, scenario: Path, duration_s: float) -> dict[str, Any]:
             if pid in first:
                 last[pid] = (now, cpu)
         time.sleep(0.5)
+    proc.wait()
     log.close()
     load1 = _loadavg()
     cpu_pct: dict[str, float] = {}
@@ -224,10 +230,13 @@ def _status_bytes(folder: Path) -> dict[int, float]:
 
 
 def received_bytes_per_step(n: int, m: int, state: int, degree: float) -> float:
-    """Schema payload sizes × messages a companion receives per step (ring: degree 2)."""
+    """Schema payload sizes × messages a companion receives per step (ring: degree 2): DEKF
+    and γ from each graph neighbour; poses from every peer, or from the neighbours only above
+    10 trackers (the companion's ``--peer-poses auto``)."""
     dekf = 26 + 5 + m * (4 + 8 * state + 4 * state * (state + 1))
     gamma, pose = 50, 98
-    return degree * (dekf + gamma) + (n - 1) * pose
+    pose_senders = degree if n > 10 else n - 1
+    return degree * (dekf + gamma) + pose_senders * pose
 
 
 def analyse(folder: Path, n: int, m: int) -> dict[str, Any]:
