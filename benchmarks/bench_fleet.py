@@ -374,6 +374,8 @@ def batch(args: argparse.Namespace) -> dict[str, Any]:
             "ms_per_step": 1e3 * wall / steps,
             "ms_per_step_per_seed": 1e3 * wall / steps / args.seeds,
             "loadavg_start": load0, "loadavg_end": _loadavg(),
+            "final_position_rmse_m": metrics["runs"][0]["final_position_rmse_m"],
+            "diverged_runs": metrics["runs"][0]["diverged_runs"],
         }  # fmt: skip
         rows.append(row)
         print(
@@ -419,6 +421,45 @@ def plot(args: argparse.Namespace) -> None:
     print(f"wrote {args.png}")
 
 
+def table(args: argparse.Namespace) -> None:
+    """The JSON files as the Markdown tables of docs/results/fleet.md."""
+
+    def f(x: Any, spec: str) -> str:
+        return "—" if x is None else format(x, spec)
+
+    if args.stack is not None:
+        print("| N × M | run s | CPU per companion % (median / max) | simulator % | recorder % "
+              "| `up` % | all % | fused with every neighbour | periods > 1.5 steps (longest) "
+              "| inside after 60 s | latency p50 / p99 ms | Zenoh B/step out / in | load avg "
+              "start → end | real time |")  # fmt: skip
+        print("|" + "---|" * 14)
+        for r in json.loads(args.stack.read_text())["rows"]:
+            print(
+                f"| {r['N']} × {r['M']} | {r['duration_s']:.0f} | "
+                f"{f(r['companion_cpu_pct_median'], '.1f')} / "
+                f"{f(r['companion_cpu_pct_max'], '.1f')} | {f(r['sim_cpu_pct'], '.1f')} | {f(r.get('record_cpu_pct'), '.1f')} | "
+                f"{f(r.get('up_cpu_pct'), '.1f')} | {f(r.get('total_cpu_pct'), '.0f')} | "
+                f"{f(r['fused_all_share'], '.4f')} | {r['missed_periods']} "
+                f"({r['longest_period_steps']}) | {f(r['inside_after_60s'], '.4f')} | "
+                f"{f(r['latency_ms_p50'], '.1f')} / {f(r['latency_ms_p99'], '.1f')} | "
+                f"{f(r['zenoh_published_bytes_per_step'], '.0f')} / "
+                f"{r['zenoh_received_bytes_per_step']:.0f} | {r['loadavg_start'][0]:.2f} → "
+                f"{r['loadavg_end'][0]:.2f} | {'yes' if r['holds_real_time'] else 'no'} |"
+            )
+    for path in args.batch:
+        print()
+        print("| N × M | graph | seeds | steps | ms per step (seeds stacked) | ms per seed-step "
+              "| final RMSE m | diverged | load avg start → end |")  # fmt: skip
+        print("|" + "---|" * 9)
+        for r in json.loads(path.read_text())["rows"]:
+            print(
+                f"| {r['N']} × {r['M']} | {r['graph']} | {r['seeds']} | {r['steps']} | "
+                f"{r['ms_per_step']:.2f} | {r['ms_per_step_per_seed']:.2f} | "
+                f"{f(r.get('final_position_rmse_m'), '.2f')} | {r.get('diverged_runs', '—')} | "
+                f"{r['loadavg_start'][0]:.2f} → {r['loadavg_end'][0]:.2f} |"
+            )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -438,9 +479,15 @@ def main() -> None:
     g.add_argument("--stack", type=Path, required=True)
     g.add_argument("--batch", type=Path, nargs="*", default=[])
     g.add_argument("--png", type=Path, required=True)
+    t = sub.add_parser("table")
+    t.add_argument("--stack", type=Path)
+    t.add_argument("--batch", type=Path, nargs="*", default=[])
     args = p.parse_args()
     if args.what == "plot":
         plot(args)
+        return
+    if args.what == "table":
+        table(args)
         return
     result = stack(args) if args.what == "stack" else batch(args)
     if args.json is not None:
