@@ -437,7 +437,8 @@ def table(args: argparse.Namespace) -> None:
             print(
                 f"| {r['N']} × {r['M']} | {r['duration_s']:.0f} | "
                 f"{f(r['companion_cpu_pct_median'], '.1f')} / "
-                f"{f(r['companion_cpu_pct_max'], '.1f')} | {f(r['sim_cpu_pct'], '.1f')} | {f(r.get('record_cpu_pct'), '.1f')} | "
+                f"{f(r['companion_cpu_pct_max'], '.1f')} | {f(r['sim_cpu_pct'], '.1f')} | "
+                f"{f(r.get('record_cpu_pct'), '.1f')} | "
                 f"{f(r.get('up_cpu_pct'), '.1f')} | {f(r.get('total_cpu_pct'), '.0f')} | "
                 f"{f(r['fused_all_share'], '.4f')} | {r['missed_periods']} "
                 f"({r['longest_period_steps']}) | {f(r['inside_after_60s'], '.4f')} | "
