@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.companion.options import POSE_FANOUT_TRACKERS
 from estimator.companion.state import _LOG, CompanionState, _Pending
 from estimator.core.reference_path import phase_slots, rank_among_live
-from estimator.core.scenario import adjacency
+from estimator.core.scenario import GraphConfig, adjacency
 from estimator.core.tracker import InformationMessage, TrackerState
 from estimator.core.types import FloatArray
 from estimator.wire import DekfMessage, PoseMessage, encode
@@ -23,6 +24,10 @@ from estimator.wire import DekfMessage, PoseMessage, encode
 # or not: on a lossy link a liveliness declaration can be lost for good while the data flows,
 # and two companions that disagree on who is live take the same slot (docs/design.md §5).
 _HEARD_LIVE_STEPS = 10
+
+# (graph, trackers, sysid) → the graph neighbours: the graph is fixed for a run, and the step
+# loop asks every step.
+_GRAPH_PEERS: dict[tuple[GraphConfig, int, int], tuple[int, ...]] = {}
 
 
 class Membership(CompanionState):
@@ -42,9 +47,39 @@ class Membership(CompanionState):
                 live |= {s for s, k in self._heard_k.items() if k >= last - _HEARD_LIVE_STEPS}
             return tuple(sorted(live))
 
+    def graph_peers(self) -> tuple[int, ...] | None:
+        """This tracker's neighbours in a sparse graph (other than complete) over the scenario's
+        ``trackers`` sysids; None with the complete graph, or for a sysid outside the graph."""
+        graph, n = self.scenario.graph, self.scenario.trackers
+        if graph.kind == "complete" or self.sysid > n:
+            return None
+        key = (graph, n, self.sysid)
+        cached = _GRAPH_PEERS.get(key)
+        if cached is None:
+            row = adjacency(graph, n)[self.sysid - 1]
+            cached = _GRAPH_PEERS[key] = tuple(int(s) + 1 for s in np.flatnonzero(row))
+        return cached
+
+    def pose_peers(self) -> tuple[int, ...] | None:
+        """The peers whose poses this companion receives (``peer_poses``); None: every peer."""
+        choice = self.options.peer_poses
+        graph_peers = self.graph_peers()
+        if choice == "all" or graph_peers is None:
+            return None
+        if choice == "auto" and self.scenario.trackers <= POSE_FANOUT_TRACKERS:
+            return None
+        return graph_peers
+
     def neighbours(self, live: tuple[int, ...]) -> tuple[int, ...]:
-        """Live peers this tracker fuses with (the scenario's graph among known trackers)."""
+        """Live peers this tracker fuses with (the scenario's graph among known trackers).
+
+        In a sparse graph a tracker hears only its graph neighbours (:meth:`graph_peers`), so
+        it fuses with those of them that are live, whoever else joins.
+        """
         peers = tuple(s for s in live if s != self.sysid)
+        graph_peers = self.graph_peers()
+        if graph_peers is not None:
+            return tuple(s for s in peers if s in graph_peers)
         graph = self.scenario.graph
         if graph.kind == "complete":
             return peers
@@ -141,7 +176,9 @@ class Membership(CompanionState):
         if not peers:
             self._min_separation_m = None
             return
-        d = min(float(np.linalg.norm(m.position_ned_m - position)) for m in peers.values())
+        # One array operation over the peers (a 20-UAV fleet has 19 poses each step).
+        others = np.array([m.position_ned_m for m in peers.values()], dtype=np.float64)
+        d = float(np.sqrt(np.min(np.sum((others - position) ** 2, axis=1))))
         self._min_separation_m = d
         if d < self.options.min_separation_m and not self._separation_warned:
             _LOG.warning("sysid %d: separation to a peer %.1f m < %.1f m", self.sysid, d,
