@@ -156,6 +156,10 @@ def test_px4_arm_takeoff_amsl_stream_then_offboard(tmp_path: Path) -> None:
 def test_px4_pilot_leaving_offboard_stops_the_companion(tmp_path: Path) -> None:
     with _companion_on_px4(tmp_path, "velocity") as (fleet, watcher, px4):
         _wait_offboard(fleet, px4)
+        # The companion must have seen OFFBOARD (a HEARTBEAT later) before the pilot leaves
+        # it; otherwise the switch is "another mode before OFFBOARD", a different case.
+        wait_for(lambda: "in OFFBOARD" in str(watcher.latest().get("reason", "")), 10,
+                 "the companion to see OFFBOARD")  # fmt: skip
         watcher.wait_steps(10)
         switch_s = px4.pilot_switch(POSCTL)
         wait_for(lambda: watcher.latest().get("engagement") == "pilot", 5, "engagement pilot")
