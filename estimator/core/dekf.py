@@ -169,6 +169,26 @@ def _compiled_inverse_matvec(
     return product.reshape(v.shape), np.asarray(inverse.transpose(2, 0, 1)).reshape(m.shape)
 
 
+def checked_correction_inputs(
+    mean: FloatArray,
+    covariance: FloatArray,
+    tracker_position_ned_m: FloatArray,
+    ranges_m: FloatArray,
+    range_sigma_m: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The correction's inputs as float arrays, or ValueError (non-finite state or position,
+    an Inf range, a non-positive σ); NaN ranges stay: they mark missing ranges."""
+    mean = as_finite("mean", mean)
+    covariance = as_finite("covariance", covariance)
+    position = as_finite("tracker_position_ned_m", tracker_position_ned_m)
+    ranges = np.asarray(ranges_m, dtype=np.float64)
+    if np.isinf(ranges).any():
+        raise ValueError("ranges_m contains Inf (use NaN for a missing range)")
+    if not (np.isfinite(range_sigma_m) and range_sigma_m > 0):
+        raise ValueError("range_sigma_m must be finite and > 0")
+    return mean, covariance, position, ranges
+
+
 def correct(
     model: TargetModel,
     mean: FloatArray,
@@ -201,14 +221,9 @@ def correct(
     -------
     z̃ (..., M, n), Ω̃ (..., M, n, n) — the tracker's message ``M_e(k)`` (line 13).
     """
-    mean = as_finite("mean", mean)
-    covariance = as_finite("covariance", covariance)
-    tracker_position_ned_m = as_finite("tracker_position_ned_m", tracker_position_ned_m)
-    ranges_m = np.asarray(ranges_m, dtype=np.float64)
-    if np.isinf(ranges_m).any():
-        raise ValueError("ranges_m contains Inf (use NaN for a missing range)")
-    if not (np.isfinite(range_sigma_m) and range_sigma_m > 0):
-        raise ValueError("range_sigma_m must be finite and > 0")
+    mean, covariance, tracker_position_ned_m, ranges_m = checked_correction_inputs(
+        mean, covariance, tracker_position_ned_m, ranges_m, range_sigma_m
+    )
     z, omega = information_form(mean, covariance)
     present = np.isfinite(ranges_m)
     if not present.any():

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.core.dekf import information_form
+from estimator.core.dekf import checked_correction_inputs, information_form
 from estimator.core.models import TargetModel
-from estimator.core.types import FloatArray, as_finite
+from estimator.core.types import FloatArray
 
 
 def iterated_correct(
@@ -41,14 +41,10 @@ def iterated_correct(
     """
     if iterations < 1:
         raise ValueError("iterations must be >= 1")
-    mean = as_finite("mean", mean)
-    covariance = as_finite("covariance", covariance)
-    position = as_finite("tracker_position_ned_m", tracker_position_ned_m)[..., None, :]
-    ranges = np.asarray(ranges_m, dtype=np.float64)
-    if np.isinf(ranges).any():
-        raise ValueError("ranges_m contains Inf (use NaN for a missing range)")
-    if not (np.isfinite(range_sigma_m) and range_sigma_m > 0):
-        raise ValueError("range_sigma_m must be finite and > 0")
+    mean, covariance, position, ranges = checked_correction_inputs(
+        mean, covariance, tracker_position_ned_m, ranges_m, range_sigma_m
+    )
+    position = position[..., None, :]
     z, omega = information_form(mean, covariance)
     present = np.isfinite(ranges)
     if not present.any():
