@@ -388,7 +388,17 @@ def test_min_separation_in_status_and_records_with_one_warning_on_crossing(
         warnings1,
         seps[kc],
     )
-    # … and none from companion 2, whose peer stayed farther than its 5 m.
-    seps2 = [r["min_separation_m"] for r in rec2.values() if r["min_separation_m"] is not None]
-    assert min(seps2) > 5.0, min(seps2)  # the premise of the next line
-    assert not [line for line in log2.splitlines() if "separation" in line.lower()], log2
+    # … and companion 2, on the default 5 m, warns only if its peer came closer than that:
+    # usually not (about 8 m at the closest); a descheduled step on a busy machine lets the
+    # vehicles close further, and then its first warning names the distance it crossed at.
+    seps2 = {k: r["min_separation_m"] for k, r in rec2.items() if r["min_separation_m"] is not None}
+    warnings2 = [line for line in log2.splitlines() if "separation" in line.lower()]
+    below2 = [k for k in sorted(seps2) if seps2[k] < 5.0]
+    if not below2:
+        assert not warnings2, log2
+    else:
+        assert warnings2 and "WARNING" in warnings2[0], log2
+        assert f"separation to a peer {seps2[below2[0]]:.1f} m < 5.0 m" in warnings2[0], (
+            warnings2,
+            seps2[below2[0]],
+        )

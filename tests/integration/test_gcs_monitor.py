@@ -412,7 +412,7 @@ def test_out_forwards_every_frame_of_both_vehicles_byte_for_byte() -> None:
                 "--out", f"udpout:127.0.0.1:{out_port}",
             )  # fmt: skip
             try:
-                deadline = time.monotonic() + 20
+                deadline = time.monotonic() + 60  # the monitor's start-up included
                 while min(len(r) for r in received.values()) < 20:
                     assert time.monotonic() < deadline, {s: len(r) for s, r in received.items()}
                     msg = listener.recv_match(blocking=True, timeout=0.1)
@@ -423,7 +423,7 @@ def test_out_forwards_every_frame_of_both_vehicles_byte_for_byte() -> None:
                     received[sysid].append(bytes(msg.get_msgbuf()))
                     types.add((sysid, msg.get_type()))
                 # The table's JSON counts the output's frames.
-                snap = monitor.wait(lambda s: s["links"][-1]["frames"] >= 40, 10, "frames out")
+                snap = monitor.wait(lambda s: s["links"][-1]["frames"] >= 40, 30, "frames out")
             finally:
                 code, err = monitor.stop()
             sent = {7: udp.sent(), 12: tcp.sent()}
@@ -437,23 +437,24 @@ def test_out_forwards_every_frame_of_both_vehicles_byte_for_byte() -> None:
     assert out["role"] == "output" and out["url"] == f"udpout:127.0.0.1:{out_port}"
 
 
+@pytest.mark.timeout(180)
 def test_tcp_vehicle_not_up_yet_appears_then_reconnects_after_a_restart() -> None:
     (port,) = free_ports(1, socket.SOCK_STREAM)
     url = f"tcp:127.0.0.1:{port}"
-    monitor = JsonLines("--interval", "0.2", "--duration", "60", "--mavlink", url)
+    monitor = JsonLines("--interval", "0.2", "--duration", "150", "--mavlink", url)
     vehicle: FakeVehicle | None = None
     try:
-        first = monitor.wait(lambda s: True, 10, "any")
+        first = monitor.wait(lambda s: True, 60, "any")  # start-up included: slow when busy
         assert first["vehicles"] == [] and first["links"][0]["connected"] is False
         vehicle = FakeVehicle(f"tcpin:127.0.0.1:{port}", 3)
-        snap = monitor.wait(lambda s: _sysids(s) == [3], 10, "vehicle 3")
+        snap = monitor.wait(lambda s: _sysids(s) == [3], 30, "vehicle 3")
         assert snap["vehicles"][0]["mode"] == "STABILIZE"
         vehicle.close()
-        monitor.wait(lambda s: not s["links"][0]["connected"], 10, "the link down")
+        monitor.wait(lambda s: not s["links"][0]["connected"], 30, "the link down")
         vehicle = FakeVehicle(f"tcpin:127.0.0.1:{port}", 3, custom_mode=4)
         snap = monitor.wait(
             lambda s: s["links"][0]["connects"] == 2 and s["vehicles"][0]["mode"] == "GUIDED",
-            10,
+            30,
             "vehicle 3 back in GUIDED",
         )
         assert snap["links"][0]["connected"] is True

@@ -367,13 +367,16 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
     assert whole <= RESTART_RMSE_FACTOR * rmse_base, figures
     assert final <= FINAL_RMSE_FACTOR * rmse_base, figures
     # The control: the outage was real. Companion 1 flew steps with only itself live, and
-    # companions 2 and 3 recorded none of those steps.
+    # companions 2 and 3 did not have it live in any of those steps they recorded (once router C
+    # is back they may step again, seeing each other through it, before it reaches host A).
     assert len(alone) >= 5, figures
     # ... and companion 1 kept tracking on its own ranges meanwhile (a single tracker's
     # estimate is worse than the fused one, not lost).
     assert alone_rmse <= 3.0 * rmse_base, figures
     for s in (2, 3):
-        assert not {int(r["k"]) for r in records[s]} & set(alone), (s, figures)
+        during = [r for r in records[s] if int(r["k"]) in set(alone)]
+        assert not [r["k"] for r in during if 1 in r["live"]], (s, figures)
+        assert len(during) < len(alone), (s, figures)  # cut off for part of the outage at least
     # After the restart every companion stepped on and fused all three peers' messages again.
     for s, recs in after.items():
         assert len(recs) >= POST_STEPS // 2, (s, len(recs), figures)
