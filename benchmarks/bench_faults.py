@@ -4,19 +4,30 @@ and is compared with the fault-free run of the same seed. Writes ``docs/results/
 (a table) and ``docs/results/faults.json`` (the rows; keys in ``benchmarks/fault_rows.py``).
 
     python benchmarks/bench_faults.py [--seeds 3] [--cases udp-loss-10,...] [--out docs/results]
+                                      [--fuzz]
 
 One fleet at a time (4 processes plus relays); each 200 s lockstep run takes 0.5–3 min of wall
-time on 2 cores, depending on the fault and the load.
+time on 2 cores, depending on the fault and the load. ``--seeds 0`` runs no fleet and rewrites
+the table from ``faults.json``.
+
+``--fuzz`` also runs the fuzz tests (``tests/faults/test_fuzz_*.py``) with
+``HULLWATCH_FAULTS_FULL=1`` (100,000 inputs on every link and key, a few minutes) and writes the
+page's Fuzzing section from their records, and ``faults_fuzz.json``. Without it the page keeps
+the Fuzzing section it had, as it keeps the notes written under the table
+(``benchmarks/fault_page.py``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
+import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -26,8 +37,11 @@ sys.path.insert(0, str(REPO / "tests" / "faults"))
 sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO))
 
+import fault_page  # noqa: E402
 import faultkit as fk  # noqa: E402
 from fault_rows import FAULT_ROW_DOC, FAULT_ROW_KEYS, empty_row  # noqa: E402
+
+FUZZ_TESTS = ("tests/faults/test_fuzz_mavlink.py", "tests/faults/test_fuzz_zenoh.py")
 
 Case = Callable[[int, Path], dict[str, object]]
 
@@ -136,6 +150,7 @@ def _fmt(value: object, digits: int = 2) -> str:
 
 
 def markdown(rows: list[dict[str, object]], meta: dict[str, Any]) -> str:
+    """The fault table with its heading and intro (the rest of the page: ``fault_page``)."""
     lines = [
         "# Fault injection",
         "",
@@ -158,9 +173,74 @@ def markdown(rows: list[dict[str, object]], meta: dict[str, Any]) -> str:
             f"{_fmt(r['crashes'])} | {_fmt(r['records_lost'])} | {_fmt(r['wall_s'], 0)} | "
             f"{r['notes'] or ''} |"
         )
-    lines += ["", "Columns:", ""]
+    return "\n".join(lines) + "\n"
+
+
+def columns_markdown() -> str:
+    lines = [fault_page.COLUMNS_LINE, ""]
     lines += [f"- `{key}`: {doc}" for key, doc in FAULT_ROW_DOC.items()]
     return "\n".join(lines) + "\n"
+
+
+def _machine() -> str:
+    return f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}"
+
+
+def _junit_tests(path: Path) -> list[dict[str, object]]:
+    """Each test of a pytest JUnit XML report: name, outcome, first line of its failure,
+    wall seconds."""
+    tests: list[dict[str, object]] = []
+    for case in ET.parse(path).getroot().iter("testcase"):
+        outcome, message = "passed", ""
+        for tag in ("failure", "error", "skipped"):
+            node = case.find(tag)
+            if node is not None:
+                outcome = {"failure": "failed", "error": "error", "skipped": "skipped"}[tag]
+                lines = (node.get("message") or "").splitlines()
+                message = lines[0][:160] if lines else ""
+                break
+        tests.append({"name": case.get("name", "?"), "outcome": outcome, "message": message,
+                      "wall_s": round(float(case.get("time", 0.0)), 1)})  # fmt: skip
+    return tests
+
+
+def run_fuzz(out: Path) -> tuple[str, dict[str, Any]]:
+    """The fuzz tests with every count at 100,000: (the Fuzzing section, its JSON)."""
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    started = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="bench-fuzz-") as tmp:
+        records_path, junit = Path(tmp) / "records.jsonl", Path(tmp) / "junit.xml"
+        env = {**os.environ, "HULLWATCH_FAULTS_FULL": "1",
+               "HULLWATCH_FUZZ_REPORT": str(records_path)}  # fmt: skip
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--durations=0",
+               f"--junitxml={junit}", *FUZZ_TESTS]  # fmt: skip
+        print(f"fuzz: {' '.join(cmd[1:])} (HULLWATCH_FAULTS_FULL=1)", flush=True)
+        code = subprocess.run(cmd, cwd=REPO, env=env, check=False).returncode
+        records = [json.loads(line) for line in records_path.read_text().splitlines()
+                   ] if records_path.exists() else []  # fmt: skip
+        tests = _junit_tests(junit) if junit.exists() else []
+    meta = {"machine": _machine(), "date": time.strftime("%Y-%m-%d", time.gmtime()),
+            "load": load, "pytest_exit": code, "wall_s": round(time.monotonic() - started, 1),
+            "tests": tests, "rows": records}  # fmt: skip
+    (out / "faults_fuzz.json").write_text(json.dumps(meta, indent=1) + "\n")
+    print(f"fuzz: pytest exit {code}, {len(records)} receivers ({meta['wall_s']:.0f} s)",
+          flush=True)  # fmt: skip
+    return fault_page.fuzz_markdown(records, tests, meta), meta
+
+
+def write_page(out: Path, rows: list[dict[str, object]], meta: dict[str, Any],
+               fuzzing: str | None) -> None:  # fmt: skip
+    """faults.md: the table, the notes under the old page's table, the column list, and the
+    Fuzzing section (``fuzzing``, or the old page's when None)."""
+    try:
+        old = (out / "faults.md").read_text()
+    except OSError:
+        old = ""
+    if fuzzing is None:
+        fuzzing = fault_page.fuzzing_section(old)
+    text = fault_page.page(markdown(rows, meta), fault_page.table_notes(old), columns_markdown(),
+                           fuzzing)  # fmt: skip
+    (out / "faults.md").write_text(text)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,7 +248,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (default 3)")
     parser.add_argument("--cases", default=None, help="comma-separated case names (default all)")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "results")
+    parser.add_argument(
+        "--fuzz",
+        action="store_true",
+        help="also run the fuzz tests at 100,000 and write the Fuzzing section",
+    )
     args = parser.parse_args(argv)
+    if args.seeds < 0:
+        parser.error(f"--seeds must be 0 or more, not {args.seeds}")
     cases = all_cases()
     names = list(cases) if args.cases is None else args.cases.split(",")
     unknown = [n for n in names if n not in cases]
@@ -206,14 +293,20 @@ def main(argv: list[str] | None = None) -> int:
                       f"({time.monotonic() - t0:.0f} s)", flush=True)  # fmt: skip
     meta = {
         "seeds": args.seeds,
-        "machine": f"{platform.machine()}, {platform.python_implementation()} "
-        f"{platform.python_version()}",
+        "machine": _machine(),
         "date": time.strftime("%Y-%m-%d", time.gmtime()),
         "wall_s": round(time.monotonic() - started, 1),
         "row_keys": list(FAULT_ROW_KEYS),
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    if args.cases is not None:  # a partial run replaces its own rows, keeps the others
+    if args.seeds == 0:  # no fleet run: the table as it was
+        try:
+            previous = json.loads((args.out / "faults.json").read_text())
+        except (OSError, ValueError):
+            previous = {"rows": []}
+        rows = list(previous.get("rows", []))
+        meta = {k: previous.get(k, v) for k, v in meta.items()}
+    elif args.cases is not None:  # a partial run replaces its own rows, keeps the others
         ran = {(r["fault"], r["seed"]) for r in rows}
         try:
             previous = json.loads((args.out / "faults.json").read_text())["rows"]
@@ -221,8 +314,9 @@ def main(argv: list[str] | None = None) -> int:
             previous = []
         rows = [r for r in previous if (r["fault"], r["seed"]) not in ran] + rows
         rows.sort(key=lambda r: (int(r["seed"]), str(r["fault"]) != "none"))  # type: ignore[call-overload]
+    fuzzing = run_fuzz(args.out)[0] if args.fuzz else None
     (args.out / "faults.json").write_text(json.dumps({**meta, "rows": rows}, indent=1) + "\n")
-    (args.out / "faults.md").write_text(markdown(rows, meta))
+    write_page(args.out, rows, meta, fuzzing)
     print(f"wrote {args.out / 'faults.md'} and faults.json ({meta['wall_s']:.0f} s)", flush=True)
     return 0
 

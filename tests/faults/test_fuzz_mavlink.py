@@ -1,7 +1,9 @@
-"""100,000 fuzzed MAVLink datagrams on every link the project listens on.
+"""Fuzzed MAVLink datagrams on every link the project listens on.
 
 The simulator (each vehicle's companion link and the shared GCS socket), the companion's
-autopilot link (UDP and TCP), the monitor and the recorder. Each receiver keeps running, counts
+autopilot link (UDP and TCP), the monitor and the recorder: 100,000 datagrams each, but the
+monitor and the recorder 50,000 in CI (``_GCS_DATAGRAMS``; ``HULLWATCH_FAULTS_FULL=1``: 100,000,
+see ``fuzz_scale``). Each receiver keeps running, counts
 exactly what pymavlink makes of the datagrams (computed here with pymavlink: see
 ``mavlink_fuzz``), the kernel dropped none of them, and a valid message afterwards takes effect.
 
@@ -34,11 +36,12 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "integration"))
 
+import fuzz_scale as scale
 import mavlink_fuzz as fz
 from companion_testkit import Fleet, StatusWatcher, wait_for
 from sim_testkit import REPO, Client, companion_client, free_ports, gcs_client, running_sim
 
-pytestmark = [pytest.mark.timeout(300)]
+pytestmark = [pytest.mark.timeout(scale.timeout_s(300, 900))]
 
 
 def _sim_sources(output: str) -> dict[int, int]:
@@ -166,8 +169,11 @@ def _fuzz_simulator(links: str) -> str:
                 "dropped_other_sysid", "dropped_parser_error"):  # fmt: skip
         assert got[key] == expected[key], (key, got, expected)
     assert 0 < got["datagrams"] - expected["datagrams"] <= extra, (got, expected)
-    n = expected["datagrams"]
-    return f"simulator {links}: {n} datagrams in {fuzz_s:.1f} s; {dict(expected)}"
+    where = "the GCS socket" if own is None else f"vehicle {own}'s companion link"
+    checked = ("every drop counter equals pymavlink's parse of each datagram; "
+               "REQUEST_MESSAGE obeyed afterwards")  # fmt: skip
+    line = scale.report("simulator", where, expected["datagrams"], fuzz_s, checked)
+    return f"{line}; {dict(expected)}"
 
 
 def test_simulator_links_count_fuzzed_datagrams() -> None:
@@ -357,8 +363,11 @@ def _fuzz_companion(tmp_path: Path, transport: str, run: fz.StreamRun) -> str:
         _assert_bad_data(got["bad_data"] - before["bad_data"], expected["bad_data"])
         assert got.get("recv_error", 0) == 0
         assert status["dropped"].get("telemetry_value", 0) > 0, status["dropped"]
-        return (f"companion {transport}: {len(chunks)} sent in {sent_s:.1f} s, counted in "
-                f"{fuzz_s:.1f} s; {dict(got)}; dropped {status['dropped']}")  # fmt: skip
+        checked = ("received, other source/target, unknown ids exact, BAD_DATA within 3 %; "
+                   "the next HEARTBEAT's mode taken")  # fmt: skip
+        line = scale.report("companion", f"autopilot link ({transport.upper()})", len(chunks),
+                            fuzz_s, checked)  # fmt: skip
+        return f"{line} (sent in {sent_s:.1f} s); {dict(got)}; dropped {status['dropped']}"
     finally:
         watcher.close()
         fleet.stop_all()
@@ -425,13 +434,16 @@ def _vehicle_heartbeat(sysid: int, armed: bool) -> bytes:
 
 # The ground-station client hands every frame to pymavlink's connection and its own views: the
 # monitor and the recorder, fuzzed at once, took 94 s for 100,000 datagrams each on this loaded
-# 2-core machine (the companions' 100,000 each: 41 s). They get the run's first 50,000, the
-# same mix, so the fault stage is not slower than it was with 30,000 each one after the other.
-_GCS_DATAGRAMS = 50_000
+# 2-core machine (the companions' 100,000 each: 41 s). In CI they get the run's first 50,000,
+# the same mix, so the fault stage is not slower than it was with 30,000 each one after the
+# other; the full run (HULLWATCH_FAULTS_FULL=1) all 100,000, with the wall bounds scaled.
+_GCS_CI = 50_000
+_GCS_DATAGRAMS = scale.count(_GCS_CI)
 
 
 def test_ground_station_clients_count_fuzzed_datagrams(tmp_path: Path) -> None:
-    """The monitor and the recorder, fuzzed at once with the same 50,000 datagrams."""
+    """The monitor and the recorder, fuzzed at once with the same run (50,000 datagrams in CI,
+    100,000 in the full run)."""
     run = fz.telemetry_run().prefix(_GCS_DATAGRAMS)
     _concurrently(lambda: _fuzz_monitor(run), lambda: _fuzz_recorder(tmp_path, run))
 
@@ -480,7 +492,7 @@ def _fuzz_monitor(run: fz.StreamRun) -> str:
         hellos = snap_until(lambda s: armed(s, 99) is False, hello)
         started = time.monotonic()
         drops = fz.send_paced(("127.0.0.1", port), chunks, alive=lambda: proc.poll() is None,
-                              wall_s=90)  # fmt: skip
+                              wall_s=scale.wall_s(90, _GCS_CI))  # fmt: skip
         assert drops == 0, f"the kernel dropped {drops} datagrams"
         # A vehicle that speaks only after the fuzz shows (armed): pymavlink parses in order, so
         # everything before it has been counted too.
@@ -502,7 +514,10 @@ def _fuzz_monitor(run: fz.StreamRun) -> str:
     _assert_bad_data(counters.get("bad_data", 0), want["bad_data"])
     assert counters.get("recv_errors", 0) == 0, counters
     assert counters.get("invalid_values", 0) > 0, counters  # NaN positions, 214° latitudes
-    return f"monitor: {len(chunks)} in {fuzz_s:.1f} s; frames {frames}, {counters}"
+    checked = ("frames, unknown ids exact, BAD_DATA within 3 %; a vehicle heard after the "
+               "fuzz shows")  # fmt: skip
+    line = scale.report("monitor", "`udpin:`", len(chunks), fuzz_s, checked)
+    return f"{line}; frames {frames}, {counters}"
 
 
 def _fuzz_recorder(tmp_path: Path, run: fz.StreamRun) -> str:
@@ -540,10 +555,11 @@ def _fuzz_recorder(tmp_path: Path, run: fz.StreamRun) -> str:
         wait_for(lambda: size() == 29 * hellos, 10, "every HEARTBEAT sent recorded")
         started = time.monotonic()
         drops = fz.send_paced(("127.0.0.1", port), chunks, alive=lambda: proc.poll() is None,
-                              wall_s=90)  # fmt: skip
+                              wall_s=scale.wall_s(90, _GCS_CI))  # fmt: skip
         assert drops == 0, f"the kernel dropped {drops} datagrams"
         # pymavlink keeps what it read and has not parsed yet: the file tells when it is done.
-        wait_for(lambda: size() >= 29 * hellos + fuzz_bytes, 90, "the fuzz recorded")
+        wait_for(lambda: size() >= 29 * hellos + fuzz_bytes, scale.wall_s(90, _GCS_CI),
+                 "the fuzz recorded")  # fmt: skip
         fuzz_s = time.monotonic() - started
         byes = until_written(bye, 20)  # a valid frame after the fuzz is recorded
     finally:
@@ -559,4 +575,7 @@ def _fuzz_recorder(tmp_path: Path, run: fz.StreamRun) -> str:
     assert unknown == want["unknown_id"], (summary, dict(want))
     assert tlog.stat().st_size == want["tlog_bytes"]
     _assert_bad_data(bad, want["bad_data"])
-    return f"recorder: {len(chunks)} in {fuzz_s:.1f} s; {summary}"
+    checked = ("frames, unknown ids and the tlog's bytes exact, BAD_DATA within 3 %; a frame "
+               "after the fuzz recorded")  # fmt: skip
+    line = scale.report("recorder", "`udpin:`", len(chunks), fuzz_s, checked)
+    return f"{line}; {summary}"

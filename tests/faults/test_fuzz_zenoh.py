@@ -3,11 +3,12 @@ pose, ranges, the fleet's and the peers' clocks; cmd queries), the simulator (``
 the clocks and the poses) and the monitor (status, truth). Truncated, extended to absurd sizes,
 wrong version, another fleet, another message type on the key, NaN/±Inf in every float slot
 (and in a status's JSON), duplicate target ids, out-of-bounds ranges and random bytes: 50,000
-to 100,000 on each key (see ``N_COMPANION``). Every one is rejected and counted (the companion's
-``dropped.invalid``, the simulator's drop report, the monitor's ``invalid_zenoh_messages``),
-each process keeps running, and the companion still answers and publishes afterwards. The
-companion is flooded while the simulator and then the monitor are (each on its own Zenoh
-network): two receivers at a time."""
+to 100,000 on each key in CI (see ``N_COMPANION``), 100,000 on every key and 100,000 cmd
+queries with ``HULLWATCH_FAULTS_FULL=1`` (``fuzz_scale``). Every one is rejected and counted
+(the companion's ``dropped.invalid``, the simulator's drop report, the monitor's
+``invalid_zenoh_messages``), each process keeps running, and the companion still answers and
+publishes afterwards. The companion is flooded while the simulator and then the monitor are
+(each on its own Zenoh network): two receivers at a time."""
 
 from __future__ import annotations
 
@@ -27,9 +28,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "integration"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "property"))
 
+import fuzz_scale as scale
 from companion_testkit import Fleet, StatusWatcher, wait_for
 from sim_testkit import REPO, free_ports, start_sim
 from test_property_wire import HEADER_SIZE, float_slots, seed_messages
@@ -56,18 +59,19 @@ from estimator.wire import (
     key_truth,
 )
 
-pytestmark = [pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.timeout(scale.timeout_s(240, 900))]
 
 FLEET = "default"
 # Per key. 100,000 on every key (1.1 million payloads: the companion's 600,000 took 66 s on
-# this loaded 2-core machine, the test 75 s) would make the fault stage slower: the companion
-# keeps 50,000 per key, as before, on six keys now; the simulator, which decodes them slowest,
-# 50,000 on each of its three while the companion is flooded; the monitor 100,000 on its two.
-N_COMPANION = 50_000
-N_SIMULATOR = 50_000
+# this loaded 2-core machine, the test 75 s) would make the fault stage slower: in CI the
+# companion keeps 50,000 per key, as before, on six keys now; the simulator, which decodes them
+# slowest, 50,000 on each of its three while the companion is flooded; the monitor 100,000 on
+# its two. The full run (HULLWATCH_FAULTS_FULL=1): 100,000 on every key.
+N_COMPANION = scale.count(50_000)
+N_SIMULATOR = scale.count(50_000)
 N_MONITOR = 100_000
-# A query is a round trip (about 4,000/s with 8 in flight here): 5,000 of them.
-N_QUERIES = 5_000
+# A query is a round trip (about 4,000/s with 8 in flight here): 5,000 of them in CI.
+N_QUERIES = scale.count(5_000)
 _QUERY_THREADS = 8  # queries in flight at once (each waits for its reply)
 BAD_FLOATS = (float("nan"), float("inf"), float("-inf"))
 
@@ -139,6 +143,11 @@ def _malformed(rng: np.random.Generator, kind: type, pool_size: int = 3000) -> l
     return out
 
 
+def _label(key: str) -> str:
+    """A key without the fleet's prefix (``uav/2/dekf``)."""
+    return key.removeprefix(f"hullwatch/{FLEET}/")
+
+
 def _invalid(watcher: StatusWatcher) -> int:
     return int(watcher.latest(1).get("dropped", {}).get("invalid", 0))
 
@@ -174,7 +183,7 @@ def _concurrently(*bodies: Callable[[], str]) -> None:
 
 def test_every_subscriber_counts_every_malformed_zenoh_payload(tmp_path: Path) -> None:
     """The companion, the simulator (``--targets-only``: clock and pose) and the monitor
-    (status, truth), flooded at once, 100,000 malformed payloads on each of their keys."""
+    (status, truth), flooded at once with malformed payloads on each of their keys."""
     rng = np.random.default_rng(20261216)
     kinds = (DekfMessage, GammaMessage, PoseMessage, RangesMessage, ClockMessage, StatusMessage,
              TruthMessage)  # fmt: skip
@@ -197,7 +206,7 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
         (key_clock(FLEET), ClockMessage),
         (key_clock_uav(FLEET, 2), ClockMessage),  # a peer's epochs
     ]
-    figures: list[str] = []
+    seconds: list[tuple[str, int, float]] = []  # (key, payloads, wall s) per key
     try:
         proc = fleet.start_companion(1, ["--mavlink", fleet.mavlink_url(1)])
         wait_for(lambda: bool(watcher.latest(1)), 30, "the companion's status")
@@ -211,7 +220,7 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
             except AssertionError:
                 raise AssertionError(f"{key}: {_invalid(watcher)} of {sent} counted") from None
             assert proc.alive(), proc.output()[-3000:]
-            figures.append(f"{key.rsplit('/', 2)[-1]} {time.monotonic() - started:.1f} s")
+            seconds.append((f"`{_label(key)}`", N_COMPANION, time.monotonic() - started))
         # cmd: malformed queries, each answered with a refusal and counted.
         started = time.monotonic()
         cmd = key_cmd(FLEET, 1)
@@ -229,7 +238,7 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
         assert refused == N_QUERIES
         sent += N_QUERIES
         wait_for(lambda: _invalid(watcher) >= sent, 30, "the cmd queries counted")
-        figures.append(f"cmd {time.monotonic() - started:.1f} s")
+        cmd_s = time.monotonic() - started
         status = watcher.latest(1)
         assert status["dropped"]["invalid"] == sent, (status["dropped"], sent)
         # Still at work: it answers a valid command and keeps publishing its status.
@@ -238,7 +247,11 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
         count = len(watcher.history(1))
         wait_for(lambda: len(watcher.history(1)) >= count + 2, 10, "statuses after the flood")
         assert proc.alive()
-        return f"companion: {sent} payloads; {', '.join(figures)}; {status['dropped']}"
+        lines = [scale.report("companion", where, n, wall, "each counted in `dropped.invalid`",
+                              "malformed payloads") for where, n, wall in seconds]  # fmt: skip
+        lines.append(scale.report("companion", f"`{_label(cmd)}` queries", N_QUERIES, cmd_s,
+                                  "each refused and counted", "queries"))  # fmt: skip
+        return f"{'; '.join(lines)}; {sent} in all; {status['dropped']}"
     finally:
         watcher.close()
         fleet.stop_all()
@@ -292,7 +305,10 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
     assert counts.get("pose_invalid", 0) == N_SIMULATOR, counts
     assert sum(counts.values()) == sent, (counts, sent)
     assert "Traceback" not in out, out[-3000:]
-    return f"simulator: {sent} payloads in {flood_s:.1f} s; {counts}"
+    where = ", ".join(f"`{_label(k)}`" for k, _ in keys)
+    line = scale.report("simulator `--targets-only`", where, N_SIMULATOR, flood_s,
+                        "`clock_invalid_*`, `pose_invalid` exact", "each")  # fmt: skip
+    return f"{line}; {counts}"
 
 
 def _monitor(pools: dict[type, list[bytes]]) -> str:
@@ -336,4 +352,6 @@ def _monitor(pools: dict[type, list[bytes]]) -> str:
         _, err = proc.communicate(timeout=15)
         reader.join(timeout=5)
     assert "Traceback" not in err, err
-    return f"monitor: {sent} payloads in {flood_s:.1f} s"
+    line = scale.report("monitor", ", ".join(f"`{_label(k)}`" for k, _ in keys), N_MONITOR,
+                        flood_s, "`invalid_zenoh_messages` exact", "each")  # fmt: skip
+    return f"{line}; {sent} in all"
