@@ -110,11 +110,12 @@ def test_mavlink_tcp_delays(baseline: RunResult, mavlink_run: Callable[[str], Ru
     _check_healthy(run)
     relay = run.relay_counts["relay-mavlink"]["total"]
     assert relay["delayed"] > 0 and relay["dropped"] == 0, relay
+    assert sim_lockstep_counters(run.sim_output).get("lockstep_setpoints_lost", 0) > 0
     assert run.metrics["targets_inside_fraction"] >= 0.9
-    if run.rmse_m > 1.1 * baseline.rmse_m:
-        # Measured: in lockstep a chunk held up to 200 ms holds the ones behind it for several
-        # steps (steps are faster than real time): the formation degrades. Known, not fixed.
-        pytest.xfail(f"RMSE {run.rmse_m:.2f} m > 1.1 × {baseline.rmse_m:.2f} m with TCP delays")
+    # A chunk held up to 200 ms holds the ones behind it (TCP keeps order), over several
+    # lockstep steps: the simulator goes ahead on held setpoints, the companions on their last
+    # pose (both counted), and the estimate keeps up as with 10 % UDP loss (measured 0.998x).
+    assert run.rmse_m <= 1.1 * baseline.rmse_m, (run.rmse_m, baseline.rmse_m)
 
 
 def test_zenoh_peer_message_loss(
