@@ -21,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -73,6 +74,8 @@ N_MONITOR = 100_000
 # A query is a round trip (about 4,000/s with 8 in flight here): 5,000 of them in CI.
 N_QUERIES = scale.count(5_000)
 _QUERY_THREADS = 8  # queries in flight at once (each waits for its reply)
+_QUERY_TIMEOUT_S = 5.0
+_QUERY_TRIES = 3  # a query without a reply is asked again, at most this often in all
 BAD_FLOATS = (float("nan"), float("inf"), float("-inf"))
 
 
@@ -229,18 +232,30 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
             for j in range(200)
         ]
 
-        def ask(j: int) -> bool:
-            replies = watcher.bus.query(cmd, bad[j % len(bad)], timeout_s=5.0)
-            return bool(replies) and not wire.decode_reply(replies[0]).accepted
+        again: list[int] = []  # queries asked again (list.append: safe across the threads)
+
+        def ask(j: int) -> str:
+            """A malformed query's outcome. One without a reply is asked again: on a loaded
+            machine some get an empty answer at once, not after the timeout, and the companion
+            has not counted them (measured: 20 of 100,000 at load 14, 3,254 at load 31, none in
+            two runs at load 21). The count then allows for the repeats."""
+            for _ in range(_QUERY_TRIES):
+                replies = watcher.bus.query(cmd, bad[j % len(bad)], timeout_s=_QUERY_TIMEOUT_S)
+                if replies:
+                    return "accepted" if wire.decode_reply(replies[0]).accepted else "refused"
+                again.append(j)
+            return "no reply"
 
         with ThreadPoolExecutor(_QUERY_THREADS) as pool:
-            refused = sum(pool.map(ask, range(N_QUERIES), chunksize=64))
-        assert refused == N_QUERIES
+            outcomes = Counter(pool.map(ask, range(N_QUERIES), chunksize=64))
+        assert outcomes == {"refused": N_QUERIES}, (outcomes, proc.output()[-2000:])
         sent += N_QUERIES
         wait_for(lambda: _invalid(watcher) >= sent, 30, "the cmd queries counted")
         cmd_s = time.monotonic() - started
         status = watcher.latest(1)
-        assert status["dropped"]["invalid"] == sent, (status["dropped"], sent)
+        # Exact unless a query was asked again (its first try may have been counted late).
+        counted = status["dropped"]["invalid"]
+        assert sent <= counted <= sent + len(again), (status["dropped"], sent, len(again))
         # Still at work: it answers a valid command and keeps publishing its status.
         accepted, reason = watcher.command("track stop")
         assert isinstance(accepted, bool) and reason is not None
@@ -250,7 +265,8 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
         lines = [scale.report("companion", where, n, wall, "each counted in `dropped.invalid`",
                               "malformed payloads") for where, n, wall in seconds]  # fmt: skip
         lines.append(scale.report("companion", f"`{_label(cmd)}` queries", N_QUERIES, cmd_s,
-                                  "each refused and counted", "queries"))  # fmt: skip
+                                  f"each refused and counted ({len(again)} without a reply "
+                                  "asked again)", "queries"))  # fmt: skip
         return f"{'; '.join(lines)}; {sent} in all; {status['dropped']}"
     finally:
         watcher.close()
