@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import subprocess
@@ -82,6 +83,35 @@ def row_from_result(fault: str, seed: int, result: fk.RunResult) -> dict[str, ob
                 notes[key] = notes.get(key, 0) + value
     row["notes"] = ", ".join(f"{k} {v}" for k, v in sorted(notes.items()))
     return row
+
+
+#: A process case's own keys (``fault_cases_process.py``) → the table's, with a conversion.
+_PROCESS_KEYS: dict[str, tuple[str, Callable[[Any], object]]] = {
+    "targets_inside": ("targets_inside_fraction", lambda v: v),
+    "phase_error_rad": ("phase_error_deg", math.degrees),
+    "rejected": ("messages_rejected", lambda v: v),
+}
+
+
+def table_row(row: dict[str, Any], wall_s: float) -> dict[str, object]:
+    """A case's row with the table's keys: a process case's own keys mapped onto them, what
+    has no column in ``notes``, and the bench's own wall time where the case has none."""
+    out: dict[str, object] = {key: row.get(key) for key in FAULT_ROW_KEYS}
+    extra: list[str] = []
+    for key, value in row.items():
+        if key in FAULT_ROW_KEYS or value is None:
+            continue
+        if key in _PROCESS_KEYS:
+            target, convert = _PROCESS_KEYS[key]
+            if out.get(target) is None:
+                out[target] = convert(value)
+        else:
+            extra.append(f"{key} {value}")
+    if out.get("wall_s") is None:
+        out["wall_s"] = round(wall_s, 1)
+    if extra:
+        out["notes"] = "; ".join(x for x in (str(out.get("notes") or ""), ", ".join(extra)) if x)
+    return out
 
 
 def _mavlink(link: str, *options: str) -> Case:
@@ -287,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
                 rmse, ref = row.get("rmse_m"), row.get("baseline_rmse_m")
                 if row.get("rmse_ratio") is None and isinstance(rmse, float) and ref:
                     row["rmse_ratio"] = rmse / float(ref)  # type: ignore[arg-type]
-                rows.append({key: row.get(key) for key in FAULT_ROW_KEYS})
+                rows.append(table_row(row, time.monotonic() - t0))
                 print(f"seed {seed}: {name}: RMSE {_fmt(row.get('rmse_m'))} m, ratio "
                       f"{_fmt(row.get('rmse_ratio'), 3)}, crashes {row.get('crashes')} "
                       f"({time.monotonic() - t0:.0f} s)", flush=True)  # fmt: skip
