@@ -249,9 +249,11 @@ def run_fuzz(out: Path) -> tuple[str, dict[str, Any]]:
         records = [json.loads(line) for line in records_path.read_text().splitlines()
                    ] if records_path.exists() else []  # fmt: skip
         tests = _junit_tests(junit) if junit.exists() else []
+    load_end = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     meta = {"machine": _machine(), "date": time.strftime("%Y-%m-%d", time.gmtime()),
-            "load": load, "pytest_exit": code, "wall_s": round(time.monotonic() - started, 1),
-            "tests": tests, "rows": records}  # fmt: skip
+            "load": load, "load_end": load_end, "pytest_exit": code,
+            "wall_s": round(time.monotonic() - started, 1), "tests": tests,
+            "rows": records}  # fmt: skip
     (out / "faults_fuzz.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(f"fuzz: pytest exit {code}, {len(records)} receivers ({meta['wall_s']:.0f} s)",
           flush=True)  # fmt: skip

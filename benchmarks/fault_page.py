@@ -18,12 +18,12 @@ COLUMNS_LINE = "Columns:"
 FUZZ_PROSE = """\
 Every receiver is a real process on real sockets or Zenoh sessions; the datagrams are
 pre-built and sent in bursts, UDP paced by the receiving socket's queue (0 kernel drops every
-run), TCP in 256 KiB blocks; counters are read at the end with a deadline. Two receivers are
-fuzzed at a time (one per core), and the four MAVLink stream receivers get the same telemetry
-run, whose expected counts pymavlink parses once. Two changes made the MAVLink receivers
-faster: junk is skipped at C speed in every pymavlink parser (`estimator/core/mavlink_resync.py`,
-the same messages; the fuzz corpus parses 1.3 to 1.6 times faster) and the companion reads a TCP
-link greedily instead of a byte at a time.
+run), TCP in 256 KiB blocks; counters are read at the end with a deadline. Receivers are
+fuzzed two or three at a time (separate processes, both cores busy), and the four MAVLink
+stream receivers get the same telemetry run, whose expected counts pymavlink parses once. Two
+changes made the MAVLink receivers faster: junk is skipped at C speed in every pymavlink parser
+(`estimator/core/mavlink_resync.py`, the same messages; the fuzz corpus parses 1.3 to 1.6 times
+faster) and the companion reads a TCP link greedily instead of a byte at a time.
 
 CI's fault stage sends fewer to the slowest receivers, so that it stays as long as it was:
 50,000 datagrams to the monitor and the recorder, 50,000 payloads per Zenoh key to the companion
@@ -94,7 +94,9 @@ def fuzz_markdown(records: Sequence[dict[str, Any]], tests: Sequence[dict[str, A
         FUZZ_HEADING,
         "",
         f"`python benchmarks/bench_faults.py --fuzz` on {meta['machine']}, {meta['date']} "
-        f"(load average {meta['load']} at the start): `tests/faults/test_fuzz_mavlink.py` and "
+        f"(load average {meta['load']} at the start, {meta.get('load_end', '?')} at the end, "
+        f"the 1, 5 and 15 min figures of the shared 2-core machine; {meta['wall_s']:.0f} s in "
+        "all): `tests/faults/test_fuzz_mavlink.py` and "
         "`test_fuzz_zenoh.py` with `HULLWATCH_FAULTS_FULL=1`, 100,000 inputs on every link and "
         "key. Raw figures: `faults_fuzz.json`.",
         "",
@@ -107,6 +109,8 @@ def fuzz_markdown(records: Sequence[dict[str, Any]], tests: Sequence[dict[str, A
         n = len(r["inputs"])
         each = "" if n == 1 or r["unit"] == "each" else " each"
         walls = ", ".join(f"{w:.1f}" for w in r["walls"])
+        if r["unit"] == "each" and len(r["walls"]) == 1:
+            walls += " (all)"  # one record's inputs, flooded one after the other, timed together
         lines.append(
             f"| {r['receiver']} | {', '.join(r['inputs'])} | {_count(r['count'], r['unit'])}"
             f"{each} | {walls} | {r['checked']} | {r['crashes']} |"

@@ -71,15 +71,16 @@ def _record(input_: str, wall_s: float, receiver: str = "companion") -> dict[str
 
 
 def test_the_generated_section_groups_inputs_and_reports_failures() -> None:
-    records = [_record("`dekf`", 11.0), _record("`gamma`", 9.5),
-               _record("`status`", 3.0, "monitor")]  # fmt: skip
+    one_go = {**_record("`status`, `truth`", 3.0, "monitor"), "unit": "each"}
+    records = [_record("`dekf`", 11.0), _record("`gamma`", 9.5), one_go]
     tests = [{"name": "test_a", "outcome": "passed", "wall_s": 80.0},
              {"name": "test_b", "outcome": "failed", "message": "boom", "wall_s": 3.0}]  # fmt: skip
-    meta = {"machine": "x86_64", "date": "2026-12-21", "load": "1.0, 1.0, 1.0"}
+    meta = {"machine": "x86_64", "date": "2026-12-21", "load": "1.0, 1.0, 1.0", "wall_s": 83.0}
     text = fp.fuzz_markdown(records, tests, meta)
     assert fp.fuzzing_section(f"{TABLE}\n{text}\n\n{COLUMNS}") == text
     rows = [line for line in text.splitlines() if line.startswith("| companion")]
     assert rows == ["| companion | `dekf`, `gamma` | 100,000 malformed payloads each | 11.0, 9.5 "
                     "| counted | 0 |"]  # fmt: skip
+    assert "| monitor | `status`, `truth` | 100,000 each | 3.0 (all) |" in text  # timed together
     assert "| `test_b` | failed: boom | 3.0 |" in text
     assert "1 of 2 tests failed." in text
