@@ -121,8 +121,9 @@ def fuzz_markdown(records: Sequence[dict[str, Any]], tests: Sequence[dict[str, A
         lines.append(f"| `{t['name']}` | {outcome} | {float(t['wall_s']):.1f} |")
     failed = [t for t in tests if t["outcome"] != "passed"]
     lines += ["", f"{len(failed)} of {len(tests)} tests failed." if failed else
-              "Every test passed: 0 crashes, no Traceback; a receiver's wall seconds run from "
-              "its first input to its last one counted."]  # fmt: skip
+              "Every test passed: 0 crashes, no Traceback. A receiver's wall seconds run from "
+              "its first input sent to its last one counted (the simulator's MAVLink links: "
+              "until its socket was drained), its expected counts computed before."]  # fmt: skip
     return "\n".join(lines)
 
 

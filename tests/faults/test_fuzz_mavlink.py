@@ -127,11 +127,11 @@ def _fuzz_simulator(links: str) -> str:
             address, seed = ("127.0.0.1", sim.gcs_bind), 13
         try:
             client.wait_type("HEARTBEAT", sysid=own or 1)  # control: the link answers
-            started = time.monotonic()
             datagrams = fz.pool(seed, fz.Sender(255, 190, own or 1, telemetry=False))
             order = fz.sequence(seed, datagrams)
             per = fz.parse_each(datagrams)
             expected = _sim_expected([per[j] for j in order], own, n_vehicles)
+            started = time.monotonic()  # the fuzz itself: sent until its socket is drained
             drops = fz.send_paced(
                 address,
                 [datagrams[j] for j in order],
