@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
@@ -182,9 +183,22 @@ def simulator_kill_restart(seed: int, workdir: Path) -> dict[str, object]:
         restart_sim(fleet, _sim_args(seed))
         wait_for(lambda: all(watcher.latest(s).get("engagement") == "idle" for s in SYSIDS),
                  60, "the companions idle after the reboot")  # fmt: skip
-        for s in SYSIDS:
-            watcher.command("track start", s)
-        return _row("simulator_kill_restart", fleet, watcher, expected_steps=_lockstep_steps())
+        # All three at once: in lockstep the fleet runs many times faster than the wall, so
+        # commands sent one after another would engage the vehicles many fleet seconds apart.
+        asked = time.monotonic()
+        with ThreadPoolExecutor(len(SYSIDS)) as pool:
+            list(pool.map(lambda s: watcher.command("track start", s), SYSIDS))
+        wait_for(lambda: all(watcher.latest(s).get("engagement") == "streaming" for s in SYSIDS),
+                 60, "the companions streaming again")  # fmt: skip
+        # each companion's step in its first status that streams again
+        ks = [
+            next(int(body.get("k") or 0) for t, body in watcher.history(s)
+                 if t >= asked and body.get("engagement") == "streaming")
+            for s in SYSIDS
+        ]  # fmt: skip
+        row = _row("simulator_kill_restart", fleet, watcher, expected_steps=_lockstep_steps())
+        row["engaged_within_steps"] = max(ks) - min(ks)  # how far apart the vehicles engaged
+        return row
     finally:
         fleet.stop_all()
         watcher.close()
