@@ -281,14 +281,19 @@ def test_valid_header_random_body(message_type: wire.MessageType, body: bytes) -
 @SETTINGS
 @given(messages, st.data())
 def test_mutations_raise_wire_error_only(message: wire.Message, data: st.DataObject) -> None:
-    payload = bytearray(wire.encode(message, FLEET))
+    original = wire.encode(message, FLEET)
+    cut = data.draw(st.integers(0, len(original) - 1))
+    with pytest.raises(WireError):  # a truncated message never decodes
+        wire.decode(original[:cut], fleet=FLEET)
+    payload = bytearray(original)
     flips = data.draw(st.lists(st.integers(0, 8 * len(payload) - 1), min_size=1, max_size=6))
     for bit in flips:
         payload[bit // 8] ^= 1 << (bit % 8)
+    # The wire has no checksum (the transport's protects it): a flipped count can turn the bytes
+    # into another well-formed message, e.g. 6 ranges into 4 of a payload cut at 76 bytes. What
+    # decodes must then be exactly that message (canonical), never a misread one.
     decode_or_wire_error(bytes(payload))
-    cut = data.draw(st.integers(0, len(payload) - 1))
-    with pytest.raises(WireError):
-        wire.decode(bytes(payload[:cut]), fleet=FLEET)
+    decode_or_wire_error(bytes(payload[:cut]))
 
 
 @SETTINGS
