@@ -52,31 +52,28 @@ def normalised_error_squared(error: FloatArray, covariance: FloatArray) -> Float
     return np.asarray((e * x).sum(axis=-1), dtype=np.float64)
 
 
-def _inverse_small(matrix: FloatArray) -> FloatArray:
-    """Inverse of 2×2 or 3×3 matrices (..., d, d) by cofactors (NaN where singular)."""
-    m = np.asarray(matrix, dtype=np.float64)
-    d = m.shape[-1]
+def _symmetric_quadratic_inverse(e: FloatArray, matrix: FloatArray) -> FloatArray:
+    """eᵀ A⁻¹ e for symmetric 2×2 or 3×3 A (..., d, d) by the adjugate, no inverse formed:
+    (eᵀ adj(A) e) / det A; NaN where A is singular. Only A's upper triangle is read."""
+    d = matrix.shape[-1]
     if d == 2:
-        a, b, c, e = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
-        det = a * e - b * c
-        adj = np.stack([np.stack([e, -b], -1), np.stack([-c, a], -1)], -2)
+        a, b, c = matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 1, 1]
+        x, y = e[..., 0], e[..., 1]
+        num = c * x * x - 2.0 * b * x * y + a * y * y
+        det = a * c - b * b
     elif d == 3:
-        adj = np.empty_like(m)
-        for i in range(3):
-            for j in range(3):
-                r = [x for x in range(3) if x != j]
-                q = [x for x in range(3) if x != i]
-                minor = (
-                    m[..., r[0], q[0]] * m[..., r[1], q[1]]
-                    - m[..., r[0], q[1]] * m[..., r[1], q[0]]
-                )
-                adj[..., i, j] = (-1) ** (i + j) * minor
-        det = (m[..., 0, :] * adj[..., :, 0]).sum(axis=-1)
+        a, b, c = matrix[..., 0, 0], matrix[..., 0, 1], matrix[..., 0, 2]
+        dd, ee, f = matrix[..., 1, 1], matrix[..., 1, 2], matrix[..., 2, 2]
+        x, y, z = e[..., 0], e[..., 1], e[..., 2]
+        c00, c01, c02 = dd * f - ee * ee, c * ee - b * f, b * ee - c * dd
+        c11, c12, c22 = a * f - c * c, b * c - a * ee, a * dd - b * b
+        det = a * c00 + b * c01 + c * c02
+        num = c00 * x * x + c11 * y * y + c22 * z * z
+        num += 2.0 * (c01 * x * y + c02 * x * z + c12 * y * z)
     else:
-        raise ValueError("_inverse_small handles 2×2 and 3×3 matrices")
+        raise ValueError("position NEES handles 2 or 3 axes")
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = adj / np.where(det == 0.0, np.nan, det)[..., None, None]
-    return np.asarray(out, dtype=np.float64)
+        return np.asarray(num / np.where(det == 0.0, np.nan, det), dtype=np.float64)
 
 
 def nees(
@@ -108,9 +105,7 @@ def nees(
     error = np.asarray(mean, dtype=np.float64) - true_state(
         model, true_position_ned_m, true_velocity_ned_mps
     )
-    e_pos = error[..., :a]
-    pos_info = _inverse_small(np.asarray(covariance)[..., :a, :a])
-    pos = np.einsum("...i,...ij,...j->...", e_pos, pos_info, e_pos)
+    pos = _symmetric_quadratic_inverse(error[..., :a], np.asarray(covariance)[..., :a, :a])
     if information_matrix is None:
         full = normalised_error_squared(error, covariance)
     else:

@@ -478,8 +478,11 @@ def fuse_predict_control(
         g_rate = np.where(active, g_rate + h * g_acc, g_rate)
         g = np.where(active, g + h * g_rate, g)
 
-    # Prediction (lines 18–21)
-    mean_next, cov_next = dekf.predict(mean_kk, cov_kk, params.transition, params.process_noise)
+    # Prediction (lines 18–21): F is the constant-velocity transition of every target model,
+    # so F P Fᵀ + Q is written out by blocks (no batched matmul, exactly symmetric).
+    mean_next, cov_next = dekf.predict_constant_velocity(
+        mean_kk, cov_kk, params.dt_s, model.axes, params.process_noise
+    )
     new_state = TrackerState(
         mean=mean_next,
         covariance=cov_next,

@@ -1,8 +1,9 @@
 """Write batch_reference.json: a small ``--paper``-like batch as the batch runner computed it.
 
-The reference was written with the runner as it was before the batch was made faster (its
-numbers are the ones that code gives); tests/unit/gcs/test_batch_reference.py holds today's
-runner to them. Run from the repository root to rewrite it (only on purpose)::
+The reference is the runner's own numbers (numpy path, one worker), rewritten on purpose
+whenever the runner's arithmetic changes; tests/unit/gcs/test_batch_reference.py holds the
+runner to them, and tests/unit/gcs/test_batch_statistics.py holds it to the older runner's
+statistics. Run from the repository root to rewrite it (only on purpose)::
 
     python tests/data/batch_reference.py
 """

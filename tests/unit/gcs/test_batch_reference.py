@@ -1,14 +1,14 @@
-"""The batch runner against a stored run of the runner as it was before it was made faster.
+"""The batch runner against a stored run of itself: its own numbers, bit for bit.
 
-tests/data/batch_reference.json holds both cases × N = 1, 2, 3 (2 seeds, 10 s) as that code
-computed them: every metric and a sample of the series. Today's runner must give the same
-numbers (one worker, as the reference was written) with the compiled kernels off (numpy) and
-on (when numba is importable). On the machine the reference was written on they are equal bit
-for bit; the tolerance (1e-9 relative) only leaves room for another BLAS or CPU rounding a
-product differently. (Two workers split this small batch into chunks of fewer than 64 matrices,
-which invert through LAPACK rather than the unrolled Cholesky: other roundings, in today's
-runner as in the old one; test_batch.py holds the workers' results equal where both paths
-are the same.)
+tests/data/batch_reference.json holds both cases × N = 1, 2, 3 (2 seeds, 10 s) as today's
+runner computes them with the numpy path: every metric and a sample of the series. The runner
+must give the same numbers (one worker, as the reference was written) with the compiled
+kernels off (numpy) and on (when numba is importable, which agrees with numpy to 1e-12 per
+step). On the machine the reference was written on the numpy path is equal bit for bit; the
+tolerance (1e-9 relative) leaves room for another BLAS or CPU rounding a product differently,
+and for the compiled kernels. A change of the runner's arithmetic rewrites this file on purpose
+(``python tests/data/batch_reference.py``); what must survive such a change is checked against
+the older runner's statistics in test_batch_statistics.py.
 """
 
 from __future__ import annotations
