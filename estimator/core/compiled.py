@@ -1,9 +1,10 @@
 """Optional compiled kernels (numba, ``pip install 'hullwatch[fast]'``) for the DEKF's hot loops.
 
-Each kernel performs, per matrix, the same IEEE operations in the same order as the numpy
-reference it replaces (no fast-math, so no reassociation or fused multiply-adds), so the two
-agree bit for bit on the machine we measured; the tests hold them equal to 1e-12 and skip
-this side when numba is not importable. The numpy functions of :mod:`estimator.core.dekf` stay
+Each kernel computes what the numpy reference it replaces computes (no fast-math): some in
+the same IEEE operations and order, the fused ones (an inverse with its product, the
+correction with its information form) one matrix at a time in another order, so they agree to
+rounding, not always bit for bit; the tests hold them equal to 1e-12 and skip this side when
+numba is not importable. The numpy functions of :mod:`estimator.core.dekf` stay
 the reference: they call :func:`kernels` and fall back to numpy when it returns None.
 
 ``HULLWATCH_COMPILED=0`` in the environment turns the kernels off (the numpy path everywhere).
@@ -29,7 +30,7 @@ class Kernels:
     information_form: Any
     state_form: Any
     predict_constant_velocity: Any
-    correction_update: Any
+    information_correction: Any
 
 
 def enabled_by_environment() -> bool:
@@ -63,5 +64,5 @@ def _compile() -> Kernels:  # pragma: no cover - exercised only where numba is i
         information_form=k.inverse_matvec,
         state_form=k.inverse_matvec,
         predict_constant_velocity=k.predict_constant_velocity,
-        correction_update=k.correction_update,
+        information_correction=k.information_correction,
     )

@@ -1,8 +1,11 @@
 """The numba kernels behind :mod:`estimator.core.compiled` (imported only where numba is).
 
 Module-level functions, so numba caches their machine code on disk (``cache=True``) and a new
-process loads it instead of compiling again. Each does, per matrix, what its numpy reference in
-:mod:`estimator.core.dekf` does, operation for operation and in the same order.
+process loads it instead of compiling again. ``inverse_spd`` and ``predict_constant_velocity``
+do, per matrix, what their numpy references in :mod:`estimator.core.dekf` do, operation for
+operation; the fused kernels (``inverse_matvec``, ``information_correction``) work one matrix
+at a time in a small scratch array (one pass over the batch's memory instead of several) and
+agree with numpy to rounding (the tests hold them to 1e-12), not bit for bit.
 """
 
 # mypy: disable-error-code="untyped-decorator"
@@ -13,6 +16,8 @@ from typing import Any
 
 import numba
 import numpy as np
+
+from estimator.core.compiled_unrolled import inverse_4, inverse_6
 
 #: Matrices per block: the kernels' work arrays (a few (n, n, block) arrays) stay in cache.
 BLOCK = 256
@@ -75,19 +80,6 @@ def _inverse_block(a: Any, s: int, m: int, L: Any, Li: Any, out: Any) -> None:
 
 
 @jit
-def _matvec_block(mat: Any, v: Any, s: int, m: int, out: Any) -> None:
-    """out[s:s+m] ← mat[:, :, s:s+m] @ v[s:s+m], summed from 0 in index order (what
-    numpy's non-BLAS matmul does on the inverse's strided layout)."""
-    n = v.shape[1]
-    for i in range(n):
-        for b in range(m):
-            out[s + b, i] = 0.0
-        for k in range(n):
-            for b in range(m):
-                out[s + b, i] += mat[i, k, s + b] * v[s + b, k]
-
-
-@jit
 def inverse_spd(flat: Any, out: Any) -> None:
     """out (n, n, B) ← the inverses of flat (B, n, n)."""
     n = flat.shape[1]
@@ -98,15 +90,102 @@ def inverse_spd(flat: Any, out: Any) -> None:
 
 
 @jit
-def inverse_matvec(v: Any, mat: Any, inverse: Any, product: Any) -> None:
-    """inverse (n, n, B) ← mat⁻¹ and product (B, n) ← mat⁻¹ v, for mat (B, n, n)."""
+def _inverse_one(mat: Any, b: int, L: Any, W: Any, inverse: Any, ob: int) -> bool:
+    """inverse[:, :, ob] ← mat[b]⁻¹ by Cholesky (L), L⁻¹ (W) and L⁻ᵀ L⁻¹, in scratch (n, n)
+    arrays; False (and nothing written) when mat[b] is not positive definite."""
     n = mat.shape[1]
-    L = np.empty((n, n, BLOCK))
-    Li = np.empty((n, n, BLOCK))
-    for s in range(0, mat.shape[0], BLOCK):
-        m = min(BLOCK, mat.shape[0] - s)
-        _inverse_block(mat, s, m, L, Li, inverse)
-        _matvec_block(inverse, v, s, m, product)
+    for j in range(n):
+        d = mat[b, j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0:  # a pivot ≤ 0 or NaN
+            return False
+        d = np.sqrt(d)
+        L[j, j] = d
+        inv_d = 1.0 / d
+        for i in range(j + 1, n):
+            t = mat[b, i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t * inv_d
+    for i in range(n):
+        W[i, i] = 1.0 / L[i, i]
+    for j in range(n):
+        for i in range(j + 1, n):
+            t = 0.0
+            for k in range(j, i):
+                t += L[i, k] * W[k, j]
+            W[i, j] = -t * W[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            t = 0.0
+            for k in range(j, n):
+                t += W[k, i] * W[k, j]
+            inverse[i, j, ob] = t
+            inverse[j, i, ob] = t
+    return True
+
+
+@jit
+def _inverse_into(mat: Any, b: int, L: Any, W: Any, inverse: Any, ob: int) -> bool:
+    """:func:`_inverse_one`, written out over scalars for the models' n = 4 and 6."""
+    n = mat.shape[1]
+    ok: bool
+    if n == 6:
+        ok = inverse_6(mat, b, inverse, ob)
+    elif n == 4:
+        ok = inverse_4(mat, b, inverse, ob)
+    else:
+        ok = _inverse_one(mat, b, L, W, inverse, ob)
+    return ok
+
+
+@jit
+def inverse_matvec(v: Any, mat: Any, inverse: Any, product: Any) -> None:
+    """inverse (n, n, B) ← mat⁻¹ and product (B, n) ← mat⁻¹ v, for mat (B, n, n): one matrix
+    at a time (NaN where not positive definite)."""
+    B, n = v.shape
+    L = np.empty((n, n))
+    W = np.empty((n, n))
+    for b in range(B):
+        if not _inverse_into(mat, b, L, W, inverse, b):
+            for i in range(n):
+                product[b, i] = np.nan
+                for j in range(n):
+                    inverse[i, j, b] = np.nan
+            continue
+        for i in range(n):
+            t = 0.0
+            for k in range(n):
+                t += inverse[i, k, b] * v[b, k]
+            product[b, i] = t
+
+
+@jit
+def information_correction(
+    mean: Any, cov: Any, C: Any, w: Any, wy: Any, z_out: Any, omega_out: Any
+) -> None:
+    """Algorithm 1 lines 3 and 9–10 fused, one matrix at a time: Ω = P⁻¹, z = Ω x̂, then
+    z̃ = z + C·(w ỹ), Ω̃ = Ω + w·(C Cᵀ); mean (B, n), cov (B, n, n), C (B, n), w and w ỹ (B,);
+    Ω̃ (B, n, n) in C order. NaN where P is not positive definite."""
+    B, n = mean.shape
+    L = np.empty((n, n))
+    W = np.empty((n, n))
+    omega = np.empty((n, n, 1))
+    for b in range(B):
+        if not _inverse_into(cov, b, L, W, omega, 0):
+            for i in range(n):
+                z_out[b, i] = np.nan
+                for j in range(n):
+                    omega_out[b, i, j] = np.nan
+            continue
+        for i in range(n):
+            t = 0.0
+            for k in range(n):
+                t += omega[i, k, 0] * mean[b, k]
+            z_out[b, i] = t + C[b, i] * wy[b]
+            for j in range(n):
+                omega_out[b, i, j] = omega[i, j, 0] + w[b] * (C[b, i] * C[b, j])
 
 
 @jit
@@ -135,20 +214,3 @@ def predict_constant_velocity(
                 cov_next[a + i, j, b] += d_dt
                 cross = cov[b, i, a + j] + cov[b, j, a + i]
                 cov_next[i, j, b] += dt * cross + dt * d_dt
-
-
-@jit
-def correction_update(
-    z: Any, omega: Any, C: Any, w: Any, wy: Any, z_out: Any, omega_out: Any
-) -> None:
-    """Algorithm 1 lines 9–10 per range, in ``dekf.correct``'s op order: z̃ = z + C·(w ỹ),
-    Ω̃ = Ω + w·(C Cᵀ), for z (B, n), Ω (B, n, n), C (B, n), w and w ỹ (B,); Ω̃ in C order."""
-    B, n = z.shape
-    for s in range(0, B, BLOCK):
-        e = min(B, s + BLOCK)
-        for i in range(n):
-            for b in range(s, e):
-                z_out[b, i] = z[b, i] + C[b, i] * wy[b]
-            for j in range(n):
-                for b in range(s, e):
-                    omega_out[b, i, j] = omega[b, i, j] + w[b] * (C[b, i] * C[b, j])

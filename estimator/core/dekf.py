@@ -224,8 +224,16 @@ def correct(
     mean, covariance, tracker_position_ned_m, ranges_m = checked_correction_inputs(
         mean, covariance, tracker_position_ned_m, ranges_m, range_sigma_m
     )
-    z, omega = information_form(mean, covariance)
     present = np.isfinite(ranges_m)
+    n = mean.shape[-1]
+    fast = compiled.kernels() if present.size >= _COMPILED_MIN_BATCH else None
+    fused = mean.shape[:-1] == ranges_m.shape and covariance.shape == (*mean.shape, n)
+    if fast is not None and fused:  # lines 3 and 9–10 in one compiled pass (equal to rounding)
+        return _compiled_information_correction(
+            fast, model, mean, covariance, ranges_m, present, tracker_position_ned_m,
+            range_sigma_m, range_weight,
+        )  # fmt: skip
+    z, omega = information_form(mean, covariance)
     if not present.any():
         # C order, as below: Ω from the inverse is a transposed view, and gathering or
         # reshaping the messages for fusion would copy it element by element.
@@ -236,25 +244,48 @@ def correct(
     weight = np.where(present, 1.0 / range_sigma_m**2, 0.0)
     if range_weight is not None:
         weight = weight * np.where(present, np.asarray(range_weight, dtype=np.float64), 0.0)
-    fast = compiled.kernels() if weight.size >= _COMPILED_MIN_BATCH else None
-    if fast is not None and z.shape == C.shape and weight.shape == z.shape[:-1]:
-        n = z.shape[-1]
-        z_tilde = np.empty(z.shape)
-        omega_tilde = np.empty(omega.shape)
-        fast.correction_update(
-            z.reshape(-1, n),
-            omega.reshape(-1, n, n),
-            C.reshape(-1, n),
-            weight.reshape(-1),
-            (weight * y_tilde).reshape(-1),
-            z_tilde.reshape(-1, n),
-            omega_tilde.reshape(-1, n, n),
-        )
-        return z_tilde, omega_tilde
     z_tilde = z + C * (weight * y_tilde)[..., None]  # line 9
     # line 10, in C order (see above). Same numbers either way.
     omega_tilde = np.add(
         omega, weight[..., None, None] * (C[..., :, None] * C[..., None, :]), order="C"
+    )
+    return z_tilde, omega_tilde
+
+
+def _compiled_information_correction(
+    fast: compiled.Kernels,
+    model: TargetModel,
+    mean: FloatArray,
+    covariance: FloatArray,
+    ranges_m: FloatArray,
+    present: BoolArray,
+    tracker_position_ned_m: FloatArray,
+    range_sigma_m: float,
+    range_weight: FloatArray | None,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`correct`'s lines 3 and 6–11 with the inverse, z = Ω x̂ and the update fused in one
+    compiled kernel (one matrix at a time); ỹ and the weights as numpy's path forms them."""
+    if present.any():
+        predicted, C = model.range_and_jacobian(mean, tracker_position_ned_m[..., None, :])
+        y_tilde = np.where(present, ranges_m, 0.0) - predicted + (C * mean).sum(axis=-1)
+        weight = np.where(present, 1.0 / range_sigma_m**2, 0.0)
+        if range_weight is not None:
+            weight = weight * np.where(present, np.asarray(range_weight, dtype=np.float64), 0.0)
+        weighted_y = weight * y_tilde
+    else:  # no range (most steps): the information form alone, in the messages' C order
+        C = np.zeros(mean.shape)
+        weight = weighted_y = np.zeros(present.shape)
+    n = mean.shape[-1]
+    z_tilde = np.empty(mean.shape)
+    omega_tilde = np.empty(covariance.shape)
+    fast.information_correction(
+        mean.reshape(-1, n),
+        covariance.reshape(-1, n, n),
+        C.reshape(-1, n),
+        weight.reshape(-1),
+        weighted_y.reshape(-1),
+        z_tilde.reshape(-1, n),
+        omega_tilde.reshape(-1, n, n),
     )
     return z_tilde, omega_tilde
 

@@ -51,9 +51,7 @@ def statistics_document() -> dict[str, object]:
     return {
         "seeds": SEEDS,
         "duration_s": DURATION_S,
-        "runs": [
-            {"label": f"{r.case}-n{r.trackers}", **run_statistics(r)} for r in runs
-        ],
+        "runs": [{"label": f"{r.case}-n{r.trackers}", **run_statistics(r)} for r in runs],
     }
 
 

@@ -118,3 +118,24 @@ def test_correction_equals_numpy(seed: int, robust: bool) -> None:
         ranges[rng.random(BATCH) < 0.3] = np.nan
         weight = rng.random(BATCH) if robust else None
         _assert_same(*_both(mp, dekf.correct, PAPER_MODEL, x, P, ranges, position, 10.0, weight))
+
+
+def test_correction_without_ranges_and_with_a_bad_covariance_equals_numpy(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The fused kernel's other branches: no range at all (the information form alone, in C
+    order), and a covariance that is not positive definite (NaN for that filter only)."""
+    rng = np.random.default_rng(3)
+    P = _spd(rng, 6)
+    x = 50.0 * rng.standard_normal((*BATCH, 6))
+    position = 50.0 * rng.standard_normal((BATCH[0], 3))
+    none = np.full(BATCH, np.nan)
+    _assert_same(*_both(monkeypatch, dekf.correct, PAPER_MODEL, x, P, none, position, 10.0))
+    bad = P.copy()
+    bad[4, 1] = -np.eye(6)
+    ranges = np.abs(100.0 + 10.0 * rng.standard_normal(BATCH))
+    reference, fast = _both(monkeypatch, dekf.correct, PAPER_MODEL, x, bad, ranges, position, 10.0)
+    for a, b in zip(reference, fast, strict=True):
+        assert np.isnan(b[4, 1]).all()
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_allclose(b[~np.isnan(a)], a[~np.isnan(a)], rtol=0.0, atol=1e-12)
