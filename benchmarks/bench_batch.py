@@ -6,9 +6,10 @@ interpreter, alternating (ref, this, ref, this, …) ``--repeat`` times each, so
 machine slows both alike. Printed: the median wall time of each process (start-up, simulation,
 metrics, CSV and figures), the median simulation time each reports (``wall_s`` in
 metrics.json), the median CPU time (user + system, workers included: far steadier than wall
-time on a machine others load), their ratios, and whether the two trees wrote the same files
+time on a machine others load), their ratios, whether the two trees wrote the same files
 (metrics.json but for ``wall_s``, the CSV series and the NEES series byte for byte; figures are
-PNGs drawn from those numbers).
+PNGs drawn from those numbers) and, when they did not, the largest relative difference between
+their metrics.json numbers (a runner whose rounding changed moves them by about 1e-6).
 
     python benchmarks/bench_batch.py [--ref main] [--repeat 3] [--seeds 50] [--json PATH]
 
@@ -93,6 +94,32 @@ def _same_outputs(a: Path, b: Path) -> tuple[bool, list[str]]:
     return not differing, differing
 
 
+def _numbers(doc: Any) -> list[float]:
+    """Every number of a JSON document, depth first (bools and nulls left out)."""
+    if isinstance(doc, dict):
+        return [x for key in sorted(doc) for x in _numbers(doc[key])]
+    if isinstance(doc, list):
+        return [x for item in doc for x in _numbers(item)]
+    if isinstance(doc, (int, float)) and not isinstance(doc, bool):
+        return [float(doc)]
+    return []
+
+
+def _largest_metric_difference(a: Path, b: Path) -> float | None:
+    """The largest relative difference between the two runs' metrics.json numbers (wall_s
+    left out); None when their structures differ."""
+    docs = [json.loads((d / "metrics.json").read_text()) for d in (a, b)]
+    for doc in docs:
+        doc.pop("wall_s", None)
+    left, right = (_numbers(doc) for doc in docs)
+    if len(left) != len(right):
+        return None
+    return max(
+        (abs(x - y) / max(abs(x), abs(y)) for x, y in zip(left, right, strict=True) if x != y),
+        default=0.0,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ref", default="main", help="git ref of the reference code")
@@ -131,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                         flush=True,
                     )
             same, differing = _same_outputs(tmp / "out-ref-0", tmp / "out-this-0")
+            largest = _largest_metric_difference(tmp / "out-ref-0", tmp / "out-this-0")
         finally:
             _git("worktree", "remove", "--force", str(ref_tree))
 
@@ -163,6 +191,10 @@ def main(argv: list[str] | None = None) -> int:
         "same numbers (metrics.json but wall_s, CSV, NEES series): "
         + ("yes" if same else "NO: " + ", ".join(differing))
     )
+    print(
+        "largest relative difference of a metrics.json number: "
+        + ("(different metrics)" if largest is None else f"{largest:.2e}")
+    )
     if args.json:
         document: dict[str, Any] = {
             "machine": machine,
@@ -176,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             "ratio_simulation": ratio_sim,
             "ratio_cpu": med["this"]["cpu_s"] / med["ref"]["cpu_s"],
             "same_outputs": same,
+            "largest_metric_relative_difference": largest,
         }
         args.json.write_text(json.dumps(document, indent=2) + "\n")
     return 0

@@ -15,12 +15,12 @@ import mmap
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from estimator.core import dekf
+from estimator.core import compiled, dekf
 from estimator.core.consistency import nees
 from estimator.core.initialiser import (
     InitialiserParams,
@@ -481,6 +481,7 @@ def run_batch(
         if len(chunks) == 1:
             joined = _fly(group, rows, progress)
         else:
+            _load_kernels_before_fork(group, chunks[0])
             joined = _fly_in_processes(group, chunks, progress)
         runs = _split_runs(_Plan(configs=group, rows=rows), joined)
         runs = with_bounds([c.scenario for c in group], runs)  # centralised EKF and PCRB
@@ -488,6 +489,19 @@ def run_batch(
             results[i] = run
     wall = time.perf_counter() - t0
     return [r for r in results if r is not None], wall
+
+
+def _load_kernels_before_fork(
+    group: Sequence[BatchConfig], rows: Sequence[tuple[int, int]]
+) -> None:
+    """With numba, fly ``rows`` for two steps here, so that the compiled kernels (about a second
+    of CPU to load, per process) are loaded once and inherited by the forked workers; without
+    it (or with ``HULLWATCH_COMPILED=0``), nothing."""
+    if compiled.kernels() is None:
+        return
+    first = group[0].scenario
+    short = [replace(c, scenario=replace(c.scenario, duration_s=first.dt_s)) for c in group]
+    _fly(short, rows, None)
 
 
 def _chunks(
