@@ -24,7 +24,8 @@ This is a benchmark, not a test: it prints figures (and writes them with ``--jso
 
 Usage::
 
-    python benchmarks/bench_dekf.py [--quick] [--trackers N] [--targets M] [--json PATH]
+    python benchmarks/bench_dekf.py [--quick] [--trackers N] [--targets M] [--clock wall|cpu]
+                                    [--json PATH]
 """
 
 from __future__ import annotations
@@ -165,6 +166,9 @@ def make_data(n_trackers: int, n_targets: int, n_steps: int, rng: np.random.Gene
 
 
 PHASES = ("correct", "fuse", "state_form", "predict")
+#: The clock every sample is read from: wall time by default, CPU time with ``--clock cpu``
+#: (steadier on a machine others load: a step waiting for a core is not counted).
+CLOCK: list[Callable[[], float]] = [time.perf_counter]
 
 
 def dekf_step(
@@ -183,18 +187,18 @@ def dekf_step(
     mean (N, M, 6), covariance (N, M, 6, 6), ranges (N, M), positions (N, 3), weights (N, N).
     If ``phase_s`` (4,) is given, the seconds spent in each of :data:`PHASES` are written to it.
     """
-    t0 = time.perf_counter()
+    t0 = CLOCK[0]()
     z, omega = dekf.correct(
         model, mean, covariance, ranges_m, tracker_position_ned_m, RANGE_SIGMA_M
     )
-    t1 = time.perf_counter()
+    t1 = CLOCK[0]()
     z, omega = dekf.fuse(weights, z, omega)
-    t2 = time.perf_counter()
+    t2 = CLOCK[0]()
     posterior_mean, posterior_cov = dekf.state_form(z, omega)
-    t3 = time.perf_counter()
+    t3 = CLOCK[0]()
     mean_next, cov_next = dekf.predict_constant_velocity(posterior_mean, posterior_cov, DT_S, 3, Q)
     if phase_s is not None:
-        phase_s[:] = (t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3)
+        phase_s[:] = (t1 - t0, t2 - t1, t3 - t2, CLOCK[0]() - t3)
     return posterior_mean, mean_next, cov_next
 
 
@@ -214,9 +218,9 @@ def timed(step: Callable[[int], None], warmup: int, repetitions: int) -> FloatAr
     gc.disable()
     try:
         for i in range(repetitions):
-            t0 = time.perf_counter()
+            t0 = CLOCK[0]()
             step(warmup + i)
-            samples[i] = time.perf_counter() - t0
+            samples[i] = CLOCK[0]() - t0
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -371,6 +375,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--targets", type=positive_int, default=100, help="batched M")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures here")
     parser.add_argument("--seed", type=int, default=0, help="random data seed")
+    parser.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="time samples by wall time or by this process's CPU time (default: wall)",
+    )
     return parser.parse_args(argv)
 
 
@@ -397,6 +407,7 @@ def _line(label: str, timing: Timing) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    CLOCK[0] = time.process_time if args.clock == "cpu" else time.perf_counter
     reps = QUICK if args.quick else FULL
     rng = np.random.default_rng(args.seed)
     n_single = reps.warmup_single + max(reps.single, reps.filterpy)
@@ -476,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
             "machine": info,
             "kernels": kernels,
             "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],
+            "clock": args.clock,
             "config": {
                 "target_model": PAPER_MODEL.name,
                 "dt_s": DT_S,

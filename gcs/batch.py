@@ -497,9 +497,10 @@ def _load_kernels_before_fork(
     """With numba, fly ``rows`` for two steps here, so that the compiled kernels (about a second
     of CPU to load, per process) are loaded once and inherited by the forked workers; without
     it (or with ``HULLWATCH_COMPILED=0``), nothing."""
-    if compiled.kernels() is None:
-        return
     first = group[0].scenario
+    filters = sum(group[ci].scenario.trackers for ci, _ in rows) * len(first.vessels)
+    if filters < dekf.COMPILED_MIN_BATCH or compiled.kernels() is None:
+        return  # a batch this small runs numpy's path: nothing to load
     short = [replace(c, scenario=replace(c.scenario, duration_s=first.dt_s)) for c in group]
     _fly(short, rows, None)
 

@@ -35,6 +35,8 @@ _UNROLLED_MIN_BATCH = 64
 #: importing numba costs about a second, which a smaller batch (a companion, a short test run)
 #: would not win back.
 _COMPILED_MIN_BATCH = 512
+#: Public name of the threshold, for callers that load the kernels ahead (the batch runner).
+COMPILED_MIN_BATCH = _COMPILED_MIN_BATCH
 
 
 def inverse_spd(matrix: FloatArray) -> FloatArray:
