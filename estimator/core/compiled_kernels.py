@@ -1,11 +1,14 @@
 """The numba kernels behind :mod:`estimator.core.compiled` (imported only where numba is).
 
 Module-level functions, so numba caches their machine code on disk (``cache=True``) and a new
-process loads it instead of compiling again. ``inverse_spd`` and ``predict_constant_velocity``
-do, per matrix, what their numpy references in :mod:`estimator.core.dekf` do, operation for
-operation; the fused kernels (``inverse_matvec``, ``information_correction``) work one matrix
-at a time in a small scratch array (one pass over the batch's memory instead of several) and
-agree with numpy to rounding (the tests hold them to 1e-12), not bit for bit.
+process loads it instead of compiling again. ``inverse_spd``, ``inverse_matvec`` and
+``predict_constant_velocity`` do, per matrix, what their numpy references in
+:mod:`estimator.core.dekf` do, operation for operation, entry by entry over blocks of the batch
+(their outputs are laid out (n, n, B), which such blocks write contiguously). The fused
+correction (``information_correction``) works one matrix at a time over scalars (the inverse
+written out in :mod:`estimator.core.compiled_unrolled`) and writes Ω̃ in C order, one pass over
+the batch's memory instead of three; it agrees with numpy to rounding (the tests hold it to
+1e-12), not bit for bit.
 """
 
 # mypy: disable-error-code="untyped-decorator"
@@ -80,6 +83,19 @@ def _inverse_block(a: Any, s: int, m: int, L: Any, Li: Any, out: Any) -> None:
 
 
 @jit
+def _matvec_block(mat: Any, v: Any, s: int, m: int, out: Any) -> None:
+    """out[s:s+m] ← mat[:, :, s:s+m] @ v[s:s+m], summed from 0 in index order (what
+    numpy's non-BLAS matmul does on the inverse's strided layout)."""
+    n = v.shape[1]
+    for i in range(n):
+        for b in range(m):
+            out[s + b, i] = 0.0
+        for k in range(n):
+            for b in range(m):
+                out[s + b, i] += mat[i, k, s + b] * v[s + b, k]
+
+
+@jit
 def inverse_spd(flat: Any, out: Any) -> None:
     """out (n, n, B) ← the inverses of flat (B, n, n)."""
     n = flat.shape[1]
@@ -142,23 +158,14 @@ def _inverse_into(mat: Any, b: int, L: Any, W: Any, inverse: Any, ob: int) -> bo
 
 @jit
 def inverse_matvec(v: Any, mat: Any, inverse: Any, product: Any) -> None:
-    """inverse (n, n, B) ← mat⁻¹ and product (B, n) ← mat⁻¹ v, for mat (B, n, n): one matrix
-    at a time (NaN where not positive definite)."""
-    B, n = v.shape
-    L = np.empty((n, n))
-    W = np.empty((n, n))
-    for b in range(B):
-        if not _inverse_into(mat, b, L, W, inverse, b):
-            for i in range(n):
-                product[b, i] = np.nan
-                for j in range(n):
-                    inverse[i, j, b] = np.nan
-            continue
-        for i in range(n):
-            t = 0.0
-            for k in range(n):
-                t += inverse[i, k, b] * v[b, k]
-            product[b, i] = t
+    """inverse (n, n, B) ← mat⁻¹ and product (B, n) ← mat⁻¹ v, for mat (B, n, n)."""
+    n = mat.shape[1]
+    L = np.empty((n, n, BLOCK))
+    Li = np.empty((n, n, BLOCK))
+    for s in range(0, mat.shape[0], BLOCK):
+        m = min(BLOCK, mat.shape[0] - s)
+        _inverse_block(mat, s, m, L, Li, inverse)
+        _matvec_block(inverse, v, s, m, product)
 
 
 @jit
