@@ -1,9 +1,8 @@
 """Optional compiled kernels (numba, ``pip install 'hullwatch[fast]'``) for the DEKF's hot loops.
 
-Each kernel computes what the numpy reference it replaces computes (no fast-math): some in
-the same IEEE operations and order, the fused ones (an inverse with its product, the
-correction with its information form) one matrix at a time in another order, so they agree to
-rounding, not always bit for bit; the tests hold them equal to 1e-12 and skip this side when
+Each kernel computes what the numpy reference it replaces computes (no fast-math): most in
+the same IEEE operations and order, the fused correction (its information form and lines 9–10)
+one matrix at a time in another order, so they agree to rounding, not always bit for bit; the tests hold them equal to 1e-12 and skip this side when
 numba is not importable. The numpy functions of :mod:`estimator.core.dekf` stay
 the reference: they call :func:`kernels` and fall back to numpy when it returns None.
 
