@@ -2,9 +2,10 @@
 
 Each kernel computes what the numpy reference it replaces computes (no fast-math): most in
 the same IEEE operations and order, the fused correction (its information form and lines 9–10)
-one matrix at a time in another order, so they agree to rounding, not always bit for bit; the tests hold them equal to 1e-12 and skip this side when
-numba is not importable. The numpy functions of :mod:`estimator.core.dekf` stay
-the reference: they call :func:`kernels` and fall back to numpy when it returns None.
+one matrix at a time in another order, so they agree to rounding, not always bit for bit; the
+tests hold them equal to 1e-12 and skip this side when numba is not importable. The numpy
+functions of :mod:`estimator.core.dekf` stay the reference: they call :func:`kernels` and fall
+back to numpy when it returns None.
 
 ``HULLWATCH_COMPILED=0`` in the environment turns the kernels off (the numpy path everywhere).
 numba is imported, and the kernels compiled (cached on disk), on the first call that wants them:

@@ -21,7 +21,6 @@ scalars (Cholesky P = L Lᵀ, W = L⁻¹, P⁻¹ = Wᵀ W), for the numba kernel
 """
 
 # mypy: disable-error-code="untyped-decorator"
-# ruff: noqa: E501, PLR0915
 
 from __future__ import annotations
 
