@@ -26,12 +26,17 @@ FIELDS = ("estimate_position_ned_m", "sigma_position_m", "control_u", "tracker_p
 STRIDE = 20
 
 
-def reference_configs() -> list[BatchConfig]:
+def paper_configs(seeds: int, duration_s: float) -> list[BatchConfig]:
+    """Both cases × N = 1, 2, 3 as ``--paper``, shortened to ``duration_s``."""
     return [
-        BatchConfig(scenario=replace(paper_scenario(case, n), duration_s=DURATION_S), seeds=SEEDS)
+        BatchConfig(scenario=replace(paper_scenario(case, n), duration_s=duration_s), seeds=seeds)
         for case in ("sync", "spread")
         for n in (1, 2, 3)
     ]
+
+
+def reference_configs() -> list[BatchConfig]:
+    return paper_configs(SEEDS, DURATION_S)
 
 
 def reference_document(workers: int = 1) -> dict[str, object]:

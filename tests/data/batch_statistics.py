@@ -12,12 +12,11 @@ repository root to rewrite it (only on purpose: the point is to keep the old cod
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from batch_reference import paper_configs
 
-from estimator.core.scenario import paper_scenario
 from gcs.batch import BatchConfig, run_batch
 from gcs.metrics import RunData, rmse_series
 
@@ -27,11 +26,7 @@ DURATION_S = 10.0
 
 
 def statistics_configs() -> list[BatchConfig]:
-    return [
-        BatchConfig(scenario=replace(paper_scenario(case, n), duration_s=DURATION_S), seeds=SEEDS)
-        for case in ("sync", "spread")
-        for n in (1, 2, 3)
-    ]
+    return paper_configs(SEEDS, DURATION_S)
 
 
 def run_statistics(run: RunData) -> dict[str, float]:
