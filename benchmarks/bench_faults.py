@@ -24,6 +24,7 @@ import json
 import math
 import os
 import platform
+import signal
 import subprocess
 import sys
 import tempfile
@@ -286,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
         help="also run the fuzz tests at 100,000 and write the Fuzzing section",
     )
     args = parser.parse_args(argv)
+    # SIGTERM unwinds like Ctrl-C, so each case's finally stops the processes it started.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     if args.seeds < 0:
         parser.error(f"--seeds must be 0 or more, not {args.seeds}")
     cases = all_cases()

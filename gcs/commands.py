@@ -80,6 +80,7 @@ __all__ = [
 _FORCE_MAGIC = 21196.0  # ArduPilot's "force" value of ARM_DISARM param2
 # Zenoh: after the first peer connects, liveliness history needs this long to arrive.
 _ZENOH_SETTLE_S = 0.5
+_QUERY_ATTEMPT_S = 2.0  # a cmd query not answered within this is asked again
 _PROG = "hullwatch-gcs"
 
 
@@ -433,7 +434,11 @@ def _query_all(
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            replies = bus.query(key_cmd(fleet, sysid), payload, remaining)
+            # One attempt is at most _QUERY_ATTEMPT_S: a query or reply lost on a loaded
+            # machine is asked again (track start/stop are idempotent) instead of using up
+            # the whole --timeout waiting for it.
+            attempt_s = min(remaining, _QUERY_ATTEMPT_S)
+            replies = bus.query(key_cmd(fleet, sysid), payload, attempt_s)
             if not replies:
                 time.sleep(0.05)  # no route yet (declarations still propagating)
         if replies:
