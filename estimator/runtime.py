@@ -127,6 +127,7 @@ class Companion(
         self._live: set[int] = set()
         self._heard: set[int] = set()  # peers that sent a DEKF message since they joined
         self._heard_k: dict[int, int] = {}  # each peer's newest DEKF/γ step (membership)
+        self._reported: dict[int, tuple[int, frozenset[int]]] = {}  # peer → (k, its live set)
         self._founders: frozenset[int] | None = None  # live peers at our first step
         self._cmd_lock = threading.Lock()
         self._commands: list[str] = []

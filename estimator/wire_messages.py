@@ -132,7 +132,12 @@ class DekfMessage:
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class GammaMessage:
-    """A tracker's path parameter for the consensus law (eq. 11–14)."""
+    """A tracker's path parameter for the consensus law (eq. 11–14), and whom it hears.
+
+    ``live_sysids``: the companions the sender hears itself (its own sysid included). A
+    receiver counts the union of its own and its peers' sets for its phase slot, so that two
+    companions that cannot hear each other but share a neighbour still take different slots.
+    """
 
     sender: int
     k: int
@@ -140,11 +145,14 @@ class GammaMessage:
     gamma_rad: float
     gamma_rate_rad_s: float
     slot_rad: float
+    live_sysids: IntArray = ()  # type: ignore[assignment]  # validated into an array
 
     def __post_init__(self) -> None:
         _common(self, self.sender, self.k, self.t_s)
         for name in ("gamma_rad", "gamma_rate_rad_s", "slot_rad"):
             object.__setattr__(self, name, float_field(name, getattr(self, name)))
+        sysids = id_array("live_sysids", self.live_sysids, U16_MAX, max_count=MAX_VEHICLES)
+        object.__setattr__(self, "live_sysids", sysids)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)

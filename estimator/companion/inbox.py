@@ -147,6 +147,7 @@ class ZenohInbox(CompanionState):
             return
         if msg.sender != self.sysid and self._in_window("gamma", msg.k):
             self._note_heard(msg.sender, msg.k)
+            self._note_reported(msg.sender, msg.k, frozenset(int(s) for s in msg.live_sysids))
             self.gamma_box.put(msg.sender, msg.k, msg)
             self._wake_if_fusable(msg.k)
 

@@ -37,6 +37,31 @@ class Membership(CompanionState):
         with self._live_lock:
             self._heard_k[sysid] = max(k, self._heard_k.get(sysid, k))
 
+    def _note_reported(self, sysid: int, k: int, live: frozenset[int]) -> None:
+        with self._live_lock:
+            old = self._reported.get(sysid)
+            if old is None or k >= old[0]:
+                self._reported[sysid] = (k, live)
+
+    def members(self, live: tuple[int, ...]) -> tuple[int, ...]:
+        """``live`` and the companions that our live peers hear (their γ messages of the last
+        :data:`_HEARD_LIVE_STEPS` steps): the count of phase slots (eq. 9).
+
+        Links need not be transitive: two companions that cannot hear each other but both
+        hear a third would otherwise count the same fleet minus each other and take the same
+        slot. Only the peers' own sets are forwarded (one hop, never a union of unions), so a
+        companion that leaves drops out as soon as nobody hears it.
+        """
+        last = self._last_k
+        if last is None:
+            return live
+        members = set(live)
+        with self._live_lock:
+            for sysid, (k, theirs) in self._reported.items():
+                if sysid in members and k >= last - _HEARD_LIVE_STEPS:
+                    members |= theirs
+        return tuple(sorted(members))
+
     def live(self) -> tuple[int, ...]:
         """Live companions' sysids, self included: the liveliness tokens, and the peers whose
         DEKF or γ messages of the last :data:`_HEARD_LIVE_STEPS` steps arrived."""

@@ -99,8 +99,9 @@ class Records(CompanionState):
                 }
                 for s in g_peers
             ],
-            "rank": rank_among_live(self.sysid, p.live),
+            "rank": rank_among_live(self.sysid, p.members),
             "live": list(p.live),
+            "members": list(p.members),
             "neighbours": list(p.neighbours),
             "min_separation_m": self._min_separation_m,
             "dropped": self.dropped(),

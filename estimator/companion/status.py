@@ -26,6 +26,8 @@ class StatusReport(CompanionState):
     def status_body(self) -> dict[str, Any]:
         """The status object published at ≥ 2 Hz (and printed by the GCS)."""
         diag = self._last_diag
+        live = self.live()
+        members = self.members(live)
         body: dict[str, Any] = {
             "sysid": self.sysid,
             "engagement": self.engagement,
@@ -41,8 +43,9 @@ class StatusReport(CompanionState):
             "position_ned_m": None
             if self._pose.position_ned_m is None
             else [float(x) for x in self._pose.position_ned_m],
-            "live": list(self.live()),
-            "neighbours": list(self.neighbours(self.live())),
+            "live": list(live),
+            "members": list(members),
+            "neighbours": list(self.neighbours(live)),
             "dropped": self.dropped(),
             "counters": dict(self.counters),
             "link_counters": dict(self.link.counters),
@@ -55,7 +58,7 @@ class StatusReport(CompanionState):
             body.update(
                 centre_ned_m=diag.centre_ned_m.tolist(),
                 radius_m=float(diag.radius_m),
-                slot_rad=self._slot(self.live()),
+                slot_rad=self._slot(members),
                 gamma_rad=float(self.state.gamma_rad),
                 estimates=[
                     {

@@ -145,6 +145,7 @@ class Stepping(CompanionState):
         if self._founders is None:
             self._founders = frozenset(live) - {self.sysid}
         neighbours = self.neighbours(live)
+        members = self.members(live)
         dekf = DekfMessage(
             sender=self.sysid,
             k=k,
@@ -160,7 +161,8 @@ class Stepping(CompanionState):
             t_s=t_s,
             gamma_rad=float(self.state.gamma_rad),
             gamma_rate_rad_s=float(self.state.gamma_rate_rad_s),
-            slot_rad=self._slot(live),
+            slot_rad=self._slot(members),
+            live_sysids=np.asarray(live, dtype=np.int64),
         )
         self._put(self._pub_dekf, encode(dekf, self.fleet))
         self._put(self._pub_gamma, encode(gamma, self.fleet))
@@ -176,6 +178,7 @@ class Stepping(CompanionState):
             ranges=used,
             neighbours=neighbours,
             live=live,
+            members=members,
             input_s=self._tick_started_s,
             published_s=self._clock(),
         )
@@ -213,7 +216,7 @@ class Stepping(CompanionState):
         g_peers = [s for s in p.neighbours if s in gammas]
         neighbour_gamma = np.asarray([gammas[s].gamma_rad for s in g_peers], dtype=np.float64)
         neighbour_rate = np.asarray([gammas[s].gamma_rate_rad_s for s in g_peers], dtype=np.float64)
-        slot = self._slot(p.live)
+        slot = self._slot(p.members)
         position_law = p.position_ned_m + np.array([0.0, 0.0, self.options.height_offset_m])
         yaw = float(p.attitude_rad[2])
         if self.profile == "velocity":

@@ -221,6 +221,20 @@ def zenoh_lossy_mesh(fleet: FaultFleet, *options: str) -> Relay:
     return relay
 
 
+def zenoh_not_transitive(fleet: FaultFleet) -> None:
+    """Companions 2 and 3 dial companion 1 and the hub, never each other; gossip off, so
+    nobody introduces them (Zenoh peers do not route for others): links that are not
+    transitive, as radios in range of a middle vehicle but not of each other."""
+    config = str(fleet.no_gossip_config())
+    for i, s in enumerate(SYSIDS):
+        args = ["--zenoh-config", config,
+                "--zenoh-listen", f"tcp/127.0.0.1:{fleet.companion_zenoh_base + i}",
+                "--zenoh-connect", fleet.hub()]  # fmt: skip
+        if i > 0:
+            args += ["--zenoh-connect", f"tcp/127.0.0.1:{fleet.companion_zenoh_base}"]
+        fleet.zenoh[s] = args
+
+
 def zenoh_isolatable(fleet: FaultFleet, sysid: int, *options: str) -> Relay:
     """Every Zenoh link of ``sysid`` (to the hub and to each peer) through one TCP relay
     process; the other companions dial each other and the hub directly. Gossip off."""
@@ -316,8 +330,9 @@ def run_fleet(
     relay_options: Sequence[str] = (),
     wall_s: float = 300.0,
 ) -> RunResult:
-    """One 200 s lockstep run; ``fault``: none, mavlink (a relay on every MAVLink link) or
-    zenoh-loss (the companions' peer links through a lossy UDP relay)."""
+    """One 200 s lockstep run; ``fault``: none, mavlink (a relay on every MAVLink link),
+    zenoh-loss (the companions' peer links through a lossy UDP relay) or not-transitive
+    (companions 2 and 3 linked only through companion 1)."""
     started = time.monotonic()
     fleet = allocate(directory, link=link)
     try:
@@ -329,6 +344,8 @@ def run_fleet(
             relay = zenoh_lossy_mesh(fleet, "--seed", str(seed), *relay_options)
             before = lambda: wait_mesh(relay)  # noqa: E731
             extra = LOSSY_PEERS
+        elif fault == "not-transitive":
+            zenoh_not_transitive(fleet)
         elif fault != "none":
             raise ValueError(f"unknown fault {fault!r}")
         start_fleet(fleet, seed=seed, before_sim=before, companion_extra=extra)

@@ -9,6 +9,8 @@ companion on its last pose or without a peer's message, after a short wait (coun
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -116,6 +118,40 @@ def test_mavlink_tcp_delays(baseline: RunResult, mavlink_run: Callable[[str], Ru
     # lockstep steps: the simulator goes ahead on held setpoints, the companions on their last
     # pose (both counted), and the estimate keeps up as with 10 % UDP loss (measured 0.998x).
     assert run.rmse_m <= 1.1 * baseline.rmse_m, (run.rmse_m, baseline.rmse_m)
+
+
+def test_links_that_are_not_transitive(
+    baseline: RunResult, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    run = run_fleet(tmp_path_factory.mktemp("not-transitive"), seed=SEED, fault="not-transitive")
+    _check_healthy(run)
+    steps: dict[int, dict[int, dict[str, object]]] = {}
+    for sysid in (1, 2, 3):
+        for line in (run.directory / f"companion-{sysid}.jsonl").read_text().splitlines():
+            record = json.loads(line)
+            if "slot_rad" in record:
+                steps.setdefault(int(record["k"]), {})[sysid] = record
+    assert len(steps) >= 1990, len(steps)
+    # Control: 2 and 3 never heard each other (without the live sets carried in γ they took
+    # the same slot and flew into each other: 0.03 m), while 1 heard both.
+    for k, records in steps.items():
+        assert 3 not in records[2]["live"] and 2 not in records[3]["live"], k  # type: ignore[operator]
+    assert all(records[1]["live"] == [1, 2, 3] for k, records in steps.items() if k >= 20)
+    # Each counts the three through companion 1 and takes its own slot.
+    late = [records for k, records in steps.items() if k >= 20]
+    assert all(r[s]["members"] == [1, 2, 3] for r in late for s in (1, 2, 3))
+    assert all(len({round(float(r[s]["slot_rad"]), 6) for s in (1, 2, 3)}) == 3 for r in late)  # type: ignore[arg-type]
+    # γ's consensus runs over the path 2–1–3, so the first pass while converging is closer
+    # than with every link (measured 4.9 m at 8.4 s against 12.1 m); from 10 s on, ≥ 5 m.
+    assert run.metrics["min_separation_m"] >= 3.0, run.metrics["min_separation_m"]
+    settled = [records for k, records in steps.items() if k >= 100]
+    closest = min(
+        math.dist(r[a]["position_ned_m"], r[b]["position_ned_m"])  # type: ignore[arg-type]
+        for r in settled for a, b in ((1, 2), (1, 3), (2, 3))
+    )  # fmt: skip
+    assert closest >= 5.0, closest
+    assert run.rmse_m <= 1.3 * baseline.rmse_m, (run.rmse_m, baseline.rmse_m)
+    assert run.metrics["targets_inside_fraction"] >= 0.9
 
 
 def test_zenoh_peer_message_loss(

@@ -249,7 +249,9 @@ def test_decoded_status_bodies_hold_finite_numbers_only(
     text = "{" + ",".join(f"{json.dumps(key)}:{t}" for key, (t, _) in members.items()) + "}"
     tokens = [n for _, ns in members.values() for n in ns]
     body = text.encode("utf-8")
-    header = struct.pack("<2sBBIHqd", b"HW", 1, 7, wire.fleet_id(FLEET), sender, k, t_s)
+    header = struct.pack(
+        "<2sBBIHqd", b"HW", wire.WIRE_VERSION, 7, wire.fleet_id(FLEET), sender, k, t_s
+    )
     payload = header + struct.pack("<I", len(body)) + body
     beyond = [n for n in tokens if math.isinf(float(n))]  # float("1" + 400 zeros) is inf too
     try:
@@ -274,7 +276,9 @@ def test_random_bytes_raise_wire_error_only(payload: bytes) -> None:
     st.binary(min_size=0, max_size=600),
 )
 def test_valid_header_random_body(message_type: wire.MessageType, body: bytes) -> None:
-    header = struct.pack("<2sBBIHqd", b"HW", 1, message_type, wire.fleet_id(FLEET), 1, 0, 0.0)
+    header = struct.pack(
+        "<2sBBIHqd", b"HW", wire.WIRE_VERSION, message_type, wire.fleet_id(FLEET), 1, 0, 0.0
+    )
     decode_or_wire_error(header + body)
 
 
@@ -355,7 +359,9 @@ def float_slots(message: wire.Message) -> list[int]:
     """Byte offsets of every float64 in the encoded message (t_s included)."""
     payload_size = len(wire.encode(message, FLEET))
     slots = [18]
-    if isinstance(message, GammaMessage | PoseMessage):
+    if isinstance(message, GammaMessage):
+        slots += [HEADER_SIZE, HEADER_SIZE + 8, HEADER_SIZE + 16]  # then N and the live sysids
+    elif isinstance(message, PoseMessage):
         slots += list(range(HEADER_SIZE, payload_size, 8))
     elif isinstance(message, DekfMessage):
         start = HEADER_SIZE + 5 + 4 * message.target_ids.shape[0]

@@ -49,8 +49,9 @@ def dekf(n: int = 6, m: int = 3, **overrides: object) -> DekfMessage:
 
 def gamma() -> GammaMessage:
     return GammaMessage(
-        sender=3, k=-4, t_s=-0.4, gamma_rad=123.456, gamma_rate_rad_s=-0.1, slot_rad=2.0
-    )
+        sender=3, k=-4, t_s=-0.4, gamma_rad=123.456, gamma_rate_rad_s=-0.1, slot_rad=2.0,
+        live_sysids=np.array([1, 3, 700]),
+    )  # fmt: skip
 
 
 def pose() -> PoseMessage:
@@ -114,15 +115,16 @@ def reason_of(payload: bytes, **kwargs: object) -> str:
 
 def test_header_layout_by_hand() -> None:
     payload = wire.encode(gamma(), FLEET)
-    assert len(payload) == 26 + 24
+    assert len(payload) == 26 + 24 + 2 + 3 * 2
     assert payload[:2] == b"HW"
-    assert payload[2] == 1  # version
+    assert payload[2] == 2  # version
     assert payload[3] == 2  # GAMMA
     assert payload[4:8] == zlib.crc32(b"demo").to_bytes(4, "little")
     assert payload[8:10] == (3).to_bytes(2, "little")
     assert payload[10:18] == (-4).to_bytes(8, "little", signed=True)
     assert struct.unpack("<d", payload[18:26]) == (-0.4,)
-    assert struct.unpack("<3d", payload[26:]) == (123.456, -0.1, 2.0)
+    assert struct.unpack("<3d", payload[26:50]) == (123.456, -0.1, 2.0)
+    assert struct.unpack("<H3H", payload[50:]) == (3, 1, 3, 700)  # N, then the live sysids
 
 
 def test_dekf_layout_upper_triangle_by_hand() -> None:
@@ -278,7 +280,8 @@ def test_pd_relative_tolerance() -> None:
 def test_magic_version_type() -> None:
     payload = bytearray(wire.encode(gamma(), FLEET))
     assert reason_of(b"XX" + bytes(payload[2:])) == "magic"
-    assert reason_of(bytes(payload[:2]) + b"\x02" + bytes(payload[3:])) == "version"
+    other = bytes([wire.WIRE_VERSION + 1])
+    assert reason_of(bytes(payload[:2]) + other + bytes(payload[3:])) == "version"
     assert reason_of(bytes(payload[:3]) + b"\x63" + bytes(payload[4:])) == "type"
     assert reason_of(bytes(payload), expected_type=PoseMessage) == "type"
     command = wire.encode_command("track stop")
@@ -459,7 +462,7 @@ def test_value() -> None:
 
 def test_status_json() -> None:
     def status_payload(body: bytes) -> bytes:
-        header = HEADER.pack(b"HW", 1, 7, zlib.crc32(b"demo"), 2, 0, 0.0)
+        header = HEADER.pack(b"HW", wire.WIRE_VERSION, 7, zlib.crc32(b"demo"), 2, 0, 0.0)
         return header + struct.pack("<I", len(body)) + body
 
     assert wire.decode(status_payload(b'{"a": 1}'), fleet=FLEET).body == {"a": 1}  # type: ignore[union-attr]
@@ -518,7 +521,7 @@ def test_decode_rejects_bad_fleet_argument_and_non_bytes() -> None:
 def test_commands_round_trip() -> None:
     for command in wire.COMMANDS:
         payload = wire.encode_command(command)
-        assert payload[:4] == b"HW\x01\x08"
+        assert payload[:4] == b"HW" + bytes([wire.WIRE_VERSION, 8])
         assert wire.decode_command(payload) == command
     reply = wire.decode_reply(wire.encode_reply(False, "no Unix time from the autopilot"))
     assert reply == wire.CommandReply(accepted=False, reason="no Unix time from the autopilot")
@@ -528,7 +531,7 @@ def test_commands_round_trip() -> None:
 def test_command_rejections() -> None:
     with pytest.raises(WireError):
         wire.encode_command("self destruct")
-    forged = b"HW\x01\x08" + bytes([len(b"track fly")]) + b"track fly"
+    forged = b"HW" + bytes([wire.WIRE_VERSION, 8]) + bytes([len(b"track fly")]) + b"track fly"
     with pytest.raises(WireError) as info:
         wire.decode_command(forged)
     assert info.value.reason == "value"
@@ -540,13 +543,13 @@ def test_command_rejections() -> None:
         wire.decode_command(wire.encode_reply(True, "ok"))
     assert info.value.reason == "type"
     with pytest.raises(WireError) as info:
-        wire.decode_reply(b"HW\x01\x09\x02\x00\x00")
+        wire.decode_reply(b"HW" + bytes([wire.WIRE_VERSION]) + b"\x09\x02\x00\x00")
     assert info.value.reason == "value"
     with pytest.raises(WireError) as info:
-        wire.decode_reply(b"HW\x02\x09\x01\x00\x00")
+        wire.decode_reply(b"HW" + bytes([wire.WIRE_VERSION + 1]) + b"\x09\x01\x00\x00")
     assert info.value.reason == "version"
     with pytest.raises(WireError) as info:
-        wire.decode_reply(b"HW\x01\x09\x01\x02\x00\xff\xff")
+        wire.decode_reply(b"HW" + bytes([wire.WIRE_VERSION]) + b"\x09\x01\x02\x00\xff\xff")
     assert info.value.reason == "value"
     with pytest.raises(WireError):
         wire.encode_reply(True, "x" * 2000)
@@ -617,7 +620,7 @@ def test_status_numbers_must_be_finite_float64() -> None:
     """``json.loads`` turns ``1e999`` into inf; the decoder rejects it ("nonfinite")."""
 
     def status_payload(body: bytes) -> bytes:
-        header = HEADER.pack(b"HW", 1, 7, zlib.crc32(b"demo"), 2, 0, 0.0)
+        header = HEADER.pack(b"HW", wire.WIRE_VERSION, 7, zlib.crc32(b"demo"), 2, 0, 0.0)
         return header + struct.pack("<I", len(body)) + body
 
     huge_int = b"1" + b"0" * 400  # finite as an integer, but float() of it overflows

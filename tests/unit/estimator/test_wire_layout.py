@@ -34,7 +34,7 @@ def test_fixed_layouts_compile_to_the_documented_structs() -> None:
     assert wire_layout.SHORT_HEADER_STRUCT.format == "<2sBB"
     heads = {name: layout.head_struct.format for name, layout in wire_layout.LAYOUTS.items()}
     assert heads["DEKF"] == "<HHB"
-    assert heads["GAMMA"] == "<ddd"
+    assert heads["GAMMA"] == "<dddH"
     assert heads["CLOCK"] == "<BHd"
     assert heads["REPLY"] == "<BH"
     assert struct.calcsize(heads["TRUTH"]) == 4
