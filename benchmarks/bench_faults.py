@@ -148,6 +148,14 @@ def _partition(seed: int, workdir: Path) -> dict[str, object]:
     return row
 
 
+def _not_transitive(seed: int, workdir: Path) -> dict[str, object]:
+    result = fk.run_fleet(workdir, seed=seed, fault="not-transitive")
+    row = row_from_result("", seed, result)
+    extra = "companions 2 and 3 linked only through companion 1 (members carried in γ)"
+    row["notes"] = f"{row['notes']}; {extra}" if row["notes"] else extra
+    return row
+
+
 #: Network fault cases: name → (seed, workdir) → row.
 CASES: dict[str, Case] = {
     "mavlink-udp-loss-10": _mavlink("udp", "--drop", "0.1"),
@@ -159,6 +167,7 @@ CASES: dict[str, Case] = {
     ),
     "zenoh-udp-loss-30-all": _zenoh_loss("--drop", "0.3"),
     "zenoh-partition-30s": _partition,
+    "zenoh-not-transitive": _not_transitive,
 }
 
 
