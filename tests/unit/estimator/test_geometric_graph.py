@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from estimator.core.geometric_graph import is_connected, random_geometric_adjacency
@@ -14,13 +14,21 @@ from estimator.core.scenario import GraphConfig, Scenario, ScenarioError, adjace
 
 
 @settings(max_examples=30, deadline=None)
+@example(n=12, radius=0.25, seed=296)  # no connected draw in 1000: the error
 @given(
     n=st.integers(1, 60),
     radius=st.floats(0.25, 1.5),
     seed=st.integers(0, 2**31),
 )
 def test_connected_symmetric_no_self_loops_and_seeded(n: int, radius: float, seed: int) -> None:
-    adj = random_geometric_adjacency(n, radius, seed)
+    try:
+        adj = random_geometric_adjacency(n, radius, seed)
+    except ValueError as exc:
+        # A small radius may have no connected draw at all (12 trackers at 0.25, seed 296):
+        # the one-line error then; from 0.5 up a connected draw always comes early.
+        assert radius < 0.5, (n, radius, seed)
+        assert str(exc).startswith(f"graph.radius {radius:g} gives no connected graph"), exc
+        return
     assert adj.shape == (n, n) and adj.dtype == np.bool_
     assert np.array_equal(adj, adj.T)
     assert not adj.diagonal().any()
