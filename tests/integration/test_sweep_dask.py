@@ -162,6 +162,7 @@ def test_worker_killed_mid_sweep_still_gives_the_full_identical_table(
     victim = cluster.workers[0]
     seen: list[tuple[int, int]] = []
     held: list[str] = []  # the units the victim was processing when it was killed
+    killed_at: list[int] = []  # the progress report after which it was killed
     with distributed.Client(cluster.address, timeout="10s", set_as_default=False) as watcher:
         workers = watcher.scheduler_info()["workers"]
         address = next(a for a, w in workers.items() if str(w["name"]).endswith("-0"))
@@ -169,9 +170,14 @@ def test_worker_killed_mid_sweep_still_gives_the_full_identical_table(
         def progress(done: int, total: int) -> None:
             seen.append((done, total))
             if done >= 2 and victim.poll() is None:
-                held.extend(str(k) for k in watcher.processing(workers=[address])[address])
-                os.killpg(victim.pid, signal.SIGKILL)
-                victim.wait(timeout=10)
+                # Kill at the first report after which the victim holds a unit: on a busy
+                # machine it can hold none at one report and some at the next.
+                units = watcher.processing(workers=[address])[address]
+                if units:
+                    held.extend(str(k) for k in units)
+                    killed_at.append(len(seen) - 1)
+                    os.killpg(victim.pid, signal.SIGKILL)
+                    victim.wait(timeout=10)
 
         rows, csv_bytes = _cluster_table(parse_sweep(SWEEP), cluster.address, tmp_path, progress)
         deadline = time.monotonic() + 30.0
@@ -182,7 +188,7 @@ def test_worker_killed_mid_sweep_still_gives_the_full_identical_table(
     # Dask had to run them again elsewhere for the table to be complete.
     assert victim.returncode == -signal.SIGKILL
     assert held, "the killed worker held no unit"
-    kill_at = next(i for i, (done, _) in enumerate(seen) if done >= 2)
+    kill_at = killed_at[0]
     assert seen[kill_at][0] < seen[kill_at][1]
     assert seen[-1] == (8, 8)
     assert rows == local_table[0]
