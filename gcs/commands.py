@@ -207,7 +207,7 @@ def register(subparsers: Any) -> None:
         help="ask the companions to start/stop tracking (Zenoh)",
         description="Ask the companions of a fleet to start or stop tracking, over Zenoh; "
         "each answers, and the command waits for the answers up to --timeout (a query not "
-        "answered within 2 s is asked again: start and stop are idempotent).",
+        f"answered within {_QUERY_ATTEMPT_S:g} s is asked again: start and stop are idempotent).",
         epilog=examples(
             "hullwatch-gcs track start --all",
             "hullwatch-gcs track stop --sysid 2 --zenoh-connect tcp/10.0.0.5:7447",
