@@ -63,9 +63,11 @@ NETNS_SETUP := ip link set lo up && mount -t tmpfs hullwatch-tmp /tmp
 NETNS_PYTEST := TMPDIR=/var/tmp exec $(PY) -m pytest -q -p no:cacheprovider
 
 # Two pytest workers (pytest-xdist): most tests wait on processes and sockets; each test file
-# stays on one worker so its module-scoped fleet runs once. The real-autopilot stage is serial
-# (PX4 fails over after 0.5 s without a setpoint).
+# stays on one worker so its module-scoped fleet runs once. The real-autopilot stage runs one
+# worker per stack (xdist groups): the ArduCopter fleets beside the PX4 fleets, never two fleets
+# of one stack at once.
 XDIST := -n 2 --dist loadfile
+XDIST_AUTOPILOT := -n 2 --dist loadgroup
 
 # The test command of the README: five timed stages (pytest's exit 5, "no tests collected",
 # fails a stage like any error). The autopilot stage runs in the private namespace when it can
@@ -73,12 +75,12 @@ XDIST := -n 2 --dist loadfile
 test: install
 	@for stage in fast integration slow faults autopilot; do \
 	  case $$stage in fast) m="$(FAST)"; x="$(XDIST)";; integration) m="$(INTEGRATION)"; x="$(XDIST)";; \
-	    slow) m="$(SLOW)"; x="$(XDIST)";; faults) m="$(FAULTS)"; x="$(XDIST)";; autopilot) m="$(AUTOPILOT)"; x="";; esac; \
+	    slow) m="$(SLOW)"; x="$(XDIST)";; faults) m="$(FAULTS)"; x="$(XDIST)";; autopilot) m="$(AUTOPILOT)"; x="$(XDIST_AUTOPILOT)";; esac; \
 	  start=$$(date +%s); \
 	  if [ $$stage != autopilot ]; then \
 	    $(PY) -m pytest -q -p no:cacheprovider $$x -m "$$m"; rc=$$?; \
 	  elif $(NETNS) sh -c '$(NETNS_SETUP)' 2>/dev/null; then \
-	    $(NETNS) sh -c '$(NETNS_SETUP) && $(NETNS_PYTEST) -m "$(AUTOPILOT)"'; rc=$$?; \
+	    $(NETNS) sh -c '$(NETNS_SETUP) && $(NETNS_PYTEST) $(XDIST_AUTOPILOT) -m "$(AUTOPILOT)"'; rc=$$?; \
 	  else \
 	    echo "== stage test-autopilot: no private network namespace here ($(NETNS) needs root): its tests skip"; \
 	    $(PY) -m pytest -q -p no:cacheprovider -m "$$m"; rc=$$?; \
@@ -101,7 +103,7 @@ test-faults: install
 
 # The real-autopilot tests alone, in their private network namespace (root: unshare --net).
 test-autopilots: install
-	$(NETNS) sh -c '$(NETNS_SETUP) && $(NETNS_PYTEST) -m "$(AUTOPILOT)"'
+	$(NETNS) sh -c '$(NETNS_SETUP) && $(NETNS_PYTEST) $(XDIST_AUTOPILOT) -m "$(AUTOPILOT)"'
 
 bench: install
 	$(PY) benchmarks/bench_dekf.py

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import pytest
 from pymavlink import mavutil
 
 from gcs.autopilots import (
@@ -38,6 +39,11 @@ from gcs.autopilots import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
+
+#: The stacks as test parameters, each in its own pytest-xdist group: ``make test`` runs the
+#: ArduCopter tests on one worker beside the PX4 tests on the other (one stack's fleet uses about
+#: one core), and never two fleets of one stack at once.
+STACKS = tuple(pytest.param(s, marks=pytest.mark.xdist_group(s)) for s in ("arducopter", "px4"))
 SHARED_AUTOPILOTS = REPO.parent / "shared" / "autopilots"
 ARDUCOPTER_BINARY = SHARED_AUTOPILOTS / "arducopter" / "arducopter"
 ARDUCOPTER_DEFAULTS = SHARED_AUTOPILOTS / "arducopter" / "copter.parm"

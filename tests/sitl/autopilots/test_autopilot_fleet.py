@@ -136,12 +136,14 @@ def _fleet_round_trip(
     return timings
 
 
+@pytest.mark.xdist_group("arducopter")
 def test_arducopter_fleet(arducopter: AutopilotBuild, tmp_path: Path) -> None:
     _fleet_round_trip(arducopter, tmp_path / "run", kit.MAV_AUTOPILOT_ARDUPILOTMEGA,
                       signal.SIGTERM)  # fmt: skip
     assert (tmp_path / "run" / "autopilot-2" / "eeprom.bin").is_file()
 
 
+@pytest.mark.xdist_group("px4")
 def test_px4_fleet(px4: AutopilotBuild, tmp_path: Path) -> None:
     # SIGKILL: a crash leaves PX4's lock file and socket behind; kill() must clear them
     _fleet_round_trip(px4, tmp_path / "run", kit.MAV_AUTOPILOT_PX4, signal.SIGKILL)
@@ -174,7 +176,7 @@ def _measured_speedup(build: AutopilotBuild, run: Path, speedup: float) -> float
     return (last[1] - first[1]) * 1e-3 / (last[0] - first[0])
 
 
-@pytest.mark.parametrize("stack", ["arducopter", "px4"])
+@pytest.mark.parametrize("stack", kit.STACKS)
 def test_speedup(stack: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
     build: AutopilotBuild = request.getfixturevalue(stack)
     # control: the same measurement at speedup 1, so the ratio is the option's effect; a busy

@@ -356,7 +356,7 @@ def _restart_autopilot(fleet: RealFleet, sysid: int) -> None:
     kit.wait_for(lambda: _engaged(fleet, sysid), 180, "re-engaged after track start")
 
 
-@pytest.mark.parametrize("stack", ["arducopter", "px4"])
+@pytest.mark.parametrize("stack", kit.STACKS)
 def test_three_companions_fly_a_real_stack(
     stack: str, request: pytest.FixtureRequest, tmp_path: Path, batch_band: tuple[float, float]
 ) -> None:

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import autopilot_kit as kit
 import pytest
 
 from gcs.autopilots import ENV_VARS, AutopilotBuild
@@ -37,7 +38,7 @@ def _gcs(*args: str, env: dict[str, str] | None = None, timeout_s: float = 500) 
     )
 
 
-@pytest.mark.parametrize("stack", ["arducopter", "px4"])
+@pytest.mark.parametrize("stack", kit.STACKS)
 def test_up_flies_a_real_fleet_and_leaves_a_complete_run_folder(
     stack: str, request: pytest.FixtureRequest, tmp_path: Path
 ) -> None:
