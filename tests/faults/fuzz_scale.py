@@ -15,6 +15,8 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 FULL = bool(os.environ.get("HULLWATCH_FAULTS_FULL"))
@@ -36,6 +38,28 @@ def wall_s(ci_s: float, ci_count: int) -> float:
 def timeout_s(ci_s: float, full_s: float) -> float:
     """A test's pytest timeout: raised only under the switch."""
     return full_s if FULL else ci_s
+
+
+#: How long a receiver's count may stand still, short of what was sent, before the wait fails.
+STALL_S = 30.0
+
+
+def wait_counted(
+    count: Callable[[], int], target: int, what: str, *, stall_s: float = STALL_S
+) -> None:
+    """Wait until ``count()`` reaches ``target``; fail once it has not moved for ``stall_s``.
+
+    A deadline on progress, not on a rate: a receiver that a busy machine slows down still
+    counts (the pytest timeout bounds the whole test), while one that lost inputs stops short
+    and fails ``stall_s`` after its last count. ``count`` may raise (a dead process)."""
+    last, moved = count(), time.monotonic()
+    while last < target:
+        time.sleep(0.05)
+        now = count()
+        if now != last:
+            last, moved = now, time.monotonic()
+        elif time.monotonic() - moved > stall_s:
+            raise AssertionError(f"{what}: {last} of {target} counted, none for {stall_s:g} s")
 
 
 def report(

@@ -60,7 +60,11 @@ from estimator.wire import (
     key_truth,
 )
 
-pytestmark = [pytest.mark.timeout(scale.timeout_s(240, 900))]
+pytestmark = [pytest.mark.timeout(scale.timeout_s(480, 900))]
+
+#: The flooding sessions' zenoh config: a put that a slow receiver blocks waits for it (up to
+#: 120 s) instead of closing the link after zenoh's default 5 s and losing what was queued.
+FLOODER = str(Path(__file__).with_name("flooder_zenoh.json5"))
 
 FLEET = "default"
 # Per key. 100,000 on every key (1.1 million payloads: the companion's 600,000 took 66 s on
@@ -157,7 +161,8 @@ def _invalid(watcher: StatusWatcher) -> int:
 
 def _flood(bus: PeerBus, key: str, pool: list[bytes], n: int) -> None:
     """``n`` payloads of ``pool`` on ``key``, back to back (a blocking publisher: Zenoh's
-    congestion control paces the loop by the subscriber, nothing is dropped on the way)."""
+    congestion control paces the loop by the subscriber; with ``FLOODER`` a slow subscriber
+    slows the loop down, and nothing is dropped on the way)."""
     pub = bus.publisher(key, drop_if_congested=False)
     wait_for(pub.matched, 30, f"a subscriber of {key}")
     put = pub.put
@@ -199,7 +204,7 @@ def test_every_subscriber_counts_every_malformed_zenoh_payload(tmp_path: Path) -
 
 def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Generator) -> str:
     fleet = Fleet.allocate(tmp_path / "run", 1)
-    watcher = StatusWatcher(fleet, hub=True)
+    watcher = StatusWatcher(fleet, options=ZenohOptions(listen=(fleet.hub(),), config_file=FLOODER))
     keys = [
         (key_dekf(FLEET, 2), DekfMessage),
         # On the key of the seed's sender (1), so a body is rejected for what is wrong in it.
@@ -213,16 +218,17 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
     try:
         proc = fleet.start_companion(1, ["--mavlink", fleet.mavlink_url(1)])
         wait_for(lambda: bool(watcher.latest(1)), 30, "the companion's status")
-        sent = _control(watcher.bus, keys[0][0], lambda: _invalid(watcher), "companion")
+
+        def counted() -> int:
+            assert proc.alive(), proc.output()[-3000:]
+            return _invalid(watcher)
+
+        sent = _control(watcher.bus, keys[0][0], counted, "companion")
         for key, kind in keys:
             started = time.monotonic()
             _flood(watcher.bus, key, pools[kind], N_COMPANION)
             sent += N_COMPANION
-            try:
-                wait_for(lambda n=sent: _invalid(watcher) >= n or not proc.alive(), 60, key)
-            except AssertionError:
-                raise AssertionError(f"{key}: {_invalid(watcher)} of {sent} counted") from None
-            assert proc.alive(), proc.output()[-3000:]
+            scale.wait_counted(counted, sent, key)
             seconds.append((f"`{_label(key)}`", N_COMPANION, time.monotonic() - started))
         # cmd: malformed queries, each answered with a refusal and counted.
         started = time.monotonic()
@@ -250,7 +256,7 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
             outcomes = Counter(pool.map(ask, range(N_QUERIES), chunksize=64))
         assert outcomes == {"refused": N_QUERIES}, (outcomes, proc.output()[-2000:])
         sent += N_QUERIES
-        wait_for(lambda: _invalid(watcher) >= sent, 30, "the cmd queries counted")
+        scale.wait_counted(lambda: _invalid(watcher), sent, "the cmd queries counted")
         cmd_s = time.monotonic() - started
         status = watcher.latest(1)
         # Exact unless a query was asked again (its first try may have been counted late).
@@ -288,7 +294,8 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
     port = free_ports(1, socket.SOCK_STREAM)[0]
     sim = start_sim(vehicles=2, zenoh=True, extra=["--targets-only", "--fleet", FLEET,
                     "--zenoh-listen", f"tcp/127.0.0.1:{port}"])  # fmt: skip
-    bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",)))
+    bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",),
+                               config_file=FLOODER))  # fmt: skip
     keys = [
         (key_clock(FLEET), ClockMessage),
         (key_clock_uav(FLEET, 2), ClockMessage),
@@ -306,9 +313,9 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
             _flood(bus, key, pools[kind], N_SIMULATOR)
         sent += len(keys) * N_SIMULATOR
         try:
-            wait_for(lambda: total() >= sent, 60, "the simulator's drop report")
-        except AssertionError:
-            raise AssertionError(f"{_sim_report(''.join(sim.output))} of {sent}") from None
+            scale.wait_counted(total, sent, "the simulator's drop report")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}: {_sim_report(''.join(sim.output))}") from None
         flood_s = time.monotonic() - started
     finally:
         bus.close()
@@ -331,7 +338,7 @@ def _monitor(pools: dict[type, list[bytes]]) -> str:
     """The monitor subscribes to every status and the truth; its JSON snapshot counts what it
     rejected (``invalid_zenoh_messages``)."""
     hub = f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM)[0]}"
-    bus = PeerBus(ZenohOptions(listen=(hub,)))
+    bus = PeerBus(ZenohOptions(listen=(hub,), config_file=FLOODER))
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "monitor", "--json", "--interval", "0.2",
          "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{free_ports(1)[0]}",
@@ -359,7 +366,7 @@ def _monitor(pools: dict[type, list[bytes]]) -> str:
         for key, kind in keys:
             _flood(bus, key, pools[kind], N_MONITOR)
         sent += len(keys) * N_MONITOR
-        wait_for(lambda: invalid() >= sent, 60, "the monitor's count")
+        scale.wait_counted(invalid, sent, "the monitor's count")
         flood_s = time.monotonic() - started
         assert invalid() == sent, (latest[0], sent)
     finally:

@@ -94,8 +94,11 @@ def test_it_rejoins_within_3_s_and_its_error_recovers(partition: PartitionRun) -
     back = [k for k in sorted(one) if k > run.heal_k and one[k]["live"] == [1, 2, 3]]
     assert back
     rejoin_k = back[0]
-    # The partitioned one stepped nothing while cut off (no STEP reached it)...
-    assert not [k for k in three if run.partition_k + 20 < k < rejoin_k - 1]
+    # The partitioned one stepped nothing while cut off (no STEP reached it); once healed it
+    # may step before the others count it live again (k = 955 against 957, under load)...
+    cut_off = [k for k in three if run.partition_k + 20 < k <= run.heal_k]
+    assert not cut_off, (run.partition_k, run.heal_k, cut_off[:5])
+    assert [k for k in three if k > run.heal_k], "it never stepped after the heal"
     # ...and is in the three-slot formation again.
     last = max(three)
     assert three[last]["live"] == [1, 2, 3] and one[last]["slot_rad"] == 0.0
