@@ -105,7 +105,13 @@ def test_companions_on_different_clocks_warn_about_each_other(
                 for proc, peer, side in ((one, 2, "behind"), (two, 1, "ahead of")):
                     lines = [x for x in proc.output().splitlines() if "fleet clocks disagree" in x]
                     assert len(lines) == 1, proc.output()
-                    assert f"sysid {peer} steps 20 steps (2.0 s) {side} ours" in lines[0]
+                    # The figure is one message's offset: a message late on a busy machine
+                    # reads a step more (21 steps, 2.1 s, seen under load).
+                    found = re.search(rf"sysid {peer} steps (\d+) steps \(([\d.]+) s\) {side} ours",
+                                      lines[0])  # fmt: skip
+                    assert found, lines[0]
+                    steps, seconds = int(found[1]), float(found[2])
+                    assert abs(steps - 20) <= 2 and abs(seconds - 2.0) <= 0.2, lines[0]
             else:
                 assert all(abs(v) < 1.5 for v in seen.values()), seen
                 assert "fleet clocks disagree" not in one.output() + two.output()
