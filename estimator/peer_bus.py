@@ -394,7 +394,7 @@ class Publisher(Declaration):
 
 def _zenoh_log_from_env() -> None:
     """With ``RUST_LOG`` set (``RUST_LOG=zenoh=warn``, ``=debug`` …), zenoh's own log goes to
-    stderr: links opened and closed, leases expired. Unset, zenoh stays silent."""
+    standard output (zenoh's choice): links opened and closed, leases expired. Unset: silent."""
     if os.environ.get("RUST_LOG"):
         zenoh.try_init_log_from_env()  # type: ignore[no-untyped-call]  # later calls: no-ops
 
