@@ -320,6 +320,7 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
         k_outage = int(watcher.latest(1)["k"])
         fleet.start_routers("c", tag="-restarted")
         restarted = time.monotonic()
+        k_restarted = int(watcher.latest(1)["k"])  # a status: at most this k ran before it
         wait_for(lambda: _all_live(watcher, restarted), RECONNECT_WALL_S,
                  "companions 2 and 3 back in every live set after the restart")  # fmt: skip
         reconnect_wall_s = time.monotonic() - restarted
@@ -356,7 +357,7 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
         f"RMSE[50,200] one host {rmse_base:.2f} m, three hosts {rmse_multi:.2f} m; "
         f"[50,{run.t_s[-1]:.0f}] {whole:.2f} m, last 20 s {final:.2f} m; killed at k {k_outage}, "
         f"{len(alone)} steps with companion 1 alone (its RMSE {alone_rmse:.2f} m), back by "
-        f"k {k_back} ({reconnect_wall_s:.1f} s wall after the restart, "
+        f"k {k_back} (router up by k {k_restarted}; {reconnect_wall_s:.1f} s wall after it, "
         f"{restarted - killed:.1f} s to restart), "
         f"{min(len(r) for r in after.values())} steps after; "
         f"{len(run.t_s)} common steps"
@@ -367,16 +368,20 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
     assert whole <= RESTART_RMSE_FACTOR * rmse_base, figures
     assert final <= FINAL_RMSE_FACTOR * rmse_base, figures
     # The control: the outage was real. Companion 1 flew steps with only itself live, and
-    # companions 2 and 3 did not have it live in any of those steps they recorded (once router C
-    # is back they may step again, seeing each other through it, before it reaches host A).
-    assert len(alone) >= 5, figures
+    # before router C was back companions 2 and 3 did not have it live in any of those steps
+    # they recorded. Once C is back they may step again, seeing each other through it, before it
+    # reaches host A, and may hear companion 1 a few steps before it hears them (under load:
+    # k 2112–2122, with everyone back at k 2123).
+    before_restart = {k for k in alone if k < k_restarted}
+    assert len(before_restart) >= 5, figures
     # ... and companion 1 kept tracking on its own ranges meanwhile (a single tracker's
     # estimate is worse than the fused one, not lost).
     assert alone_rmse <= 3.0 * rmse_base, figures
     for s in (2, 3):
-        during = [r for r in records[s] if int(r["k"]) in set(alone)]
+        during = [r for r in records[s] if int(r["k"]) in before_restart]
         assert not [r["k"] for r in during if 1 in r["live"]], (s, figures)
-        assert len(during) < len(alone), (s, figures)  # cut off for part of the outage at least
+        outage = [r for r in records[s] if int(r["k"]) in set(alone)]
+        assert len(outage) < len(alone), (s, figures)  # cut off for part of the outage at least
     # After the restart every companion stepped on and fused all three peers' messages again.
     for s, recs in after.items():
         assert len(recs) >= POST_STEPS // 2, (s, len(recs), figures)
