@@ -26,7 +26,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import os
 import re
 import socket
 import threading
@@ -392,13 +391,6 @@ class Publisher(Declaration):
             raise BusError(f"zenoh put on {self.key}: {_one_line(exc)}") from None
 
 
-def _zenoh_log_from_env() -> None:
-    """With ``RUST_LOG`` set (``RUST_LOG=zenoh=warn``, ``=debug`` …), zenoh's own log goes to
-    standard output (zenoh's choice): links opened and closed, leases expired. Unset: silent."""
-    if os.environ.get("RUST_LOG"):
-        zenoh.try_init_log_from_env()  # type: ignore[no-untyped-call]  # later calls: no-ops
-
-
 def _direct(callback: Callable[[zenoh.Sample], None]) -> Any:
     """``callback`` run on zenoh's own receiving thread (``indirect=False``).
 
@@ -440,7 +432,6 @@ class PeerBus:
     def __init__(self, options: ZenohOptions | None = None) -> None:
         self.options = options if options is not None else ZenohOptions()
         config = to_zenoh_config(self.options)
-        _zenoh_log_from_env()
         try:
             self._session = zenoh.open(config)
         except zenoh.ZError as exc:

@@ -369,26 +369,3 @@ def test_waker_wakes_a_select_once_drained() -> None:
     finally:
         waker.close()
     waker.close()  # idempotent
-
-
-@pytest.mark.parametrize("rust_log", ["zenoh=info", None])
-def test_rust_log_shows_zenohs_own_log_only_when_set(rust_log: str | None) -> None:
-    """A process that opens and closes a session: with ``RUST_LOG`` zenoh logs (its session
-    close line, on stdout: zenoh's choice); without it (the control) the process prints nothing."""
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}
-    if rust_log:
-        env["RUST_LOG"] = rust_log
-    code = ("from estimator.peer_bus import PeerBus, ZenohOptions\n"
-            "PeerBus(ZenohOptions(listen=('tcp/127.0.0.1:0',))).close()\n")  # fmt: skip
-    repo = Path(__file__).resolve().parents[2]
-    done = subprocess.run([sys.executable, "-c", code], cwd=repo, env=env, capture_output=True,
-                          text=True, timeout=60)  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    if rust_log:
-        assert "close session" in done.stdout, (done.stdout, done.stderr)
-    else:
-        assert done.stdout == done.stderr == "", (done.stdout, done.stderr)
