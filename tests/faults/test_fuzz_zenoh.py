@@ -62,8 +62,9 @@ from estimator.wire import (
 
 pytestmark = [pytest.mark.timeout(scale.timeout_s(480, 900))]
 
-#: The flooding sessions' zenoh config: a put that a slow receiver blocks waits for it (up to
-#: 120 s) instead of closing the link after zenoh's default 5 s and losing what was queued.
+#: The zenoh config of the flooding and the flooded sessions: a 10 s lease instead of our 1 s,
+#: and a put that a slow receiver blocks waits up to 120 s instead of closing the link after 5 s
+#: (either closing loses what was queued, and a count stops short: see the file).
 FLOODER = str(Path(__file__).with_name("flooder_zenoh.json5"))
 
 FLEET = "default"
@@ -204,7 +205,9 @@ def test_every_subscriber_counts_every_malformed_zenoh_payload(tmp_path: Path) -
 
 def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Generator) -> str:
     fleet = Fleet.allocate(tmp_path / "run", 1)
-    watcher = StatusWatcher(fleet, options=ZenohOptions(listen=(fleet.hub(),), config_file=FLOODER))
+    watcher = StatusWatcher(
+        fleet, options=ZenohOptions(listen=(fleet.hub(),), config_file=FLOODER, lease_ms=None)
+    )
     keys = [
         (key_dekf(FLEET, 2), DekfMessage),
         # On the key of the seed's sender (1), so a body is rejected for what is wrong in it.
@@ -216,7 +219,9 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
     ]
     seconds: list[tuple[str, int, float]] = []  # (key, payloads, wall s) per key
     try:
-        proc = fleet.start_companion(1, ["--mavlink", fleet.mavlink_url(1)])
+        proc = fleet.start_companion(
+            1, ["--mavlink", fleet.mavlink_url(1), "--zenoh-config", FLOODER]
+        )
         wait_for(lambda: bool(watcher.latest(1)), 30, "the companion's status")
 
         def counted() -> int:
@@ -293,9 +298,10 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
     their poses; it reports its drops every few seconds (a warning) and when it stops."""
     port = free_ports(1, socket.SOCK_STREAM)[0]
     sim = start_sim(vehicles=2, zenoh=True, extra=["--targets-only", "--fleet", FLEET,
+                    "--zenoh-config", FLOODER,
                     "--zenoh-listen", f"tcp/127.0.0.1:{port}"])  # fmt: skip
     bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",),
-                               config_file=FLOODER))  # fmt: skip
+                               config_file=FLOODER, lease_ms=None))  # fmt: skip
     keys = [
         (key_clock(FLEET), ClockMessage),
         (key_clock_uav(FLEET, 2), ClockMessage),
@@ -338,11 +344,11 @@ def _monitor(pools: dict[type, list[bytes]]) -> str:
     """The monitor subscribes to every status and the truth; its JSON snapshot counts what it
     rejected (``invalid_zenoh_messages``)."""
     hub = f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM)[0]}"
-    bus = PeerBus(ZenohOptions(listen=(hub,), config_file=FLOODER))
+    bus = PeerBus(ZenohOptions(listen=(hub,), config_file=FLOODER, lease_ms=None))
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "monitor", "--json", "--interval", "0.2",
          "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{free_ports(1)[0]}",
-         "--fleet", FLEET, "--zenoh-connect", hub],
+         "--fleet", FLEET, "--zenoh-connect", hub, "--zenoh-config", FLOODER],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     latest: list[int] = [0]
