@@ -67,6 +67,12 @@ pytestmark = [pytest.mark.timeout(scale.timeout_s(480, 900))]
 #: (either closing loses what was queued, and a count stops short: see the file).
 FLOODER = str(Path(__file__).with_name("flooder_zenoh.json5"))
 
+
+def _flooder(listen: str, connect: tuple[str, ...] = ()) -> ZenohOptions:
+    """The test's own session options: FLOODER's lease and congestion settings (no 1 s lease)."""
+    return ZenohOptions(listen=(listen,), connect=connect, config_file=FLOODER, lease_ms=None)
+
+
 FLEET = "default"
 # Per key. 100,000 on every key (1.1 million payloads: the companion's 600,000 took 66 s on
 # this loaded 2-core machine, the test 75 s) would make the fault stage slower: in CI the
@@ -205,9 +211,7 @@ def test_every_subscriber_counts_every_malformed_zenoh_payload(tmp_path: Path) -
 
 def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Generator) -> str:
     fleet = Fleet.allocate(tmp_path / "run", 1)
-    watcher = StatusWatcher(
-        fleet, options=ZenohOptions(listen=(fleet.hub(),), config_file=FLOODER, lease_ms=None)
-    )
+    watcher = StatusWatcher(fleet, options=_flooder(fleet.hub()))
     keys = [
         (key_dekf(FLEET, 2), DekfMessage),
         # On the key of the seed's sender (1), so a body is rejected for what is wrong in it.
@@ -261,7 +265,7 @@ def _companion(tmp_path: Path, pools: dict[type, list[bytes]], rng: np.random.Ge
             outcomes = Counter(pool.map(ask, range(N_QUERIES), chunksize=64))
         assert outcomes == {"refused": N_QUERIES}, (outcomes, proc.output()[-2000:])
         sent += N_QUERIES
-        scale.wait_counted(lambda: _invalid(watcher), sent, "the cmd queries counted")
+        scale.wait_counted(counted, sent, "the cmd queries counted")
         cmd_s = time.monotonic() - started
         status = watcher.latest(1)
         # Exact unless a query was asked again (its first try may have been counted late).
@@ -300,8 +304,7 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
     sim = start_sim(vehicles=2, zenoh=True, extra=["--targets-only", "--fleet", FLEET,
                     "--zenoh-config", FLOODER,
                     "--zenoh-listen", f"tcp/127.0.0.1:{port}"])  # fmt: skip
-    bus = PeerBus(ZenohOptions(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/127.0.0.1:{port}",),
-                               config_file=FLOODER, lease_ms=None))  # fmt: skip
+    bus = PeerBus(_flooder("tcp/127.0.0.1:0", (f"tcp/127.0.0.1:{port}",)))
     keys = [
         (key_clock(FLEET), ClockMessage),
         (key_clock_uav(FLEET, 2), ClockMessage),
@@ -344,7 +347,7 @@ def _monitor(pools: dict[type, list[bytes]]) -> str:
     """The monitor subscribes to every status and the truth; its JSON snapshot counts what it
     rejected (``invalid_zenoh_messages``)."""
     hub = f"tcp/127.0.0.1:{free_ports(1, socket.SOCK_STREAM)[0]}"
-    bus = PeerBus(ZenohOptions(listen=(hub,), config_file=FLOODER, lease_ms=None))
+    bus = PeerBus(_flooder(hub))
     proc = subprocess.Popen(
         [sys.executable, "-m", "gcs", "monitor", "--json", "--interval", "0.2",
          "--request-streams", "0", "--mavlink", f"udpin:127.0.0.1:{free_ports(1)[0]}",
