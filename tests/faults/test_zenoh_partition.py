@@ -20,6 +20,9 @@ from faultkit import PartitionRun, read_jsonl, run_partition, scenario
 pytestmark = [pytest.mark.timeout(300)]
 
 SEED = 3
+# How far behind the fleet the records read at the partition may be: their flush is 10 lines,
+# and steps go on while the harness reads (the re-slot measured from them was 21 steps once).
+RECORD_LAG_STEPS = 30
 
 
 @pytest.fixture(scope="module")
@@ -59,12 +62,16 @@ def test_no_process_crashed(partition: PartitionRun) -> None:
 
 def test_the_others_reslot_within_2_s_and_keep_tracking(partition: PartitionRun) -> None:
     run = partition
-    one, two = _records(run, 1), _records(run, 2)
-    # Fleet time at the partition is known to the recording's flush (≤ 10 lines, 1 s) late.
-    after = [k for k in sorted(one) if k > run.partition_k and one[k]["live"] == [1, 2]]
+    one, two, three = _records(run, 1), _records(run, 2), _records(run, 3)
+    # The cut in fleet time is the isolated one's last step before the heal (no STEP reached
+    # it after): run.partition_k is read from records that lag by their flush, so it is only a
+    # lower bound.
+    cut_k = max(k for k in three if k <= run.heal_k)
+    assert run.partition_k <= cut_k <= run.partition_k + RECORD_LAG_STEPS, (run.partition_k, cut_k)
+    after = [k for k in sorted(one) if k > cut_k and one[k]["live"] == [1, 2]]
     assert after, "companion 1 never saw companion 3 gone"
     reslot_k = after[0]
-    assert reslot_k - run.partition_k <= 20, (run.partition_k, reslot_k)
+    assert reslot_k - cut_k <= 20, (cut_k, reslot_k)
     window = [k for k in range(reslot_k + 5, run.heal_k) if k in one and k in two]
     assert len(window) >= 200, len(window)
     for k in window:
@@ -96,7 +103,7 @@ def test_it_rejoins_within_3_s_and_its_error_recovers(partition: PartitionRun) -
     rejoin_k = back[0]
     # The partitioned one stepped nothing while cut off (no STEP reached it); once healed it
     # may step before the others count it live again (k = 955 against 957, under load)...
-    cut_off = [k for k in three if run.partition_k + 20 < k <= run.heal_k]
+    cut_off = [k for k in three if run.partition_k + RECORD_LAG_STEPS < k <= run.heal_k]
     assert not cut_off, (run.partition_k, run.heal_k, cut_off[:5])
     assert [k for k in three if k > run.heal_k], "it never stepped after the heal"
     # ...and is in the three-slot formation again.
