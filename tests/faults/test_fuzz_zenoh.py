@@ -74,6 +74,10 @@ def _flooder(listen: str, connect: tuple[str, ...] = ()) -> ZenohOptions:
 
 
 FLEET = "default"
+#: How long a flooded process has to exit on SIGTERM: 0.1–0.3 s measured beside two busy
+#: processes, but once in a suite run under load the simulator had not printed its last line
+#: within the 10 s it had then (killed, or its output not read: the exit code now says which).
+STOP_S = 60.0
 # Per key. 100,000 on every key (1.1 million payloads: the companion's 600,000 took 66 s on
 # this loaded 2-core machine, the test 75 s) would make the fault stage slower: in CI the
 # companion keeps 50,000 per key, as before, on six keys now; the simulator, which decodes them
@@ -328,7 +332,9 @@ def _simulator(pools: dict[type, list[bytes]]) -> str:
         flood_s = time.monotonic() - started
     finally:
         bus.close()
-        out = sim.stop()
+        out = sim.stop(timeout_s=STOP_S)
+    assert sim.proc.returncode == 0, (f"exit {sim.proc.returncode} (SIGKILL after {STOP_S:g} "
+                                      f"s: it did not exit on SIGTERM)", out[-3000:])  # fmt: skip
     match = re.search(r"stopped at t = [0-9.]+ s; dropped (\{.*\})", out)
     assert match, out[-3000:]
     counts: dict[str, int] = ast.literal_eval(match.group(1))
@@ -381,8 +387,14 @@ def _monitor(pools: dict[type, list[bytes]]) -> str:
     finally:
         bus.close()
         proc.terminate()
-        _, err = proc.communicate(timeout=15)
+        try:
+            _, err = proc.communicate(timeout=STOP_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
         reader.join(timeout=5)
+    assert proc.returncode == 0, (f"exit {proc.returncode} (SIGKILL after {STOP_S:g} s: it did "
+                                  "not exit on SIGTERM)", err[-3000:])  # fmt: skip
     assert "Traceback" not in err, err
     line = scale.report("monitor", ", ".join(f"`{_label(k)}`" for k, _ in keys), N_MONITOR,
                         flood_s, "`invalid_zenoh_messages` exact", "each")  # fmt: skip
