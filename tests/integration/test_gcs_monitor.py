@@ -211,9 +211,15 @@ def test_zenoh_status_and_truth() -> None:
 
 
 def test_no_vehicle_seen_exits_5() -> None:
-    (port,) = free_ports(1)
+    # Not on 127.0.0.1: a simulator of another test that lost its GCS once sent to the port
+    # free_ports handed out (the monitor saw 3 vehicles). Nothing sends to 127.0.0.3.
+    quiet = "127.0.0.3"
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.bind((quiet, 0))
+    port = holder.getsockname()[1]
+    holder.close()
     proc = gcs(
-        "monitor", "--once", "--no-zenoh", "--window", "0.5", "--mavlink", f"udpin:127.0.0.1:{port}"
+        "monitor", "--once", "--no-zenoh", "--window", "0.5", "--mavlink", f"udpin:{quiet}:{port}"
     )
     assert proc.returncode == 5
     assert "no vehicle heard" in one_line_error(proc)
