@@ -211,8 +211,9 @@ def test_zenoh_status_and_truth() -> None:
 
 
 def test_no_vehicle_seen_exits_5() -> None:
-    # Not on 127.0.0.1: a simulator of another test that lost its GCS once sent to the port
-    # free_ports handed out (the monitor saw 3 vehicles). Nothing sends to 127.0.0.3.
+    # Not on 127.0.0.1: another test's simulator sends its GCS telemetry to a port that nothing
+    # binds, and free_ports may hand that port out (once the monitor saw 3 vehicles there).
+    # Nothing sends to 127.0.0.3.
     quiet = "127.0.0.3"
     holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     holder.bind((quiet, 0))
