@@ -28,13 +28,13 @@ GCS_COMPID = 190
 COMPANION_COMPID = 191
 
 
-def free_ports(count: int, kind: int = socket.SOCK_DGRAM) -> list[int]:
-    """``count`` distinct currently free loopback ports (UDP by default)."""
+def free_ports(count: int, kind: int = socket.SOCK_DGRAM, host: str = "127.0.0.1") -> list[int]:
+    """``count`` distinct currently free ports on ``host`` (UDP by default)."""
     socks, ports = [], []
     try:
         while len(ports) < count:
             s = socket.socket(socket.AF_INET, kind)
-            s.bind(("127.0.0.1", 0))
+            s.bind((host, 0))
             socks.append(s)
             ports.append(s.getsockname()[1])
     finally:

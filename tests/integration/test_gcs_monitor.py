@@ -215,10 +215,7 @@ def test_no_vehicle_seen_exits_5() -> None:
     # binds, and free_ports may hand that port out (once the monitor saw 3 vehicles there).
     # Nothing sends to 127.0.0.3.
     quiet = "127.0.0.3"
-    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    holder.bind((quiet, 0))
-    port = holder.getsockname()[1]
-    holder.close()
+    (port,) = free_ports(1, host=quiet)
     proc = gcs(
         "monitor", "--once", "--no-zenoh", "--window", "0.5", "--mavlink", f"udpin:{quiet}:{port}"
     )

@@ -377,10 +377,11 @@ def test_fleet_over_three_hosts_tracks_and_survives_a_router_restart(
     # ... and companion 1 kept tracking on its own ranges meanwhile (a single tracker's
     # estimate is worse than the fused one, not lost).
     assert alone_rmse <= 3.0 * rmse_base, figures
+    alone_k = set(alone)
     for s in (2, 3):
         during = [r for r in records[s] if int(r["k"]) in before_restart]
         assert not [r["k"] for r in during if 1 in r["live"]], (s, figures)
-        outage = [r for r in records[s] if int(r["k"]) in set(alone)]
+        outage = [r for r in records[s] if int(r["k"]) in alone_k]
         assert len(outage) < len(alone), (s, figures)  # cut off for part of the outage at least
     # After the restart every companion stepped on and fused all three peers' messages again.
     for s, recs in after.items():
