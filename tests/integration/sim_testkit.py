@@ -28,41 +28,69 @@ GCS_COMPID = 190
 COMPANION_COMPID = 191
 
 
+#: The ports the tests hand out. Below Linux's ephemeral range (32768–60999), so no port the
+#: kernel numbers (a bind to port 0, a client's source port) is among them, and clear of the
+#: autopilots' fixed ports (ArduCopter 5760+, PX4 14540–14600 and 18570+).
+PORT_RANGE = (20000, 32000)
+_port_lock = threading.Lock()
+_port_cursor: int | None = None
+
+
+def worker_port_range(worker: str | None = None, workers: str | None = None) -> tuple[int, int]:
+    """This pytest-xdist worker's share of :data:`PORT_RANGE` (``gw1`` of 2: the upper half).
+
+    A port is free, not unused: a simulator sends its GCS telemetry to a ``--gcs-target`` port
+    nothing binds, so handing that port to a test on the other worker that counts what arrives
+    mixes two tests. Disjoint shares, and never the same port twice in one worker, rule it out.
+    """
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0") if worker is None else worker
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") if workers is None else workers
+    index, count = int(worker.removeprefix("gw")), max(1, int(workers))
+    lo, hi = PORT_RANGE
+    span = (hi - lo) // count
+    return lo + index * span, lo + (index + 1) * span
+
+
+def _bindable(port: int, kind: int, host: str) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _take(count: int, step: int, kind: int, host: str) -> int:
+    """The next base in this worker's share such that base + step·i (i < count) bind now; the
+    whole span up to base + step·count is used up (a program may use the ports between)."""
+    global _port_cursor
+    lo, hi = worker_port_range()
+    width = step * (count - 1) + 1
+    if width > hi - lo:
+        raise RuntimeError(f"a block of {count} ports {step} apart does not fit in {lo}-{hi}")
+    with _port_lock:
+        cursor = lo if _port_cursor is None or not lo <= _port_cursor < hi else _port_cursor
+        for _ in range(hi - lo):
+            if cursor + width > hi:
+                cursor = lo  # wrap: the oldest ports, their tests long over
+            base = cursor
+            cursor += step * count
+            if all(_bindable(base + step * i, kind, host) for i in range(count)):
+                _port_cursor = cursor
+                return base
+        raise RuntimeError(f"no free block of {count} ports in {lo}-{hi}")
+
+
 def free_ports(count: int, kind: int = socket.SOCK_DGRAM, host: str = "127.0.0.1") -> list[int]:
-    """``count`` distinct currently free ports on ``host`` (UDP by default)."""
-    socks, ports = [], []
-    try:
-        while len(ports) < count:
-            s = socket.socket(socket.AF_INET, kind)
-            s.bind((host, 0))
-            socks.append(s)
-            ports.append(s.getsockname()[1])
-    finally:
-        for s in socks:
-            s.close()
-    return ports
+    """``count`` distinct ports on ``host``, free now (UDP by default), that no other test of
+    this session has been given (see :func:`worker_port_range`)."""
+    return [_take(1, 1, kind, host) for _ in range(count)]
 
 
 def free_port_block(count: int, step: int = 1, kind: int = socket.SOCK_DGRAM) -> int:
-    """A base port such that base + step·i (i < count) are all free right now."""
-    for _ in range(200):
-        base = free_ports(1, kind)[0]
-        if base + step * count > 65000:
-            continue
-        ok = True
-        for i in range(count):
-            s = socket.socket(socket.AF_INET, kind)
-            try:
-                s.bind(("127.0.0.1", base + step * i))
-            except OSError:
-                ok = False
-            finally:
-                s.close()
-            if not ok:
-                break
-        if ok:
-            return base
-    raise RuntimeError("no free port block")
+    """A base port such that base + step·i (i < count) are all free right now, and given to no
+    other test of this session."""
+    return _take(count, step, kind, "127.0.0.1")
 
 
 @dataclass

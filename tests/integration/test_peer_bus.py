@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sim_testkit import free_ports
 
 from estimator import wire
 from estimator.peer_bus import (
@@ -31,9 +32,7 @@ WAIT_S = 5.0
 
 
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
+    return free_ports(1, socket.SOCK_STREAM)[0]
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:

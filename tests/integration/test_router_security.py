@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from sim_testkit import free_ports
 
 from estimator.peer_bus import BusError, PeerBus, ZenohOptions
 from gcs.router import main, secure_config, write_config, write_dictionary
@@ -40,9 +41,7 @@ USERS = {"uav1": PASSWORD, "uav2": PASSWORD}
 
 
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
+    return free_ports(1, socket.SOCK_STREAM)[0]
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:

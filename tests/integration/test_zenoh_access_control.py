@@ -26,6 +26,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from sim_testkit import free_ports
 
 from estimator.peer_bus import BusError, PeerBus, ZenohOptions
 from estimator.wire import (
@@ -54,9 +55,7 @@ USERS = {name: f"{name}-secret" for name in ("uav1", "uav2", "uav3", "sim", "gcs
 
 
 def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
+    return free_ports(1, socket.SOCK_STREAM)[0]
 
 
 def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -246,7 +245,7 @@ def _client_file(directory: Path, endpoint: str, user: str) -> Path:
 def test_a_lockstep_fleet_flies_through_the_access_controlled_router(tmp_path: Path) -> None:
     """The simulator and two companions, each with its own user, in lockstep through the
     router with the shipped rules: ranges, DEKF exchange, ACKs and liveliness all pass."""
-    from sim_testkit import free_port_block, free_ports
+    from sim_testkit import free_port_block
 
     base = free_port_block(2)
     gcs_bind, gcs_target = free_ports(2)

@@ -186,6 +186,22 @@ def _slots_spread(fleet: RealFleet, sysids: list[int]) -> bool:
     return True
 
 
+def _slot_report(fleet: RealFleet, sysids: list[int]) -> str:
+    """What each listed companion last said about membership, in its status (and how old that
+    status is) and in its newest record: for a failure message."""
+    keys = ("k", "engagement", "mode", "live", "members", "slot_rad")
+    parts = []
+    for s in sysids:
+        history = fleet.watcher.history(s)  # type: ignore[union-attr]
+        age = f"{time.monotonic() - history[-1][0]:.1f} s" if history else "never"
+        status = ", ".join(f"{key}={fleet.status(s).get(key)}" for key in keys)
+        records = fleet.records(s)
+        last = records[-1] if records else {}
+        record = ", ".join(f"{key}={last.get(key)}" for key in ("k", "live", "members", "slot_rad"))
+        parts.append(f"{s}: status ({age} old) {status}; record {record}")
+    return "; ".join(parts)
+
+
 def _check_tracking(fleet: RealFleet, band: tuple[float, float]) -> dict[str, Any]:
     records = load_run_records(fleet.directory)
     sc = _scenario()
@@ -310,7 +326,10 @@ def _kill_companion(fleet: RealFleet, sysid: int) -> None:
     others = [s for s in range(1, N + 1) if s != sysid]
     with kit.Link(_gcs_url(fleet, sysid)) as gcs:
         fleet.companions[sysid].kill()
-        kit.wait_for(lambda: _slots_spread(fleet, others), 10, "the others to re-slot")
+        try:
+            kit.wait_for(lambda: _slots_spread(fleet, others), 10, "the others to re-slot")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}: {_slot_report(fleet, others)}") from None
         # The stack's failsafe: ArduCopter stops after GUID_TIMEOUT (3 s), PX4 leaves OFFBOARD.
         speeds: list[float] = []
 
