@@ -20,6 +20,7 @@ import contextlib
 import shutil
 import tarfile
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -198,6 +199,8 @@ class Link:
         self.conn: Any = mavutil.mavlink_connection(
             url, source_system=255, source_component=190, retries=50, robust_parsing=True
         )
+        # Held for every send: a pilot thread (test_real_fleet) sends beside the test's thread.
+        self.send_lock = threading.Lock()
         self.heartbeats: dict[int, Any] = {}
         self.homes: dict[int, HomeFix] = {}
         self.boot_ms: dict[int, list[tuple[float, int]]] = {}
@@ -218,7 +221,7 @@ class Link:
         now = time.monotonic()
         if now - self._last_gcs_heartbeat_s >= 1.0:
             self._last_gcs_heartbeat_s = now
-            with contextlib.suppress(OSError):
+            with self.send_lock, contextlib.suppress(OSError):
                 self.conn.mav.heartbeat_send(_MAV_TYPE_GCS, _MAV_AUTOPILOT_INVALID, 0, 0, 0)
         deadline = now + timeout_s
         while True:

@@ -602,10 +602,24 @@ def _engage_copter(state: EngagementState, now_s: float, config: EngagementConfi
         state = _command(state, ARM, (1,), now_s, config, out)
         return _progress(_replace_takeoff(state, None), why, out)
     if state.takeoff_sent_s is None or _refused(state, NAV_TAKEOFF):
+        why = _takeoff_reason(state, height)
         state = _command(state, NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, height), now_s, config, out)
         state = _replace_takeoff(state, now_s)
-        return _progress(state, f"takeoff to {height:.1f} m", out)
+        return _progress(state, why, out)
     return state
+
+
+def _takeoff_reason(state: EngagementState, height_m: float) -> str:
+    """The engagement reason for a takeoff about to be (re)sent: says why when the last one was
+    refused. An ArduCopter that came down in LOITER may sit armed on the ground reporting IN_AIR
+    and refuse every takeoff ("already flying"): only the operator can clear that."""
+    why = f"takeoff to {height_m:.1f} m"
+    if not _refused(state, NAV_TAKEOFF):
+        return why
+    why += f" refused (MAV_RESULT {_result(state, NAV_TAKEOFF)}), retrying"
+    if state.landed_state == IN_AIR:
+        why += "; the autopilot reports IN_AIR on the ground: land or disarm it from the GCS"
+    return why
 
 
 def _replace_takeoff(state: EngagementState, sent_s: float | None) -> EngagementState:
@@ -650,6 +664,7 @@ def _engage_px4(state: EngagementState, now_s: float, config: EngagementConfig,
     if state.takeoff_sent_s is None or _refused(state, NAV_TAKEOFF):
         nan = float("nan")
         params = (0.0, 0.0, 0.0, nan, nan, nan, home + height)
+        why = _takeoff_reason(state, height)
         state = _command(state, NAV_TAKEOFF, params, now_s, config, out)
-        return _progress(_replace_takeoff(state, now_s), f"takeoff to {height:.1f} m", out)
+        return _progress(_replace_takeoff(state, now_s), why, out)
     return _progress(state, f"climbing to {height:.1f} m", out)

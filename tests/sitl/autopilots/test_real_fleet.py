@@ -29,6 +29,7 @@ import math
 import signal
 import socket
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,7 +41,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "integration"))
 from companion_testkit import Proc, StatusWatcher, _spawn, read_jsonl
-from sim_testkit import free_ports
+from sim_testkit import free_port_block
 
 from estimator.core.frames import DEFAULT_ORIGIN
 from estimator.core.reference_path import phase_slots
@@ -137,8 +138,13 @@ class RealFleet:
 @contextlib.contextmanager
 def _real_fleet(stack: str, build: AutopilotBuild, directory: Path) -> Iterator[RealFleet]:
     speedup = SPEEDUPS[stack]
+    if stack == "px4":
+        # The pilot of _pilot_switch puts the sticks down after handing back. PX4 counts that
+        # as RC loss, in OFFBOARD too (Hold, then Return, within 1 s), unless COM_RCL_EXCEPT
+        # bit 2 exempts Offboard: the usual setting for a companion-flown vehicle.
+        build = dataclasses.replace(build, px4_params=(*build.px4_params, ("COM_RCL_EXCEPT", "4")))
     plan = plan_fleet(build, N, directory, DEFAULT_ORIGIN, speedup=speedup)
-    zenoh = free_ports(1, socket.SOCK_STREAM)[0]
+    zenoh = free_port_block(N + 1, 1, socket.SOCK_STREAM)  # the hub, then a port per companion
     with AutopilotFleet(plan) as autopilots:
         fleet = RealFleet(stack, speedup, directory, autopilots, f"tcp/127.0.0.1:{zenoh}", zenoh)
         try:
@@ -242,28 +248,36 @@ def _check_tracking(fleet: RealFleet, band: tuple[float, float]) -> dict[str, An
 
 class _Pilot:
     """A pilot's sticks, centred, on the vehicle's GCS link at 10 Hz (ArduCopter: RC override,
-    PX4: MANUAL_CONTROL), so that LOITER / POSCTL hold the vehicle as a real pilot would."""
+    PX4: MANUAL_CONTROL), so that LOITER / POSCTL hold the vehicle as a real pilot would.
+
+    From a thread of its own: a transmitter does not pause while the test reads a record file
+    or waits on a command. A gap of ArduCopter's RC_OVERRIDE_TIME (3 s) hands the throttle back
+    to SITL's RC, which sits at 1000: LOITER then comes down, and a copter that lands in LOITER
+    stays IN_AIR on the ground and refuses the companion's takeoff.
+    """
 
     def __init__(self, gcs: kit.Link, stack: str, sysid: int) -> None:
         self.gcs, self.stack, self.sysid = gcs, stack, sysid
-        self._next_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"pilot-{sysid}", daemon=True)
 
-    def tick(self) -> None:
-        now = time.monotonic()
-        if now < self._next_s:
-            return
-        self._next_s = now + 0.1
+    def __enter__(self) -> _Pilot:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
         mav = self.gcs.conn.mav
-        if self.stack == "arducopter":
-            mav.rc_channels_override_send(self.sysid, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0)
-        else:
-            mav.manual_control_send(self.sysid, 0, 0, 500, 0, 0)
-
-
-def _pump(gcs: kit.Link, pilot: _Pilot | None, seconds: float) -> None:
-    if pilot is not None:
-        pilot.tick()
-    gcs.pump(seconds)
+        while not self._stop.is_set():
+            with self.gcs.send_lock, contextlib.suppress(OSError):
+                if self.stack == "arducopter":
+                    mav.rc_channels_override_send(self.sysid, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0)
+                else:
+                    mav.manual_control_send(self.sysid, 0, 0, 500, 0, 0)
+            self._stop.wait(0.1)
 
 
 def _gcs_url(fleet: RealFleet, sysid: int) -> str:
@@ -278,47 +292,64 @@ def _pilot_switch(fleet: RealFleet, sysid: int) -> None:
     with kit.Link(_gcs_url(fleet, sysid)) as gcs:
         gcs.wait_heartbeat(sysid, 30)
         assert _in_offboard(stack, int(gcs.heartbeats[sysid].custom_mode))
-        pilot = _Pilot(gcs, stack, sysid)
-        switched_unix: float | None = None
-        deadline = time.monotonic() + 20.0
-        sent_s = -1.0
-        while switched_unix is None:
-            assert time.monotonic() < deadline, "the pilot's mode switch was not taken"
-            if time.monotonic() - sent_s > 1.0:
-                sent_s = time.monotonic()
-                gcs.conn.mav.command_long_send(sysid, 1, 176, 0, 1, pilot_mode, 0, 0, 0, 0, 0)
-            gcs.heartbeats.pop(sysid, None)
-            _pump(gcs, pilot, 0.02)
-            hb = gcs.heartbeats.get(sysid)
-            if hb is not None and not _in_offboard(stack, int(hb.custom_mode)):
-                switched_unix = time.time()
+        with _Pilot(gcs, stack, sysid):
+            switched_unix: float | None = None
+            deadline = time.monotonic() + 20.0
+            sent_s = -1.0
+            while switched_unix is None:
+                assert time.monotonic() < deadline, "the pilot's mode switch was not taken"
+                if time.monotonic() - sent_s > 1.0:
+                    sent_s = time.monotonic()
+                    with gcs.send_lock:
+                        gcs.conn.mav.command_long_send(
+                            sysid, 1, 176, 0, 1, pilot_mode, 0, 0, 0, 0, 0
+                        )
+                gcs.heartbeats.pop(sysid, None)
+                gcs.pump(0.02)
+                hb = gcs.heartbeats.get(sysid)
+                if hb is not None and not _in_offboard(stack, int(hb.custom_mode)):
+                    switched_unix = time.time()
 
-        def sees_pilot() -> bool:
-            _pump(gcs, pilot, 0.05)
-            return fleet.status(sysid).get("engagement") == "pilot"
+            def sees_pilot() -> bool:
+                gcs.pump(0.05)
+                return fleet.status(sysid).get("engagement") == "pilot"
 
-        kit.wait_for(sees_pilot, 10, "the companion to see the pilot", poll_s=0.0)
-        # It never takes the vehicle back by itself: the mode stays the pilot's for 5 s of
-        # fleet time (control: above, the vehicle was in GUIDED/OFFBOARD under the companion).
-        hold_until = time.monotonic() + 5.0 / fleet.speedup
-        while time.monotonic() < hold_until:
-            gcs.heartbeats.pop(sysid, None)
-            _pump(gcs, pilot, 0.1)
-            hb = gcs.heartbeats.get(sysid)
-            if hb is not None:
-                assert not _in_offboard(stack, int(hb.custom_mode)), "the companion took over"
-        commanded = [x for x in fleet.records(sysid) if x["setpoint"] and not x["setpoint"]["hold"]]
-        last_unix = fleet.fleet_t_to_unix(commanded[-1]["t_s"], sysid)
-        assert last_unix <= switched_unix + 0.5, last_unix - switched_unix
-        accepted, reason = fleet.watcher.command("track start", sysid)  # type: ignore[union-attr]
-        assert accepted, reason
+            kit.wait_for(sees_pilot, 10, "the companion to see the pilot", poll_s=0.0)
+            # It never takes the vehicle back by itself: the mode stays the pilot's for 5 s of
+            # fleet time (control: above, the vehicle was in GUIDED/OFFBOARD under the companion).
+            hold_until = time.monotonic() + 5.0 / fleet.speedup
+            while time.monotonic() < hold_until:
+                gcs.heartbeats.pop(sysid, None)
+                gcs.pump(0.1)
+                hb = gcs.heartbeats.get(sysid)
+                if hb is not None:
+                    assert not _in_offboard(stack, int(hb.custom_mode)), "the companion took over"
+            commanded = [
+                x for x in fleet.records(sysid) if x["setpoint"] and not x["setpoint"]["hold"]
+            ]
+            last_unix = fleet.fleet_t_to_unix(commanded[-1]["t_s"], sysid)
+            assert last_unix <= switched_unix + 0.5, last_unix - switched_unix
+            accepted, reason = fleet.watcher.command("track start", sysid)  # type: ignore[union-attr]
+            assert accepted, reason
 
-        def tracking() -> bool:
-            _pump(gcs, pilot, 0.05)
-            body = fleet.status(sysid)
-            return _engaged(fleet, sysid) and _in_offboard(stack, body.get("mode"))
+            def tracking() -> bool:
+                gcs.pump(0.05)
+                body = fleet.status(sysid)
+                return _engaged(fleet, sysid) and _in_offboard(stack, body.get("mode"))
 
-        kit.wait_for(tracking, 60, "tracking again after track start", poll_s=0.0)
+            kit.wait_for(tracking, 60, "tracking again after track start", poll_s=0.0)
+    # The sticks held the vehicle up while it was the pilot's (a lapse lets LOITER come down).
+    heights = [-x["position_ned_m"][2] for x in fleet.records(sysid) if x["engagement"] == "pilot"]
+    assert heights and min(heights) > 5.0, min(heights, default=None)
+    # The pilot's sticks are down now (the link is closed): the vehicle stays the companion's
+    # for 5 s, past ArduCopter's RC_OVERRIDE_TIME (3 s) and the 1 s in which PX4 took it back
+    # for the RC loss before COM_RCL_EXCEPT was set (the control: the mode switch above shows
+    # that a change of mode reaches the status).
+    hold_until = time.monotonic() + 5.0
+    while time.monotonic() < hold_until:
+        body = fleet.status(sysid)
+        assert _engaged(fleet, sysid) and _in_offboard(stack, body.get("mode")), body
+        time.sleep(0.05)
 
 
 def _kill_companion(fleet: RealFleet, sysid: int) -> None:

@@ -152,6 +152,28 @@ def test_ardupilot_guided_arm_retry_takeoff_stream_then_pilot() -> None:
     assert [a for a in out if isinstance(a, StartSetpoints)] and not cmds(out)
 
 
+def test_ardupilot_refused_takeoff_says_why_and_retries() -> None:
+    """The copter that came down in LOITER: armed in GUIDED on the ground, IN_AIR, every takeoff
+    refused. The reason says so (the operator must clear it); the takeoff is retried."""
+    m = Machine(StackKind.ARDUPILOT, autostart=True)
+    out = m.step(hb(GUIDED, armed=True, status=ACTIVE), Position(relative_height_m=0.3),
+                 ExtendedSysState(landed_state=1), dt=0.1)  # fmt: skip
+    assert cmds(out) == [(NAV_TAKEOFF, (0,) * 6 + (10.0,))]
+    assert m.state.reason == "takeoff to 10.0 m"
+    m.step(CommandAck(command=NAV_TAKEOFF, result=4), dt=0.05)
+    assert cmds(m.wait(0.5)) == []  # retried after 1 s, not at once
+    out = m.wait(0.6)
+    assert cmds(out) == [(NAV_TAKEOFF, (0,) * 6 + (10.0,))]
+    assert m.state.reason == "takeoff to 10.0 m refused (MAV_RESULT 4), retrying"
+    m.step(ExtendedSysState(landed_state=2), CommandAck(command=NAV_TAKEOFF, result=4), dt=0.05)
+    m.wait(1.2)
+    assert m.state.phase is Phase.ENGAGING
+    assert m.state.reason.endswith("reports IN_AIR on the ground: land or disarm it from the GCS")
+    m.step(CommandAck(command=NAV_TAKEOFF, result=0), Position(relative_height_m=9.8), dt=0.1)
+    m.wait(1.2)  # taken at last: it climbed, and streams
+    assert commanding(m.state), m.state.reason
+
+
 def test_ardupilot_relative_height_without_extended_sys_state() -> None:
     m = Machine(StackKind.HULLWATCH, autostart=True)
     out = m.step(hb(GUIDED, armed=True, status=ACTIVE), Position(relative_height_m=0.5), dt=0.1)
