@@ -201,7 +201,10 @@ def _slot_report(fleet: RealFleet, sysids: list[int]) -> str:
         history = fleet.watcher.history(s)  # type: ignore[union-attr]
         age = f"{time.monotonic() - history[-1][0]:.1f} s" if history else "never"
         status = ", ".join(f"{key}={fleet.status(s).get(key)}" for key in keys)
-        records = fleet.records(s)
+        try:
+            records = fleet.records(s)
+        except (OSError, ValueError) as exc:  # a line half written: say so, keep the report
+            records = [{"k": f"unreadable ({exc})"}]
         last = records[-1] if records else {}
         record = ", ".join(f"{key}={last.get(key)}" for key in ("k", "live", "members", "slot_rad"))
         parts.append(f"{s}: status ({age} old) {status}; record {record}")
