@@ -200,7 +200,8 @@ def _slot_report(fleet: RealFleet, sysids: list[int]) -> str:
     for s in sysids:
         history = fleet.watcher.history(s)  # type: ignore[union-attr]
         age = f"{time.monotonic() - history[-1][0]:.1f} s" if history else "never"
-        status = ", ".join(f"{key}={fleet.status(s).get(key)}" for key in keys)
+        body = fleet.status(s)
+        status = ", ".join(f"{key}={body.get(key)}" for key in keys)
         try:
             records = fleet.records(s)
         except (OSError, ValueError) as exc:  # a line half written: say so, keep the report
