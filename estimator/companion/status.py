@@ -53,6 +53,7 @@ class StatusReport(CompanionState):
             "loop": self._loop_figures(),
             "setpoint": self._last_setpoint,
             "clock": self.clock_figures(),
+            "zenoh": self._zenoh_figures(),
         }
         if diag is not None:
             body.update(
@@ -136,6 +137,15 @@ class StatusReport(CompanionState):
                 "its messages cannot be fused; %s",
                 self.sysid, peer, abs(offset), abs(offset) * dt, side, remedy,
             )  # fmt: skip
+
+    def _zenoh_figures(self) -> dict[str, Any]:
+        """This session's zenoh id and the sessions it has a transport to now: which vehicle
+        lost which link, when status arrives but commands do not."""
+        try:
+            sessions = [zid for zid, _ in self.bus.connected_sessions()]
+            return {"zid": self.bus.zid, "sessions": sessions}
+        except Exception:  # a closing session: no figures, the status still goes out
+            return {}
 
     def _loop_figures(self) -> dict[str, float]:
         # Over the last 2000 steps / ticks: one conversion each (status goes out at 2.5 Hz).

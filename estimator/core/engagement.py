@@ -23,6 +23,11 @@ Phases (:class:`Phase`)::
   ``px4_offboard_after_s`` after the first setpoint sent (PX4 wants > 2 Hz for ≥ 1 s first).
 - "Airborne" is EXTENDED_SYS_STATE.landed_state = IN_AIR where the autopilot sends it, else a
   relative height above ``airborne_height_m``.
+- No ARM before the autopilot's position estimate has settled: its horizontal position within
+  ``settle_radius_m`` for ``settle_s``. A PX4 armed while its EKF still converges after GPS fusion
+  began believes it moves on the ground, and its takeoff can stay on the ground for good.
+- A takeoff that leaves the vehicle on the ground for ``takeoff_stall_s`` is reported as stalled
+  and sent again (never a disarm: a wrong height estimate must not drop a flying vehicle).
 - Once the vehicle has been in the companion's mode (GUIDED, OFFBOARD, PX4's AUTO.TAKEOFF of our
   takeoff, or the mode pre-OFFBOARD streaming began in) any other mode is a pilot or a failsafe:
   one :class:`PilotTookOver`, setpoints stop, ``requested`` is cleared, and nothing is commanded
@@ -35,9 +40,12 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
+
+from estimator.core.frames import local_radii_m
 
 __all__ = [
     "ARM",
@@ -138,10 +146,13 @@ class CommandAck:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Position:
-    """GLOBAL_POSITION_INT: height above home, and home's AMSL altitude (alt − relative_alt)."""
+    """GLOBAL_POSITION_INT: height above home, home's AMSL altitude (alt − relative_alt), and the
+    horizontal position (degrees) whose steadiness on the ground allows arming."""
 
     relative_height_m: float
     home_amsl_m: float | None = None
+    lat_deg: float | None = None
+    lon_deg: float | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -206,7 +217,11 @@ def telemetry_events(name: str, fields: Mapping[str, Any]) -> tuple[Event, ...]:
     if name == "GLOBAL_POSITION_INT":
         relative = float(fields["relative_alt"]) * 1e-3
         home = float(fields["alt"]) * 1e-3 - relative
-        return (Position(relative_height_m=relative, home_amsl_m=home),)
+        lat_deg, lon_deg = float(fields["lat"]) * 1e-7, float(fields["lon"]) * 1e-7
+        if lat_deg == lon_deg == 0.0:  # ArduPilot's "no position yet": not settled
+            lat_deg = lon_deg = math.nan
+        return (Position(relative_height_m=relative, home_amsl_m=home, lat_deg=lat_deg,
+                         lon_deg=lon_deg),)  # fmt: skip
     return ()
 
 
@@ -271,6 +286,12 @@ class EngagementConfig:
         Streaming starts within this of the takeoff height.
     airborne_height_m : float
         Without EXTENDED_SYS_STATE: airborne above this relative height.
+    settle_radius_m, settle_s : float
+        ARM waits until the horizontal position has stayed within ``settle_radius_m`` for
+        ``settle_s`` (the autopilot's estimate has converged).
+    takeoff_stall_s : float
+        A takeoff after which the vehicle is still at most ``airborne_height_m`` up this long is
+        stalled: said so, and sent again, every ``takeoff_stall_s``.
     """
 
     takeoff_height_m: float
@@ -278,6 +299,9 @@ class EngagementConfig:
     px4_offboard_after_s: float = 1.2
     height_margin_m: float = 1.0
     airborne_height_m: float = 1.0
+    settle_radius_m: float = 0.5
+    settle_s: float = 2.0
+    takeoff_stall_s: float = 30.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -293,6 +317,10 @@ class EngagementState:
     landed_state: int | None = None  # None: no EXTENDED_SYS_STATE from this autopilot
     relative_height_m: float = 0.0
     home_amsl_m: float | None = None
+    # The horizontal position (lat, lon degrees) the vehicle has stayed within settle_radius_m
+    # of since settle_since_s; None: no horizontal position heard.
+    settle_anchor: tuple[float, float] | None = None
+    settle_since_s: float | None = None
     link_stale: bool = True
     refusal: str = ""
     refusal_final: bool = False
@@ -410,9 +438,20 @@ def _apply(state: EngagementState, event: Event, now_s: float, config: Engagemen
         return replace(state, landed_state=landed, next_try_s=min(state.next_try_s, now_s))
     if isinstance(event, Position):
         home = event.home_amsl_m if event.home_amsl_m is not None else state.home_amsl_m
-        if state.relative_height_m == event.relative_height_m and state.home_amsl_m == home:
+        anchor, since = state.settle_anchor, state.settle_since_s
+        if event.lat_deg is not None and event.lon_deg is not None:
+            here = (event.lat_deg, event.lon_deg)
+            # NaN compares false: a non-finite position counts as a move.
+            if anchor is None or not _ground_distance_m(anchor, here) <= config.settle_radius_m:
+                anchor, since = here, now_s
+        if (
+            state.relative_height_m == event.relative_height_m
+            and state.home_amsl_m == home
+            and anchor is state.settle_anchor
+        ):
             return state
-        return replace(state, relative_height_m=event.relative_height_m, home_amsl_m=home)
+        return replace(state, relative_height_m=event.relative_height_m, home_amsl_m=home,
+                       settle_anchor=anchor, settle_since_s=since)  # fmt: skip
     if isinstance(event, Identified):
         if state.stack is not None and event.stack is not state.stack:
             state = _apply(state, Reconnected(reason="autopilot identity changed"), now_s,
@@ -454,7 +493,8 @@ def _apply(state: EngagementState, event: Event, now_s: float, config: Engagemen
         state = _set(state, Phase.IDLE, f"{event.reason}: waiting for track start", out)
         return replace(
             state, requested=False, stack=None, mode=None, armed=False, system_status=None,
-            landed_state=None, home_amsl_m=None, ours=None, pending=None, results=(),
+            landed_state=None, home_amsl_m=None, settle_anchor=None, settle_since_s=None,
+            ours=None, pending=None, results=(),
             takeoff_sent_s=None, px4_waiting=False, first_setpoint_s=None, refusal_warned="",
         )  # fmt: skip
     raise TypeError(f"not an engagement event: {event!r}")
@@ -480,6 +520,51 @@ def _airborne(state: EngagementState, config: EngagementConfig) -> bool:
     if not state.armed or state.relative_height_m <= config.airborne_height_m:
         return False
     return state.landed_state in (None, IN_AIR)
+
+
+def _ground_distance_m(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Horizontal distance between two nearby (lat, lon) positions in degrees, metres."""
+    meridian, prime_vertical = local_radii_m(a[0])
+    north = math.radians(b[0] - a[0]) * meridian
+    east = math.radians(b[1] - a[1]) * prime_vertical * math.cos(math.radians(a[0]))
+    return math.hypot(north, east)
+
+
+def _settling(state: EngagementState, now_s: float, config: EngagementConfig) -> str:
+    """Why ARM must wait for the position estimate ("" if it need not). No horizontal position
+    heard (an autopilot without GLOBAL_POSITION_INT) is not waited for."""
+    since = state.settle_since_s
+    if since is None or now_s - since >= config.settle_s:
+        return ""
+    return (f"waiting for the position estimate to settle (within {config.settle_radius_m:g} m "
+            f"for {config.settle_s:g} s)")  # fmt: skip
+
+
+def _stalled(state: EngagementState, now_s: float, config: EngagementConfig) -> bool:
+    """Our takeoff (not refused) went out ``takeoff_stall_s`` ago, and the armed vehicle is still
+    on the ground (whatever its landed_state says)."""
+    sent = state.takeoff_sent_s
+    return (
+        sent is not None
+        and state.armed
+        and not _refused(state, NAV_TAKEOFF)
+        and now_s - sent >= config.takeoff_stall_s
+        and state.relative_height_m <= config.airborne_height_m
+    )
+
+
+def _resend_stalled_takeoff(
+    state: EngagementState,
+    params: tuple[float, ...],
+    now_s: float,
+    config: EngagementConfig,
+    out: list[Action],
+) -> EngagementState:
+    why = (f"takeoff stalled: {state.relative_height_m:.1f} m up "
+           f"{config.takeoff_stall_s:g} s after it, sent again")  # fmt: skip
+    out.append(Log(level="warning", text=why))
+    state = _command(state, NAV_TAKEOFF, params, now_s, config, out)
+    return _progress(_replace_takeoff(state, now_s), why, out)
 
 
 def _off_ground(state: EngagementState, config: EngagementConfig) -> bool:
@@ -591,22 +676,34 @@ def _engage_copter(state: EngagementState, now_s: float, config: EngagementConfi
         if _refused(state, DO_SET_MODE):
             why = f"GUIDED refused (MAV_RESULT {_result(state, DO_SET_MODE)}), retrying"
         return _progress(state, why, out)
+    params = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, height)
+    if _stalled(state, now_s, config):
+        return _resend_stalled_takeoff(state, params, now_s, config, out)
     if _off_ground(state, config):  # taking off (or landing): let it finish
         if state.takeoff_sent_s is not None:
             return _progress(state, f"climbing to {height:.1f} m", out)
         return _progress(state, "waiting for the vehicle to take off or land", out)
     if not state.armed:
-        why = "arming"
-        if _refused(state, ARM):
-            why = f"arming refused (MAV_RESULT {_result(state, ARM)}), retrying"
-        state = _command(state, ARM, (1,), now_s, config, out)
-        return _progress(_replace_takeoff(state, None), why, out)
+        return _arm(state, now_s, config, out)
     if state.takeoff_sent_s is None or _refused(state, NAV_TAKEOFF):
         why = _takeoff_reason(state, height)
-        state = _command(state, NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, height), now_s, config, out)
+        state = _command(state, NAV_TAKEOFF, params, now_s, config, out)
         state = _replace_takeoff(state, now_s)
         return _progress(state, why, out)
     return state
+
+
+def _arm(state: EngagementState, now_s: float, config: EngagementConfig, out: list[Action]
+         ) -> EngagementState:  # fmt: skip
+    """ARM (retried while refused), once the position estimate has settled."""
+    settling = _settling(state, now_s, config)
+    if settling:
+        return _progress(state, settling, out)
+    why = "arming"
+    if _refused(state, ARM):
+        why = f"arming refused (MAV_RESULT {_result(state, ARM)}), retrying"
+    state = _command(state, ARM, (1,), now_s, config, out)
+    return _progress(_replace_takeoff(state, None), why, out)
 
 
 def _takeoff_reason(state: EngagementState, height_m: float) -> str:
@@ -650,21 +747,25 @@ def _engage_px4(state: EngagementState, now_s: float, config: EngagementConfig,
         and (mode >> 24) & 0xFF == PX4_AUTO_TAKEOFF
     ):
         state = dataclasses.replace(state, ours=mode)  # our takeoff: a pilot's switch ends it
-    if _off_ground(state, config) and (state.takeoff_sent_s is not None or state.ours is not None):
-        return _progress(state, f"climbing to {height:.1f} m", out)
     home = state.home_amsl_m
+    nan = float("nan")
+    params = (0.0, 0.0, 0.0, nan, nan, nan, (home or 0.0) + height)
+    if home is not None and _stalled(state, now_s, config):
+        return _resend_stalled_takeoff(state, params, now_s, config, out)
+    if _off_ground(state, config) and (state.takeoff_sent_s is not None or state.ours is not None):
+        return _climbing(state, height, out)
     if home is None:  # no takeoff without it: do not arm either
         return _progress(state, "waiting for a global position (home altitude)", out)
     if not state.armed:
-        why = "arming"
-        if _refused(state, ARM):
-            why = f"arming refused (MAV_RESULT {_result(state, ARM)}), retrying"
-        state = _command(state, ARM, (1,), now_s, config, out)
-        return _progress(_replace_takeoff(state, None), why, out)
+        return _arm(state, now_s, config, out)
     if state.takeoff_sent_s is None or _refused(state, NAV_TAKEOFF):
-        nan = float("nan")
-        params = (0.0, 0.0, 0.0, nan, nan, nan, home + height)
         why = _takeoff_reason(state, height)
         state = _command(state, NAV_TAKEOFF, params, now_s, config, out)
         return _progress(_replace_takeoff(state, now_s), why, out)
-    return _progress(state, f"climbing to {height:.1f} m", out)
+    return _climbing(state, height, out)
+
+
+def _climbing(state: EngagementState, height_m: float, out: list[Action]) -> EngagementState:
+    if state.reason.startswith("takeoff stalled"):
+        return state  # said until it climbs
+    return _progress(state, f"climbing to {height_m:.1f} m", out)

@@ -345,8 +345,14 @@ class StatusWatcher:
     def command(self, text: str, sysid: int | None = None) -> tuple[bool, str]:
         """Send ``text`` to the companion's queryable; (accepted, reason)."""
         key = key_cmd(self.fleet_name, self.sysid if sysid is None else sysid)
-        replies = self.bus.query(key, encode_command(text), timeout_s=5.0)
-        assert replies, f"no reply to {text!r}"
+        # Asked again while unanswered (as hullwatch-gcs does): a query or its reply can be
+        # lost on a loaded machine, and track start/stop are idempotent.
+        deadline = time.monotonic() + 30.0
+        replies = self.bus.query(key, encode_command(text), timeout_s=3.0)
+        while not replies and time.monotonic() < deadline:
+            time.sleep(0.2)  # no route answers at once: do not spin
+            replies = self.bus.query(key, encode_command(text), timeout_s=3.0)
+        assert replies, f"no reply to {text!r} within 30 s"
         reply = decode_reply(replies[0])
         return reply.accepted, reply.reason
 

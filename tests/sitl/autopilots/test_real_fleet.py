@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import signal
 import socket
@@ -40,12 +41,13 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "integration"))
-from companion_testkit import Proc, StatusWatcher, _spawn, read_jsonl
+from companion_testkit import Proc, StatusWatcher, _spawn
 from sim_testkit import free_port_block
 
 from estimator.core.frames import DEFAULT_ORIGIN
 from estimator.core.reference_path import phase_slots
 from estimator.core.scenario import paper_scenario
+from estimator.peer_bus import ZenohOptions
 from gcs.autopilots import AutopilotBuild, AutopilotFleet, plan_fleet
 from gcs.batch import BatchConfig, run_batch
 from gcs.metrics import compute_run_metrics
@@ -80,12 +82,28 @@ def batch_band() -> tuple[float, float]:
     return p05 / 1.25, p95 * 1.25
 
 
-class _Hub:
-    def __init__(self, endpoint: str) -> None:
-        self.endpoint = endpoint
+class _RecordTail:
+    """An append-only JSONL file's lines, parsed once each: :meth:`read` adds the complete
+    lines written since the last call (a half-written last line waits for the next)."""
 
-    def hub(self) -> str:
-        return self.endpoint
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.offset = 0
+        self.rows: list[dict[str, Any]] = []
+
+    def read(self) -> list[dict[str, Any]]:
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self.offset)
+                chunk = f.read()
+        except FileNotFoundError:
+            return self.rows
+        end = chunk.rfind(b"\n") + 1
+        for line in chunk[:end].splitlines():
+            if line.strip():
+                self.rows.append(json.loads(line))
+        self.offset += end
+        return self.rows
 
 
 @dataclasses.dataclass
@@ -101,6 +119,7 @@ class RealFleet:
     sim: Proc | None = None
     companions: dict[int, Proc] = dataclasses.field(default_factory=dict)
     watcher: StatusWatcher | None = None
+    tails: dict[int, _RecordTail] = dataclasses.field(default_factory=dict)
 
     def start_companion(self, sysid: int, tag: str = "") -> Proc:
         argv = [
@@ -119,7 +138,11 @@ class RealFleet:
         return self.watcher.latest(sysid)
 
     def records(self, sysid: int) -> list[dict[str, Any]]:
-        return read_jsonl(self.directory / f"companion-{sysid}.jsonl")
+        """Every record line of companion ``sysid`` so far (read incrementally: the files grow
+        to tens of MB, and re-parsing them at every poll starves the test's own threads)."""
+        if sysid not in self.tails:
+            self.tails[sysid] = _RecordTail(self.directory / f"companion-{sysid}.jsonl")
+        return self.tails[sysid].read()
 
     def fleet_t_to_unix(self, t_s: float, sysid: int = 1) -> float:
         epoch = self.status(sysid)["clock"]["epoch_unix_s"]
@@ -154,7 +177,12 @@ def _real_fleet(stack: str, build: AutopilotBuild, directory: Path) -> Iterator[
                 "--record", str(directory), "--zenoh-listen", fleet.hub,
             ], directory / "sim.log")  # fmt: skip
             kit.wait_for(lambda: "ready" in fleet.sim.output(), 30, "targets-only simulator")
-            fleet.watcher = StatusWatcher(_Hub(fleet.hub))  # type: ignore[arg-type]
+            # The watcher dials every companion as well as the hub: a link that drops (its lease
+            # runs out while this busy process parses records) is dialled again, where a link
+            # found by gossip alone would stay down while the hub's holds.
+            endpoints = [fleet.hub, *(f"tcp/127.0.0.1:{zenoh + s}" for s in range(1, N + 1))]
+            fleet.watcher = StatusWatcher(None, options=ZenohOptions(
+                listen=("tcp/127.0.0.1:0",), connect=tuple(endpoints)))  # fmt: skip
             for sysid in range(1, N + 1):
                 fleet.start_companion(sysid)
             yield fleet
@@ -192,6 +220,42 @@ def _slots_spread(fleet: RealFleet, sysids: list[int]) -> bool:
     return True
 
 
+def _engagement_report(fleet: RealFleet) -> str:
+    """Each companion's engagement phase and reason, for a failure message."""
+    parts = []
+    for s in range(1, N + 1):
+        body = fleet.status(s)
+        parts.append(f"{s}: {body.get('engagement')} ({body.get('reason')})")
+    return "; ".join(parts)
+
+
+def _zenoh_report(fleet: RealFleet) -> str:
+    """Who has a Zenoh transport to whom: the test's watcher, and each companion as its newest
+    status says (and how old that is): for a failure that is the watcher's view, not the fleet's."""
+    watcher = fleet.watcher
+    assert watcher is not None
+    zids = {}
+    linked = sorted(zid[:8] for zid, _ in watcher.bus.connected_sessions())
+    parts = [f"watcher {watcher.bus.zid[:8]}: {linked}"]
+    for s in range(1, N + 1):
+        history = watcher.history(s)
+        age = f"{time.monotonic() - history[-1][0]:.1f} s" if history else "never"
+        figures = fleet.status(s).get("zenoh") or {}
+        zids[s] = str(figures.get("zid", "?"))[:8]
+        sessions = sorted(str(z)[:8] for z in figures.get("sessions", []))
+        parts.append(f"companion {s} {zids[s]} (status {age} old): {sessions}")
+    return "; ".join(parts)
+
+
+def _command(fleet: RealFleet, text: str, sysid: int) -> tuple[bool, str]:
+    watcher = fleet.watcher
+    assert watcher is not None
+    try:
+        return watcher.command(text, sysid)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}: {_zenoh_report(fleet)}") from None
+
+
 def _slot_report(fleet: RealFleet, sysids: list[int]) -> str:
     """What each listed companion last said about membership, in its status (and how old that
     status is) and in its newest record: for a failure message."""
@@ -209,7 +273,7 @@ def _slot_report(fleet: RealFleet, sysids: list[int]) -> str:
         last = records[-1] if records else {}
         record = ", ".join(f"{key}={last.get(key)}" for key in ("k", "live", "members", "slot_rad"))
         parts.append(f"{s}: status ({age} old) {status}; record {record}")
-    return "; ".join(parts)
+    return "; ".join(parts) + "; " + _zenoh_report(fleet)
 
 
 def _check_tracking(fleet: RealFleet, band: tuple[float, float]) -> dict[str, Any]:
@@ -333,7 +397,7 @@ def _pilot_switch(fleet: RealFleet, sysid: int) -> None:
             ]
             last_unix = fleet.fleet_t_to_unix(commanded[-1]["t_s"], sysid)
             assert last_unix <= switched_unix + 0.5, last_unix - switched_unix
-            accepted, reason = fleet.watcher.command("track start", sysid)  # type: ignore[union-attr]
+            accepted, reason = _command(fleet, "track start", sysid)
             assert accepted, reason
 
             def tracking() -> bool:
@@ -405,7 +469,7 @@ def _restart_autopilot(fleet: RealFleet, sysid: int) -> None:
     assert not active, active[:3]
     assert all(x["engagement"] == "idle" for x in idle_lines), {x["engagement"] for x in idle_lines}
     # ...and it engages when told (the control case for the wait above).
-    accepted, reason = fleet.watcher.command("track start", sysid)  # type: ignore[union-attr]
+    accepted, reason = _command(fleet, "track start", sysid)
     assert accepted, reason
     kit.wait_for(lambda: _engaged(fleet, sysid), 180, "re-engaged after track start")
 
@@ -417,8 +481,11 @@ def test_three_companions_fly_a_real_stack(
     build: AutopilotBuild = request.getfixturevalue(stack)
     with _real_fleet(stack, build, tmp_path) as fleet:
         try:
-            kit.wait_for(lambda: all(_engaged(fleet, s) for s in range(1, N + 1)),
-                         ENGAGE_WALL_S, "every companion to engage")  # fmt: skip
+            try:
+                kit.wait_for(lambda: all(_engaged(fleet, s) for s in range(1, N + 1)),
+                             ENGAGE_WALL_S, "every companion to engage")  # fmt: skip
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}: {_engagement_report(fleet)}") from None
             k0 = max(int(fleet.status(s)["k"]) for s in range(1, N + 1))
             kit.wait_for(
                 lambda: min(int(fleet.status(s).get("k") or 0) for s in range(1, N + 1))

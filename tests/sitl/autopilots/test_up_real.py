@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,9 @@ from typing import Any
 import autopilot_kit as kit
 import pytest
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "integration"))
+from sim_testkit import free_port_block, free_ports
+
 from gcs.autopilots import ENV_VARS, AutopilotBuild
 
 pytestmark = [pytest.mark.autopilot, pytest.mark.timeout(600)]
@@ -25,6 +29,17 @@ pytestmark = [pytest.mark.autopilot, pytest.mark.timeout(600)]
 REPO = Path(__file__).resolve().parents[3]
 DURATION_S = 30.0
 SPEEDUPS = {"arducopter": 2.0, "px4": 1.0}  # see test_real_fleet.py
+
+
+def _port_args() -> list[str]:
+    """Ports from this worker's share: the two stacks' tests run at once on two workers, and
+    ``up``'s defaults (Zenoh 7448…) would collide."""
+    gcs, command = free_ports(2)
+    return [
+        "--gcs-port", str(gcs),
+        "--command-port", str(command),
+        "--zenoh-port", str(free_port_block(4, 1, socket.SOCK_STREAM)),
+    ]  # fmt: skip
 
 
 def _gcs(*args: str, env: dict[str, str] | None = None, timeout_s: float = 500) -> Any:
@@ -48,7 +63,7 @@ def test_up_flies_a_real_fleet_and_leaves_a_complete_run_folder(
     directory = tmp_path / "run"
     up = _gcs("up", "--autopilot", stack, "--vehicles", "3", "--no-monitor",
               "--duration", repr(DURATION_S), "--speedup", repr(SPEEDUPS[stack]),
-              "--record", str(directory), env=env)  # fmt: skip
+              "--record", str(directory), *_port_args(), env=env)  # fmt: skip
     assert up.returncode == 0, up.stdout + up.stderr[-4000:]
     assert "every companion tracks at t =" in up.stderr
     assert re.search(

@@ -392,6 +392,117 @@ def test_px4_waits_for_a_global_position_before_arming() -> None:
     assert cmds(out) == [(ARM, (1,))]
 
 
+LAT0, LON0 = -35.363262, 149.165237
+_M_PER_DEG_LAT = 110_941.0  # near LAT0: only used to move a position by about a metre
+
+
+def at(north_m: float, height_m: float = 0.0, home_amsl_m: float | None = 500.0) -> Position:
+    return Position(relative_height_m=height_m, home_amsl_m=home_amsl_m,
+                    lat_deg=LAT0 + north_m / _M_PER_DEG_LAT, lon_deg=LON0)  # fmt: skip
+
+
+@pytest.mark.parametrize("stack", [StackKind.PX4, StackKind.ARDUPILOT])
+def test_arming_waits_until_the_position_estimate_has_settled(stack: StackKind) -> None:
+    """A PX4 armed while its EKF still converges (the position creeping on the ground) may never
+    leave the ground: no ARM until the position has held within 0.5 m for 2 s."""
+    mode = AUTO_LOITER if stack is StackKind.PX4 else GUIDED
+    m = Machine(stack, autostart=True)
+    m.step(hb(mode), ExtendedSysState(landed_state=1), at(0.0), dt=0.1)
+    for i in range(50):  # 5 s creeping at 1 m/s
+        m.step(at(0.1 * (i + 1)), dt=0.1)
+    assert not [c for c in m.commands() if c.command == ARM]
+    assert m.state.reason.startswith("waiting for the position estimate to settle"), m.state
+    still = m.t
+    while not [c for c in m.commands() if c.command == ARM]:
+        m.step(at(5.0 + 0.01 * math.sin(m.t)), dt=0.1)  # holding still (centimetre noise)
+        assert m.t < still + 5.0, m.state.reason
+    assert CFG.settle_s <= m.t - still <= CFG.settle_s + 0.3
+    # Control: a vehicle still from the start arms as soon as settle_s has passed.
+    c = Machine(stack, autostart=True)
+    c.step(hb(mode), ExtendedSysState(landed_state=1), at(0.0), dt=0.1)
+    c.wait(CFG.settle_s + 0.2)
+    assert [a for a in c.commands() if a.command == ARM]
+
+
+def test_no_position_fix_is_not_settled() -> None:
+    """ArduPilot's GLOBAL_POSITION_INT says lat = lon = 0 until its EKF has an origin; a NaN is a
+    broken packet: neither lets the machine arm."""
+    fields = {"relative_alt": 0, "alt": 584_000, "lat": 0, "lon": 0}
+    (zero,) = telemetry_events("GLOBAL_POSITION_INT", fields)
+    m = Machine(StackKind.ARDUPILOT, autostart=True)
+    m.step(hb(GUIDED), ExtendedSysState(landed_state=1), zero, dt=0.1)
+    for _ in range(50):
+        m.step(zero, dt=0.1)
+    for _ in range(30):
+        m.step(Position(relative_height_m=0.0, lat_deg=math.nan, lon_deg=LON0), dt=0.1)
+    assert not [c for c in m.commands() if c.command == ARM], m.state.reason
+    (fixed,) = telemetry_events("GLOBAL_POSITION_INT", dict(fields, lat=-353632620, lon=1491652370))
+    for _ in range(25):
+        m.step(fixed, dt=0.1)
+    assert [c for c in m.commands() if c.command == ARM]  # the control: a fix, held still
+
+
+def _px4_stuck_on_the_ground(m: Machine, landed_state: int = 2) -> SendCommand:
+    m.step(hb(AUTO_LOITER), ExtendedSysState(landed_state=1), at(0.0), dt=0.1)
+    m.wait(CFG.settle_s + 0.2)
+    m.step(CommandAck(command=ARM, result=0), dt=0.05)
+    out = m.step(hb(AUTO_LOITER, armed=True), dt=0.2)
+    (takeoff,) = [a for a in out if isinstance(a, SendCommand)]
+    m.step(CommandAck(command=NAV_TAKEOFF, result=0), hb(AUTO_TAKEOFF, armed=True),
+           ExtendedSysState(landed_state=landed_state), at(0.0, height_m=0.1), dt=0.2)  # fmt: skip
+    return takeoff
+
+
+@pytest.mark.parametrize("landed_state", [2, 3])  # IN_AIR (what PX4 said), TAKEOFF
+def test_a_stalled_takeoff_is_said_and_sent_again(landed_state: int) -> None:
+    """Real PX4 SIH once sat armed on the ground in AUTO.TAKEOFF for minutes (its land detector
+    saw a takeoff, its setpoint stayed below the ground): "climbing" forever told nobody."""
+    m = Machine(StackKind.PX4, autostart=True)
+    takeoff = _px4_stuck_on_the_ground(m, landed_state)
+    sent = m.t - 0.2
+    m.wait(CFG.takeoff_stall_s - 1.0, every=0.5)
+    assert [c for c in m.commands(since=sent + 0.1) if c.command == NAV_TAKEOFF] == []
+    assert m.state.reason == "climbing to 10.0 m"
+    m.wait(1.5, every=0.5)
+    again = [c for c in m.commands(since=sent + 0.1) if c.command == NAV_TAKEOFF]
+    assert len(again) == 1 and again[0].params[6] == takeoff.params[6]
+    assert m.state.reason.startswith("takeoff stalled: 0.1 m up 30 s after it, sent again")
+    assert [a for a in m.of(Log) if isinstance(a, Log) and a.level == "warning"
+            and a.text.startswith("takeoff stalled")]  # fmt: skip
+    m.step(CommandAck(command=NAV_TAKEOFF, result=0), dt=0.1)
+    m.wait(CFG.takeoff_stall_s + 0.5, every=0.5)
+    assert len([c for c in m.commands(since=sent + 0.1) if c.command == NAV_TAKEOFF]) == 2
+    # It climbs at last: streaming as usual, and no more takeoffs.
+    m.step(hb(AUTO_LOITER, armed=True), ExtendedSysState(landed_state=2), at(0.0, height_m=9.8),
+           dt=0.5)  # fmt: skip
+    m.wait(1.0)
+    assert commanding(m.state) and m.state.px4_waiting, m.state.reason
+
+
+def test_a_stalled_ardupilot_takeoff_is_sent_again() -> None:
+    m = Machine(StackKind.ARDUPILOT, autostart=True)
+    m.step(hb(GUIDED, armed=True, status=ACTIVE), ExtendedSysState(landed_state=1), at(0.0),
+           dt=0.1)  # fmt: skip
+    m.wait(CFG.settle_s)
+    m.step(CommandAck(command=NAV_TAKEOFF, result=0), at(0.0, height_m=0.2), dt=0.1)
+    m.wait(CFG.takeoff_stall_s + 1.0, every=0.5)
+    takeoffs = [c for c in m.commands() if c.command == NAV_TAKEOFF]
+    assert len(takeoffs) == 2 and takeoffs[0] == takeoffs[1], takeoffs
+    assert m.state.reason.startswith("takeoff stalled: 0.2 m up"), m.state.reason
+
+
+def test_a_slow_climb_is_not_a_stalled_takeoff() -> None:
+    """The control: a takeoff that has left the ground, however slowly it climbs, is not sent
+    again."""
+    m = Machine(StackKind.PX4, autostart=True)
+    _px4_stuck_on_the_ground(m)
+    sent = m.t - 0.2
+    for i in range(int(2 * CFG.takeoff_stall_s)):
+        m.step(at(0.0, height_m=0.1 + 0.15 * i), dt=1.0)
+    assert m.state.reason == "climbing to 10.0 m"
+    assert [c for c in m.commands(since=sent + 0.1) if c.command == NAV_TAKEOFF] == []
+
+
 def test_px4_same_hold() -> None:
     assert px4_same_hold(AUTO_TAKEOFF, AUTO_LOITER) and px4_same_hold(AUTO_LOITER, AUTO_LOITER)
     assert not px4_same_hold(AUTO_LOITER, POSCTL) and not px4_same_hold(None, POSCTL)
@@ -650,7 +761,12 @@ def test_arducopter_trace_arming_refused_until_ready_then_takeoff_and_stream(
     assert {res for t, res in acks if t < first_ok} == {4}, acks  # MAV_RESULT_FAILED
     start = copter.operator()[0]
     arms = [t for t, a in copter.of(SendCommand, start, first_ok) if a.command == ARM]
-    assert len(arms) >= len(refused), (arms, refused)  # retried about once a second
+    # No ARM before the position has settled: ArduCopter sends lat = lon = 0 until its EKF has
+    # an origin, then the position, which must hold still for settle_s first.
+    fixed = next(t for t, f in copter.inbound("GLOBAL_POSITION_INT") if f["lat"] or f["lon"])
+    assert fixed > start and arms[0] >= fixed + CFG.settle_s, (fixed, arms[:2])
+    refused_after = [t for t in refused if t > arms[0]]
+    assert len(arms) >= len(refused_after), (arms, refused)  # retried about once a second
     assert all(0.9 <= b - a <= 1.2 for a, b in itertools.pairwise(arms[1:])), arms
     assert not copter.of(StartSetpoints, 0.0, first_ok)  # never streams while refused
     # GUIDED first (accepted at once, even before the EKF has a position), then arm, takeoff.
