@@ -748,14 +748,13 @@ def _engage_px4(state: EngagementState, now_s: float, config: EngagementConfig,
     ):
         state = dataclasses.replace(state, ours=mode)  # our takeoff: a pilot's switch ends it
     home = state.home_amsl_m
-    nan = float("nan")
-    params = (0.0, 0.0, 0.0, nan, nan, nan, (home or 0.0) + height)
     if home is not None and _stalled(state, now_s, config):
-        return _resend_stalled_takeoff(state, params, now_s, config, out)
+        return _resend_stalled_takeoff(state, _px4_takeoff(home, height), now_s, config, out)
     if _off_ground(state, config) and (state.takeoff_sent_s is not None or state.ours is not None):
         return _climbing(state, height, out)
     if home is None:  # no takeoff without it: do not arm either
         return _progress(state, "waiting for a global position (home altitude)", out)
+    params = _px4_takeoff(home, height)
     if not state.armed:
         return _arm(state, now_s, config, out)
     if state.takeoff_sent_s is None or _refused(state, NAV_TAKEOFF):
@@ -763,6 +762,12 @@ def _engage_px4(state: EngagementState, now_s: float, config: EngagementConfig,
         state = _command(state, NAV_TAKEOFF, params, now_s, config, out)
         return _progress(_replace_takeoff(state, now_s), why, out)
     return _climbing(state, height, out)
+
+
+def _px4_takeoff(home_amsl_m: float, height_m: float) -> tuple[float, ...]:
+    """NAV_TAKEOFF's params for PX4: here (NaN position and yaw), param7 AMSL."""
+    nan = float("nan")
+    return (0.0, 0.0, 0.0, nan, nan, nan, home_amsl_m + height_m)
 
 
 def _climbing(state: EngagementState, height_m: float, out: list[Action]) -> EngagementState:

@@ -234,17 +234,20 @@ def _zenoh_report(fleet: RealFleet) -> str:
     status says (and how old that is): for a failure that is the watcher's view, not the fleet's."""
     watcher = fleet.watcher
     assert watcher is not None
-    zids = {}
     linked = sorted(zid[:8] for zid, _ in watcher.bus.connected_sessions())
     parts = [f"watcher {watcher.bus.zid[:8]}: {linked}"]
     for s in range(1, N + 1):
-        history = watcher.history(s)
-        age = f"{time.monotonic() - history[-1][0]:.1f} s" if history else "never"
         figures = fleet.status(s).get("zenoh") or {}
-        zids[s] = str(figures.get("zid", "?"))[:8]
+        zid = str(figures.get("zid", "?"))[:8]
         sessions = sorted(str(z)[:8] for z in figures.get("sessions", []))
-        parts.append(f"companion {s} {zids[s]} (status {age} old): {sessions}")
+        parts.append(f"companion {s} {zid} (status {_status_age(fleet, s)} old): {sessions}")
     return "; ".join(parts)
+
+
+def _status_age(fleet: RealFleet, sysid: int) -> str:
+    """How long ago the watcher heard companion ``sysid``'s newest status."""
+    history = fleet.watcher.history(sysid)  # type: ignore[union-attr]
+    return f"{time.monotonic() - history[-1][0]:.1f} s" if history else "never"
 
 
 def _command(fleet: RealFleet, text: str, sysid: int) -> tuple[bool, str]:
@@ -262,8 +265,7 @@ def _slot_report(fleet: RealFleet, sysids: list[int]) -> str:
     keys = ("k", "engagement", "mode", "live", "members", "slot_rad")
     parts = []
     for s in sysids:
-        history = fleet.watcher.history(s)  # type: ignore[union-attr]
-        age = f"{time.monotonic() - history[-1][0]:.1f} s" if history else "never"
+        age = _status_age(fleet, s)
         body = fleet.status(s)
         status = ", ".join(f"{key}={body.get(key)}" for key in keys)
         try:
